@@ -1,0 +1,79 @@
+"""Route dependencies as type aliases, so route signatures read as plain data."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, status
+from sqlalchemy.orm import Session
+
+from app.auth import find_labeller_by_token
+from app.db import Database
+from app.models import Labeller
+from app.settings import Settings
+
+
+def get_database(request: Request) -> Database:
+    return request.app.state.database
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_session(db: Annotated[Database, Depends(get_database)]) -> Iterator[Session]:
+    """A read-write session, committed when the route returns without error."""
+    with db.session() as session:
+        yield session
+
+
+def get_read_session(db: Annotated[Database, Depends(get_database)]) -> Iterator[Session]:
+    """A read-only session (on SQLite it never takes the write lock)."""
+    with db.read_session() as session:
+        yield session
+
+
+DatabaseDep = Annotated[Database, Depends(get_database)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+SessionDep = Annotated[Session, Depends(get_session)]
+ReadSessionDep = Annotated[Session, Depends(get_read_session)]
+
+
+def _token_from_request(request: Request) -> str | None:
+    header = request.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip()
+    # Pages sign in once and keep the token in the signed, HttpOnly session cookie.
+    return request.session.get("token") if "session" in request.scope else None
+
+
+def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
+    token = _token_from_request(request)
+    if not token:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "Missing credentials: send 'Authorization: Bearer <token>' or sign in at /login.",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    with db.read_session() as session:
+        labeller = find_labeller_by_token(session, token)
+    if labeller is None:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "Unknown or revoked token.",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    return labeller
+
+
+CurrentLabeller = Annotated[Labeller, Depends(get_current_labeller)]
+
+
+def get_admin(labeller: CurrentLabeller) -> Labeller:
+    if labeller.role != "admin":
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "This route needs an admin token.")
+    return labeller
+
+
+AdminUser = Annotated[Labeller, Depends(get_admin)]

@@ -1,0 +1,239 @@
+"""The schema, in one place. Alembic migrations in ``migrations/`` are generated from it.
+
+Preferences are always stored against clip ids (``left_clip_id``/``right_clip_id`` as
+displayed, plus the choice), never only as "left"/"right".
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+# The choices a labeller can make. trainer/labels.py holds what each means for training;
+# this tuple is the storage rule and must list the same names.
+CHOICES = ("left", "right", "equal", "cant_tell", "skip")
+ROLES = ("admin", "labeller")
+EXPERIMENT_STATUSES = ("active", "paused", "done")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class UTCDateTime(TypeDecorator[dt.datetime]):
+    """Timezone-aware UTC datetimes on every backend (SQLite has no timezone type)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime given; use timezone-aware UTC")
+        value = value.astimezone(dt.timezone.utc)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.timezone.utc)
+        return value.astimezone(dt.timezone.utc)
+
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dt.datetime: UTCDateTime(), dict[str, Any]: JSON}
+
+
+class Experiment(Base):
+    __tablename__ = "experiment"
+    __table_args__ = (CheckConstraint(f"status IN {EXPERIMENT_STATUSES}", name="status"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    env_id: Mapped[str] = mapped_column(String(100))
+    description: Mapped[str] = mapped_column(Text, default="")
+    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(20), default="active")
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Labeller(Base):
+    __tablename__ = "labeller"
+    __table_args__ = (CheckConstraint(f"role IN {ROLES}", name="role"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    role: Mapped[str] = mapped_column(String(20), default="labeller")
+    # sha256 of the token; tokens are random and long, so no slow hash is needed.
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Round(Base):
+    """One trainer round of an experiment: the policy checkpoint its clips came from."""
+
+    __tablename__ = "round"
+    __table_args__ = (UniqueConstraint("experiment_id", "index"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    checkpoint_path: Mapped[str | None] = mapped_column(String(500), default=None)
+    status: Mapped[str] = mapped_column(String(20), default="running")
+    info: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+
+
+class Clip(Base):
+    __tablename__ = "clip"
+    __table_args__ = (UniqueConstraint("experiment_id", "key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"), index=True)
+    round_id: Mapped[int | None] = mapped_column(ForeignKey("round.id", ondelete="SET NULL"), default=None)
+    # Idempotency key chosen by the producer (e.g. "r3-e2-s1"): re-inserting after a crash
+    # finds the existing clip instead of duplicating it.
+    key: Mapped[str] = mapped_column(String(200))
+    video_path: Mapped[str] = mapped_column(String(500))  # relative to the data dir
+    segment_path: Mapped[str | None] = mapped_column(String(500), default=None)
+    n_steps: Mapped[int] = mapped_column(Integer)
+    fps: Mapped[float] = mapped_column(Float)
+    # Never shown to labellers; used by synthetic teachers and evaluation.
+    true_return: Mapped[float | None] = mapped_column(Float, default=None)
+    info: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    round: Mapped[Round | None] = relationship()
+
+
+class Comparison(Base):
+    __tablename__ = "comparison"
+    __table_args__ = (
+        UniqueConstraint("experiment_id", "clip_a_id", "clip_b_id"),
+        CheckConstraint("clip_a_id <> clip_b_id", name="distinct_clips"),
+        CheckConstraint("labels_wanted >= 1", name="labels_wanted"),
+        Index("ix_comparison_open", "experiment_id", "labels_done", "priority"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"))
+    clip_a_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    clip_b_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    round_id: Mapped[int | None] = mapped_column(ForeignKey("round.id", ondelete="SET NULL"), default=None)
+    priority: Mapped[float] = mapped_column(Float, default=0.0)
+    labels_wanted: Mapped[int] = mapped_column(Integer, default=1)
+    # Labels received (any choice but skip); kept by the label code so the assignment
+    # query need not count rows.
+    labels_done: Mapped[int] = mapped_column(Integer, default=0)
+    is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])
+    clip_b: Mapped[Clip] = relationship(foreign_keys=[clip_b_id])
+
+
+class Assignment(Base):
+    """A lease: this labeller is shown this pair, with this clip on the left, until expires_at."""
+
+    __tablename__ = "assignment"
+    __table_args__ = (
+        UniqueConstraint("comparison_id", "labeller_id"),
+        Index("ix_assignment_labeller_open", "labeller_id", "expires_at"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    comparison_id: Mapped[int] = mapped_column(ForeignKey("comparison.id", ondelete="CASCADE"))
+    labeller_id: Mapped[int] = mapped_column(ForeignKey("labeller.id", ondelete="CASCADE"))
+    left_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    right_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column()
+    completed_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+
+    comparison: Mapped[Comparison] = relationship()
+
+
+class Label(Base):
+    __tablename__ = "label"
+    __table_args__ = (
+        UniqueConstraint("comparison_id", "labeller_id"),
+        CheckConstraint(f"choice IN {CHOICES}", name="choice"),
+        Index("ix_label_experiment_id", "experiment_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"))
+    comparison_id: Mapped[int] = mapped_column(ForeignKey("comparison.id", ondelete="CASCADE"))
+    labeller_id: Mapped[int] = mapped_column(ForeignKey("labeller.id", ondelete="CASCADE"))
+    left_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    right_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    choice: Mapped[str] = mapped_column(String(20))
+    response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    @property
+    def chosen_clip_id(self) -> int | None:
+        if self.choice == "left":
+            return self.left_clip_id
+        if self.choice == "right":
+            return self.right_clip_id
+        return None
+
+
+class Metric(Base):
+    __tablename__ = "metric"
+    __table_args__ = (Index("ix_metric_experiment_name", "experiment_id", "name", "round_index"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"))
+    round_index: Mapped[int | None] = mapped_column(Integer, default=None)
+    step: Mapped[int | None] = mapped_column(Integer, default=None)
+    name: Mapped[str] = mapped_column(String(100))
+    value: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class WorkerState(Base):
+    """The trainer worker's lock, heartbeat and phase for one experiment."""
+
+    __tablename__ = "worker_state"
+
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"), primary_key=True)
+    worker_id: Mapped[str | None] = mapped_column(String(100), default=None)
+    lease_until: Mapped[dt.datetime | None] = mapped_column(default=None)
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+    phase: Mapped[str] = mapped_column(String(200), default="idle")
+    progress: Mapped[float | None] = mapped_column(Float, default=None)
+    info: Mapped[dict[str, Any]] = mapped_column(default=dict)

@@ -1,0 +1,72 @@
+"""All of preflab's settings, in one place (environment variables with the PREFLAB_ prefix)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PLACEHOLDER_SECRET = "change-me-preflab-dev-secret"
+
+
+class InsecureSettingsError(RuntimeError):
+    """Raised when the server would run outside dev mode with the placeholder secret."""
+
+
+class Settings(BaseSettings):
+    """Read from ``PREFLAB_*`` environment variables (and a ``.env`` file if present)."""
+
+    model_config = SettingsConfigDict(env_prefix="PREFLAB_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(
+        default=Path("preflab-data"),
+        description="Where the SQLite database, clips, segments and checkpoints live.",
+    )
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL; default sqlite:///<data_dir>/preflab.db. "
+        "Use postgresql+psycopg://user@host/db to scale out.",
+    )
+    host: str = Field(default="127.0.0.1", description="Address the server listens on.")
+    port: int = Field(default=8000, description="Port the server listens on.")
+    secret: str = Field(
+        default=PLACEHOLDER_SECRET,
+        description="Signs session cookies. Must be set outside dev mode.",
+    )
+    dev: bool = Field(default=False, description="Development mode: allows the placeholder secret.")
+    lease_seconds: int = Field(
+        default=600, ge=5, description="How long a labeller holds an assigned pair before it returns to the pool."
+    )
+    sqlite_busy_timeout_ms: int = Field(default=15000, ge=0, description="SQLite busy timeout.")
+    max_body_bytes: int = Field(default=1_000_000, description="Largest request body the API accepts.")
+
+    @model_validator(mode="after")
+    def _resolve(self) -> "Settings":
+        self.data_dir = Path(self.data_dir).expanduser()
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'preflab.db').resolve()}"
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.resolved_database_url.startswith("sqlite")
+
+    def check_secret(self) -> None:
+        """Refuse the placeholder secret unless in dev mode (call before serving)."""
+        if self.secret == PLACEHOLDER_SECRET and not self.dev:
+            raise InsecureSettingsError(
+                "PREFLAB_SECRET is the placeholder value. Set PREFLAB_SECRET to a long random "
+                "string (e.g. `python -c 'import secrets; print(secrets.token_urlsafe(32))'`), "
+                "or set PREFLAB_DEV=1 for local development."
+            )
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
