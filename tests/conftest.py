@@ -69,3 +69,112 @@ def migrated_url(db_url) -> str:
 
     upgrade(db_url)
     return db_url
+
+
+# --- a real uvicorn server over HTTP -------------------------------------------------
+
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    url: str  # http://127.0.0.1:PORT
+    database_url: str
+    data_dir: Path
+    process: subprocess.Popen
+    log_path: Path
+
+    def env(self) -> dict[str, str]:
+        return server_env(self.database_url, self.data_dir)
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+def server_env(database_url: str, data_dir: Path, **extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(
+        PREFLAB_DATABASE_URL=database_url,
+        PREFLAB_DATA_DIR=str(data_dir),
+        PREFLAB_DEV="1",
+        PREFLAB_SECRET="test-secret-not-for-production",
+    )
+    env.update(extra)
+    return env
+
+
+def start_server(database_url: str, data_dir: Path, log_path: Path, *, workers: int = 1, **extra: str) -> LiveServer:
+    """Migrate the database, start uvicorn in a subprocess, wait until it answers."""
+    import httpx
+
+    from app.db import upgrade
+
+    upgrade(database_url)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    log = open(log_path, "ab")
+    cmd = [sys.executable, "-m", "uvicorn", "--factory", "app.main:app_factory",
+           "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning", "--workers", str(workers)]
+    proc = subprocess.Popen(cmd, env=server_env(database_url, data_dir, **extra), stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"uvicorn exited with {proc.returncode}; log: {log_path.read_text()[-2000:]}")
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                return LiveServer(url, database_url, data_dir, proc, log_path)
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError(f"uvicorn did not answer within 30 s; log: {log_path.read_text()[-2000:]}")
+
+
+@pytest.fixture
+def live_server(db_url, tmp_path) -> Iterator[LiveServer]:
+    """A real uvicorn serving preflab on a migrated database (SQLite and PostgreSQL)."""
+    server = start_server(db_url, tmp_path / "data", tmp_path / "uvicorn.log")
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def sqlite_live_server(sqlite_url, tmp_path) -> Iterator[LiveServer]:
+    """A real uvicorn on a SQLite file only (for browser tests)."""
+    server = start_server(sqlite_url, tmp_path / "data", tmp_path / "uvicorn.log")
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def make_admin(database_url: str, name: str = "admin") -> str:
+    """Create an admin directly in the database; returns its bearer token."""
+    from app.auth import create_labeller
+    from app.db import Database
+    from app.settings import Settings
+
+    db = Database(Settings(), url=database_url)
+    with db.session() as s:
+        _, token = create_labeller(s, name, role="admin")
+    db.dispose()
+    return token
