@@ -23,6 +23,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     database = database or Database(settings)
 
     from app.api.main import api_router
+    from app.media import router as media_router
     from app.pages import router as pages_router
 
     @asynccontextmanager
@@ -46,8 +47,12 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
         https_only=False,
         max_age=14 * 24 * 3600,
     )
+    from app.api.main import BodySizeLimitMiddleware
+
+    application.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     application.include_router(api_router)
     application.include_router(pages_router)
+    application.include_router(media_router)
     application.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @application.get("/healthz", include_in_schema=False)

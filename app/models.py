@@ -143,7 +143,6 @@ class Comparison(Base):
         UniqueConstraint("experiment_id", "clip_a_id", "clip_b_id"),
         CheckConstraint("clip_a_id <> clip_b_id", name="distinct_clips"),
         CheckConstraint("labels_wanted >= 1", name="labels_wanted"),
-        Index("ix_comparison_open", "experiment_id", "labels_done", "priority"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -153,14 +152,27 @@ class Comparison(Base):
     round_id: Mapped[int | None] = mapped_column(ForeignKey("round.id", ondelete="SET NULL"), default=None)
     priority: Mapped[float] = mapped_column(Float, default=0.0)
     labels_wanted: Mapped[int] = mapped_column(Integer, default=1)
-    # Labels received (any choice but skip); kept by the label code so the assignment
-    # query need not count rows.
+    # Labels received (any choice but skip: a skip frees the slot for someone else);
+    # kept by app/labelling.py so the assignment query need not count rows.
     labels_done: Mapped[int] = mapped_column(Integer, default=0)
+    # labels_done < labels_wanted, kept by app/labelling.py: the queue index leads with it so
+    # that finding the next pair never walks the (ever-growing) finished pairs.
+    needs_labels: Mapped[bool] = mapped_column(Boolean, default=True)
     is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])
     clip_b: Mapped[Clip] = relationship(foreign_keys=[clip_b_id])
+
+
+# The queue order (app/assignment.py): highest priority first, ties oldest first.
+Index(
+    "ix_comparison_queue",
+    Comparison.experiment_id,
+    Comparison.needs_labels,
+    Comparison.priority.desc(),
+    Comparison.id,
+)
 
 
 class Assignment(Base):
@@ -169,17 +181,23 @@ class Assignment(Base):
     __tablename__ = "assignment"
     __table_args__ = (
         UniqueConstraint("comparison_id", "labeller_id"),
-        Index("ix_assignment_labeller_open", "labeller_id", "expires_at"),
+        Index("ix_assignment_labeller_open", "labeller_id", "experiment_id", "expires_at"),
+        Index("ix_assignment_live", "experiment_id", "expires_at"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"))
     comparison_id: Mapped[int] = mapped_column(ForeignKey("comparison.id", ondelete="CASCADE"))
     labeller_id: Mapped[int] = mapped_column(ForeignKey("labeller.id", ondelete="CASCADE"))
     left_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
     right_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # The lease is live while expires_at > now and completed_at is NULL. Answering sets
+    # expires_at to the answer time too, so "live" is a range scan on expires_at alone.
     expires_at: Mapped[dt.datetime] = mapped_column()
     completed_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+    # Set when the labeller undoes their answer: reopened pairs go first in their queue.
+    reopened_at: Mapped[dt.datetime | None] = mapped_column(default=None)
 
     comparison: Mapped[Comparison] = relationship()
 
@@ -190,6 +208,9 @@ class Label(Base):
         UniqueConstraint("comparison_id", "labeller_id"),
         CheckConstraint(f"choice IN {CHOICES}", name="choice"),
         Index("ix_label_experiment_id", "experiment_id", "id"),
+        Index("ix_label_labeller", "labeller_id", "experiment_id", "created_at"),
+        # Never reuse the id of an undone label: exports page with since_id.
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

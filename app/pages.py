@@ -1,7 +1,236 @@
-"""HTML pages (Jinja2): sign-in, the labelling page, dashboards."""
+"""HTML pages (Jinja2): sign-in, the experiments list and the labelling page.
+
+Pages keep the labeller's token in the signed, HttpOnly session cookie
+(``session["token"]``) so the page's JavaScript never sees it, plus a random
+``session["csrf"]`` that every form posts back and the page's API calls send as
+``X-CSRF-Token``. The labelling itself happens in ``static/label.js`` against the
+REST API; these routes only render the shell.
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import hashlib
+import hmac
+import secrets
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import quote
+
+import jinja2
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.templating import Jinja2Templates
+from sqlalchemy import select
+
+from app.api.deps import DatabaseDep
+from app.auth import find_labeller_by_token
+from app.db import Database
+from app.models import Experiment, Labeller
+
+ROOT = Path(__file__).resolve().parent.parent
+TEMPLATES_DIR = ROOT / "templates"
+STATIC_DIR = ROOT / "static"
 
 router = APIRouter(include_in_schema=False)
+
+# No inline script or style anywhere, so the policy can forbid both: an operator's
+# description that slipped past escaping still could not run.
+CONTENT_SECURITY_POLICY = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+    "media-src 'self' blob:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; "
+    "form-action 'self'"
+)
+
+
+def static_url(name: str) -> str:
+    """``/static/<name>?v=<content hash>``: a new deploy is never served a stale script."""
+    path = STATIC_DIR / name
+    try:
+        version = hashlib.sha1(path.read_bytes()).hexdigest()[:10]
+    except OSError:
+        version = "missing"
+    return f"/static/{name}?v={version}"
+
+
+def _environment() -> jinja2.Environment:
+    # Autoescape on for every template, whatever its suffix: descriptions and names are
+    # written by people and must render as text.
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES_DIR),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    env.globals["static_url"] = static_url
+    return env
+
+
+templates = Jinja2Templates(env=_environment())
+
+
+def ensure_csrf(request: Request) -> str:
+    """The session's CSRF token, created on first use."""
+    token = request.session.get("csrf")
+    if not isinstance(token, str) or len(token) < 20:
+        token = secrets.token_urlsafe(32)
+        request.session["csrf"] = token
+    return token
+
+
+def csrf_ok(request: Request, submitted: str | None) -> bool:
+    expected = request.session.get("csrf")
+    return bool(submitted and isinstance(expected, str) and hmac.compare_digest(submitted, expected))
+
+
+def sign_in(request: Request, token: str) -> None:
+    """Start a fresh session for this token (a new CSRF token too)."""
+    request.session.clear()
+    request.session["token"] = token
+    request.session["csrf"] = secrets.token_urlsafe(32)
+
+
+def safe_next(target: str | None) -> str:
+    """Only same-site paths: ``next=//evil.example`` or ``https://...`` go to ``/``."""
+    if target and target.startswith("/") and not target.startswith("//") and "\\" not in target:
+        return target
+    return "/"
+
+
+def labeller_for(database: Database, token: str | None) -> Labeller | None:
+    """The active labeller holding ``token``, detached so its fields outlive the session."""
+    with database.read_session() as session:
+        labeller = find_labeller_by_token(session, token)
+        # The read session's closing rollback would expire the loaded attributes.
+        session.expunge_all()
+    return labeller
+
+
+def current_labeller(request: Request, database: Database) -> Labeller | None:
+    token = request.session.get("token")
+    if not token:
+        return None
+    labeller = labeller_for(database, token)
+    if labeller is None:  # revoked or rotated since sign-in
+        request.session.clear()
+    return labeller
+
+
+def render(request: Request, name: str, context: dict[str, Any], status_code: int = 200) -> Response:
+    response = templates.TemplateResponse(request, name, {"csrf_token": ensure_csrf(request), **context}, status_code)
+    response.headers["Content-Security-Policy"] = CONTENT_SECURITY_POLICY
+    response.headers["X-Frame-Options"] = "DENY"
+    response.headers["Referrer-Policy"] = "same-origin"
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    # Pages carry the CSRF token and who is signed in: never cache them.
+    response.headers["Cache-Control"] = "no-store"
+    return response
+
+
+def to_login(request: Request) -> RedirectResponse:
+    return RedirectResponse(f"/login?next={quote(request.url.path)}", status_code=303)
+
+
+@router.get("/login", response_class=HTMLResponse)
+def login_form(request: Request, next: str = "/") -> Response:
+    return render(request, "login.html", {"error": None, "name": "", "next": safe_next(next), "labeller": None})
+
+
+@router.post("/login", response_class=HTMLResponse)
+def login_submit(
+    request: Request,
+    database: DatabaseDep,
+    name: Annotated[str, Form(max_length=200)] = "",
+    token: Annotated[str, Form(max_length=500)] = "",
+    csrf: Annotated[str, Form(max_length=200)] = "",
+    next: Annotated[str, Form(max_length=500)] = "/",
+) -> Response:
+    context: dict[str, Any] = {"name": name, "next": safe_next(next), "labeller": None}
+    if not csrf_ok(request, csrf):
+        # Usually a login page left open across a server restart with a new secret.
+        context["error"] = "This form expired. Please enter your name and token again."
+        return render(request, "login.html", context, status_code=400)
+    token = token.strip()
+    labeller = labeller_for(database, token)
+    if labeller is None or labeller.name.casefold() != name.strip().casefold():
+        context["error"] = "That name and token do not match an active labeller. Check both, or ask the operator for a new link."
+        return render(request, "login.html", context, status_code=401)
+    sign_in(request, token)
+    return RedirectResponse(safe_next(next), status_code=303)
+
+
+@router.get("/t/{token}")
+def token_link(request: Request, token: str, database: DatabaseDep, next: str = "/") -> Response:
+    """The link an operator sends a labeller: signs in, then redirects so the token leaves the address bar."""
+    labeller = labeller_for(database, token)
+    if labeller is None:
+        request.session.pop("token", None)
+        response = render(
+            request,
+            "login.html",
+            {
+                "error": "This sign-in link is not valid (it may have been replaced). Ask the operator for a new one, or sign in with your name and token.",
+                "name": "",
+                "next": "/",
+                "labeller": None,
+            },
+            status_code=401,
+        )
+    else:
+        sign_in(request, token)
+        response = RedirectResponse(safe_next(next), status_code=303)
+    # The token is in this URL: do not leak it to anything the next page loads.
+    response.headers["Referrer-Policy"] = "no-referrer"
+    return response
+
+
+@router.post("/logout")
+def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") -> Response:
+    if not csrf_ok(request, csrf):
+        return RedirectResponse("/", status_code=303)
+    request.session.clear()
+    return RedirectResponse("/login", status_code=303)
+
+
+def _visible_experiments(database: Database, labeller: Labeller) -> list[Experiment]:
+    """Active experiments, newest first (admins also see paused and done ones)."""
+    query = select(Experiment).order_by(Experiment.created_at.desc(), Experiment.id.desc())
+    if labeller.role != "admin":
+        query = query.where(Experiment.status == "active")
+    with database.read_session() as session:
+        experiments = list(session.scalars(query))
+        session.expunge_all()
+    return experiments
+
+
+@router.get("/", response_class=HTMLResponse)
+def experiments_page(request: Request, database: DatabaseDep) -> Response:
+    labeller = current_labeller(request, database)
+    if labeller is None:
+        return to_login(request)
+    experiments = _visible_experiments(database, labeller)
+    if len(experiments) == 1 and experiments[0].status == "active":
+        return RedirectResponse(f"/label/{experiments[0].id}", status_code=303)
+    return render(request, "experiments.html", {"labeller": labeller, "experiments": experiments})
+
+
+@router.get("/label/{experiment_id}", response_class=HTMLResponse)
+def label_page(request: Request, experiment_id: int, database: DatabaseDep) -> Response:
+    labeller = current_labeller(request, database)
+    if labeller is None:
+        return to_login(request)
+    with database.read_session() as session:
+        experiment = session.get(Experiment, experiment_id)
+        session.expunge_all()
+    if experiment is None or (experiment.status != "active" and labeller.role != "admin"):
+        return render(
+            request,
+            "message.html",
+            {
+                "labeller": labeller,
+                "title": "No such experiment",
+                "message": f"Experiment {experiment_id} does not exist or is not taking labels now.",
+            },
+            status_code=404,
+        )
+    return render(request, "label.html", {"labeller": labeller, "experiment": experiment})

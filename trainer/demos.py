@@ -16,14 +16,16 @@ normalisation, and an importer cannot know another expert's statistics.
 
 from __future__ import annotations
 
+import contextlib
 import json
-import math
 import platform
 import re
 import shlex
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -46,21 +48,20 @@ _CKPT_RE = re.compile(r"^expert_(\d+)_steps\.zip$")
 
 Log = Callable[[str], None]
 
-# PPO settings per env. Hopper follows rl-baselines3-zoo's tuned Hopper entry (small
-# learning rate, long GAE horizon, 256x256 ReLU nets, low initial std) with a larger
-# minibatch, which is faster on one CPU core for the same result.
+# PPO settings per env. For Hopper, SB3's defaults (64x64 tanh nets, 2048-step rollouts,
+# 10 epochs, gamma 0.99) with VecNormalize learn to hop; rl-baselines3-zoo's tuned entry
+# (gamma 0.999, 256x256, log_std -2) sat in the "stand still for 1000 steps" optimum
+# (return ~1,030 deterministic) after 500k steps here, see docs/benchmarks-render.md.
 _HOPPER_PPO: dict[str, Any] = {
-    "n_steps": 512,
+    "n_steps": 2048,
     "batch_size": 64,
-    "n_epochs": 5,
-    "gamma": 0.999,
-    "gae_lambda": 0.99,
-    "learning_rate": 9.8e-5,
-    "ent_coef": 0.0023,
+    "n_epochs": 10,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "learning_rate": 3e-4,
     "clip_range": 0.2,
-    "max_grad_norm": 0.7,
-    "vf_coef": 0.84,
-    "policy_kwargs": {"log_std_init": -2.0, "ortho_init": False, "net_arch": [256, 256], "activation_fn": "relu"},
+    "ent_coef": 0.0,
+    "policy_kwargs": {},
 }
 # Anything else starts from SB3's MuJoCo-style defaults; pass ``hyperparams`` to tune.
 _DEFAULT_PPO: dict[str, Any] = {
@@ -302,7 +303,8 @@ def train_expert(
     if remaining > 0:
         log(f"training PPO on {env_id}: {remaining:,d} steps to go, checkpoints in {ckpt_dir}")
         try:
-            model.learn(total_timesteps=remaining, callback=_Progress(), reset_num_timesteps=False)
+            with _sigterm_as_interrupt():
+                model.learn(total_timesteps=remaining, callback=_Progress(), reset_num_timesteps=False)
         except KeyboardInterrupt:
             _save_checkpoint(model, ckpt_dir, dict(state, wall_time_s=wall()), keep_checkpoints)
             log(f"interrupted at {model.num_timesteps:,d} steps; checkpoint saved, continue with --resume")
@@ -346,6 +348,23 @@ def train_expert(
         f"{train_wall / 60:.1f} min"
     )
     return ExpertResult(out_dir, meta["timesteps"], meta["eval"]["mean_return"], meta["eval"]["std_return"], train_wall)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Treat SIGTERM (``kill``, a container stop) like Ctrl-C, so a checkpoint is written."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _versions() -> dict[str, str]:
@@ -502,3 +521,335 @@ def collect_demos(
         },
     )
     return demos
+
+
+# --------------------------------------------------------------------------- importers
+
+
+def _check_env_dims(demos_obs: np.ndarray, demos_act: np.ndarray, env_id: str | None, source: str) -> None:
+    """Refuse demos whose obs/action widths do not match ``env_id`` (BC would fail later, obscurely)."""
+    if env_id is None:
+        return
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+    except Exception as exc:
+        raise DemoFormatError(f"{source}: cannot make env {env_id!r} to check the demos against it: {exc}") from exc
+    try:
+        obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    finally:
+        env.close()
+    if obs_shape is None or len(obs_shape) != 1 or act_shape is None or len(act_shape) != 1:
+        raise DemoFormatError(f"{source}: {env_id} has non-vector spaces {obs_shape}/{act_shape}; only Box spaces are supported")
+    if demos_obs.shape[1] != obs_shape[0]:
+        raise DemoFormatError(
+            f"{source}: observations have {demos_obs.shape[1]} dims but {env_id} observations have {obs_shape[0]}; "
+            f"these demos are for another env (pass the right --env)"
+        )
+    if demos_act.shape[1] != act_shape[0]:
+        raise DemoFormatError(
+            f"{source}: actions have {demos_act.shape[1]} dims but {env_id} actions have {act_shape[0]}; "
+            f"these demos are for another env (pass the right --env)"
+        )
+
+
+def _as_2d(name: str, arr: np.ndarray, source: str) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype == object or not np.issubdtype(arr.dtype, np.number) and arr.dtype != bool:
+        raise DemoFormatError(f"{source}: '{name}' holds {arr.dtype} values, not numbers (dict/tuple spaces are not supported)")
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise DemoFormatError(f"{source}: '{name}' must be 2-D (steps, dims), got shape {arr.shape}")
+    return arr.astype(np.float32)
+
+
+def _minari_paths(path: Path) -> tuple[Path, Path | None]:
+    """Locate ``main_data.hdf5`` (and ``metadata.json``) from a dataset dir, its data/ dir or the file."""
+    if path.is_file():
+        meta = path.parent / "metadata.json"
+        return path, meta if meta.is_file() else None
+    for data_dir in (path / "data", path):
+        h5 = data_dir / "main_data.hdf5"
+        if h5.is_file():
+            meta = data_dir / "metadata.json"
+            return h5, meta if meta.is_file() else None
+    raise DemoFormatError(
+        f"{path} is not a Minari dataset: no main_data.hdf5 in it or in {path / 'data'} "
+        f"(Minari datasets live in ~/.minari/datasets/<id>/data/; only the hdf5 format is supported)"
+    )
+
+
+def _env_id_from_spec(spec: Any) -> str | None:
+    if isinstance(spec, bytes):
+        spec = spec.decode()
+    if isinstance(spec, str):
+        try:
+            spec = json.loads(spec)
+        except json.JSONDecodeError:
+            return None
+    if isinstance(spec, dict) and isinstance(spec.get("id"), str):
+        return spec["id"]
+    return None
+
+
+def import_minari(path: str | Path, env_id: str | None = None) -> Demos:
+    """Read a Minari dataset (hdf5 storage) into :class:`Demos`.
+
+    Minari stores one group ``episode_{i}`` per episode with ``observations`` (T+1 rows:
+    the final observation is kept), ``actions``, ``rewards``, ``terminations`` and
+    ``truncations`` (T rows). The env id comes from ``env_spec`` in the dataset metadata
+    unless ``env_id`` is given; observations are checked against that env.
+    """
+    import h5py
+
+    src = Path(path)
+    if not src.exists():
+        raise DemoFormatError(f"Minari dataset {src} does not exist")
+    h5_path, meta_path = _minari_paths(src)
+    meta: dict[str, Any] = {}
+    if meta_path is not None:
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DemoFormatError(f"{meta_path} is not valid JSON: {exc}") from exc
+        if meta.get("data_format", "hdf5") != "hdf5":
+            raise DemoFormatError(f"{src} uses Minari's {meta['data_format']!r} storage; only 'hdf5' is supported")
+    obs_l, act_l, rew_l, term_l, lengths = [], [], [], [], []
+    try:
+        with h5py.File(h5_path, "r") as f:
+            if not meta:  # datasets written before Minari moved metadata to metadata.json
+                meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+            names = [k for k in f.keys() if k.startswith("episode_")]
+            if not names:
+                raise DemoFormatError(f"{h5_path} holds no 'episode_<i>' groups; it holds {sorted(f.keys())[:10]}")
+            names.sort(key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else -1)
+            for name in names:
+                g = f[name]
+                missing = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in g]
+                if missing:
+                    raise DemoFormatError(f"{h5_path}: {name} lacks {missing}; it holds {sorted(g.keys())}")
+                if isinstance(g["observations"], h5py.Group) or isinstance(g["actions"], h5py.Group):
+                    raise DemoFormatError(
+                        f"{h5_path}: {name} has dict/tuple observations or actions; only flat Box spaces are supported"
+                    )
+                where = f"{h5_path}:{name}"
+                obs = _as_2d("observations", g["observations"][()], where)
+                act = _as_2d("actions", g["actions"][()], where)
+                rew = np.asarray(g["rewards"][()], dtype=np.float32).reshape(-1)
+                term = np.asarray(g["terminations"][()]).astype(bool).reshape(-1)
+                n = len(act)
+                if n == 0:
+                    raise DemoFormatError(f"{where} has no steps")
+                if len(obs) not in (n, n + 1):
+                    raise DemoFormatError(
+                        f"{where}: 'observations' has {len(obs)} rows; Minari episodes have one more than "
+                        f"'actions' ({n} rows), so expected {n + 1}"
+                    )
+                if len(rew) != n or len(term) != n:
+                    raise DemoFormatError(
+                        f"{where}: 'rewards' ({len(rew)}) and 'terminations' ({len(term)}) must have as many rows as 'actions' ({n})"
+                    )
+                obs_l.append(obs[:n])
+                act_l.append(act)
+                rew_l.append(rew)
+                term_l.append(term)
+                lengths.append(n)
+    except OSError as exc:
+        raise DemoFormatError(f"{h5_path} is not a readable HDF5 file: {exc}") from exc
+    obs_dims = {o.shape[1] for o in obs_l}
+    act_dims = {a.shape[1] for a in act_l}
+    if len(obs_dims) > 1 or len(act_dims) > 1:
+        raise DemoFormatError(f"{h5_path}: episodes disagree on widths (obs {sorted(obs_dims)}, actions {sorted(act_dims)})")
+    env_id = env_id or _env_id_from_spec(meta.get("env_spec"))
+    obs_all, act_all = np.concatenate(obs_l), np.concatenate(act_l)
+    _check_env_dims(obs_all, act_all, env_id, str(src))
+    rewards = np.concatenate(rew_l)
+    return Demos(
+        obs=obs_all,
+        actions=act_all,
+        rewards=rewards,
+        terminals=np.concatenate(term_l),
+        episode_ends=np.cumsum(lengths).astype(np.int64),
+        meta={
+            "env_id": env_id,
+            "source": "minari",
+            "source_path": str(src),
+            "dataset_id": meta.get("dataset_id"),
+            "expert_return": _return_stats(rewards, lengths),
+            "command": shlex.join(sys.argv),
+            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        },
+    )
+
+
+def _return_stats(rewards: np.ndarray, lengths: list[int]) -> dict[str, float] | None:
+    if np.all(np.isnan(rewards)):
+        return None
+    rets = [float(np.sum(r)) for r in np.split(rewards, np.cumsum(lengths)[:-1])]
+    return {"mean": float(np.mean(rets)), "std": float(np.std(rets))}
+
+
+def import_imitation(path: str | Path, env_id: str | None = None) -> Demos:
+    """Read trajectories saved by the ``imitation`` library into :class:`Demos`.
+
+    Two layouts: the ``.npz`` of ``imitation.data.types.save`` (up to 0.3; flat ``obs``
+    with one extra final observation per trajectory, ``acts``, ``terminal`` per
+    trajectory, ``indices`` = split points of ``acts``, optional ``rews``; the pickled
+    ``infos`` are never loaded), and the HuggingFace ``datasets`` directory of newer
+    versions (needs ``pip install datasets``). Without ``rews`` rewards are NaN. Pickle
+    files are refused: loading one runs arbitrary code.
+    """
+    src = Path(path)
+    if not src.exists():
+        raise DemoFormatError(f"imitation trajectories {src} do not exist")
+    if src.is_dir():
+        trajs = _imitation_hf_trajectories(src)
+    else:
+        trajs = _imitation_npz_trajectories(src)
+    if not trajs:
+        raise DemoFormatError(f"{src} holds no trajectories")
+    obs_l, act_l, rew_l, term_l, lengths = [], [], [], [], []
+    for i, (obs, acts, rews, terminal) in enumerate(trajs):
+        where = f"{src} trajectory {i}"
+        obs, acts = _as_2d("obs", obs, where), _as_2d("acts", acts, where)
+        n = len(acts)
+        if n == 0:
+            raise DemoFormatError(f"{where} has no steps")
+        if len(obs) != n + 1:
+            raise DemoFormatError(f"{where}: 'obs' has {len(obs)} rows; imitation keeps len(acts)+1 = {n + 1}")
+        rews = np.full(n, np.nan, np.float32) if rews is None else np.asarray(rews, np.float32).reshape(-1)
+        if len(rews) != n:
+            raise DemoFormatError(f"{where}: 'rews' has {len(rews)} rows, 'acts' has {n}")
+        term = np.zeros(n, bool)
+        term[-1] = bool(terminal)
+        obs_l.append(obs[:n])
+        act_l.append(acts)
+        rew_l.append(rews)
+        term_l.append(term)
+        lengths.append(n)
+    if len({o.shape[1] for o in obs_l}) > 1 or len({a.shape[1] for a in act_l}) > 1:
+        raise DemoFormatError(f"{src}: trajectories disagree on observation or action widths")
+    obs_all, act_all = np.concatenate(obs_l), np.concatenate(act_l)
+    _check_env_dims(obs_all, act_all, env_id, str(src))
+    rewards = np.concatenate(rew_l)
+    return Demos(
+        obs=obs_all,
+        actions=act_all,
+        rewards=rewards,
+        terminals=np.concatenate(term_l),
+        episode_ends=np.cumsum(lengths).astype(np.int64),
+        meta={
+            "env_id": env_id,
+            "source": "imitation",
+            "source_path": str(src),
+            "expert_return": _return_stats(rewards, lengths),
+            "command": shlex.join(sys.argv),
+            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        },
+    )
+
+
+_Traj = tuple[np.ndarray, np.ndarray, "np.ndarray | None", bool]
+
+
+def _imitation_npz_trajectories(src: Path) -> list[_Traj]:
+    try:
+        data = np.load(src, allow_pickle=False)
+    except ValueError as exc:
+        raise DemoFormatError(
+            f"{src} is a pickle, not an npz; preflab does not load pickles (they can run code). "
+            f"Re-save the trajectories with imitation's `serialize.save` or as npz"
+        ) from exc
+    except Exception as exc:
+        raise DemoFormatError(f"{src} is not a readable .npz file: {exc}") from exc
+    if not hasattr(data, "files"):
+        raise DemoFormatError(f"{src} holds a single array, not imitation's npz (obs, acts, terminal, indices)")
+    missing = [k for k in ("obs", "acts", "terminal", "indices") if k not in data.files]
+    if missing:
+        raise DemoFormatError(f"{src} is not imitation's trajectory npz: it lacks {missing}; it holds {sorted(data.files)}")
+    try:
+        obs, acts, terminal = data["obs"], data["acts"], np.asarray(data["terminal"]).reshape(-1)
+        indices = np.asarray(data["indices"]).astype(np.int64).reshape(-1)
+        rews = data["rews"] if "rews" in data.files else None
+    except ValueError as exc:  # an object array needs pickle
+        raise DemoFormatError(f"{src}: a field is a pickled object array; only numeric arrays are read") from exc
+    n_traj = len(indices) + 1
+    if len(terminal) != n_traj:
+        raise DemoFormatError(f"{src}: 'terminal' has {len(terminal)} entries but 'indices' splits {n_traj} trajectories")
+    if np.any(np.diff(indices) <= 0) or (len(indices) and (indices[0] <= 0 or indices[-1] >= len(acts))):
+        raise DemoFormatError(f"{src}: 'indices' must be increasing split points inside 'acts' (0 < i < {len(acts)})")
+    if len(obs) != len(acts) + n_traj:
+        raise DemoFormatError(
+            f"{src}: 'obs' has {len(obs)} rows; with {len(acts)} actions in {n_traj} trajectories it needs "
+            f"{len(acts) + n_traj} (one final observation per trajectory)"
+        )
+    if rews is not None and len(rews) != len(acts):
+        raise DemoFormatError(f"{src}: 'rews' has {len(rews)} rows but 'acts' has {len(acts)}")
+    obs_split = np.split(obs, indices + np.arange(1, n_traj))
+    acts_split = np.split(acts, indices)
+    rews_split = np.split(rews, indices) if rews is not None else [None] * n_traj
+    return [(o, a, r, bool(t)) for o, a, r, t in zip(obs_split, acts_split, rews_split, terminal)]
+
+
+def _imitation_hf_trajectories(src: Path) -> list[_Traj]:
+    if not (src / "dataset_info.json").is_file() and not (src / "state.json").is_file():
+        raise DemoFormatError(f"{src} is a directory but not a saved HuggingFace dataset (no dataset_info.json/state.json)")
+    try:
+        import datasets  # type: ignore[import-not-found]
+    except ImportError as exc:
+        raise DemoFormatError(
+            f"{src} is imitation's HuggingFace-datasets format; reading it needs `pip install datasets` "
+            f"(or save the trajectories as npz)"
+        ) from exc
+    ds = datasets.load_from_disk(str(src))
+    missing = [k for k in ("obs", "acts", "terminal") if k not in ds.column_names]
+    if missing:
+        raise DemoFormatError(f"{src} lacks the column(s) {missing}; it has {ds.column_names}")
+    out: list[_Traj] = []
+    for row in ds:
+        rews = np.asarray(row["rews"]) if "rews" in row else None
+        out.append((np.asarray(row["obs"]), np.asarray(row["acts"]), rews, bool(row["terminal"])))
+    return out
+
+
+# --------------------------------------------------------------------------- slicing
+
+
+def slice_demos(demos: Demos, n_segments: int, segment_len: int, seed: int = 0) -> Demos:
+    """``n_segments`` random windows of ``segment_len`` steps, each its own episode.
+
+    The paper trains BC on "several segments of length 60" rather than whole episodes;
+    this cuts them. Windows are drawn uniformly over all positions in episodes long
+    enough to hold one, without repeating a window. ``terminals`` stay True only where
+    the original episode really terminated (the last step of a window that ends one).
+    """
+    if n_segments <= 0 or segment_len <= 0:
+        raise ValueError(f"n_segments and segment_len must be positive, got {n_segments} and {segment_len}")
+    starts = [s.start + k for s in demos.episodes() for k in range(s.stop - s.start - segment_len + 1)]
+    if len(starts) < n_segments:
+        longest = max(s.stop - s.start for s in demos.episodes())
+        raise ValueError(
+            f"cannot cut {n_segments} windows of {segment_len} steps: only {len(starts)} exist "
+            f"(longest episode has {longest} steps)"
+        )
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(np.asarray(starts), size=n_segments, replace=False))
+    idx = (chosen[:, None] + np.arange(segment_len)[None, :]).reshape(-1)
+    terminals = demos.terminals[idx].copy()
+    # A terminal inside a window cannot happen (terminals end episodes); keep the check cheap.
+    return Demos(
+        obs=demos.obs[idx],
+        actions=demos.actions[idx],
+        rewards=demos.rewards[idx],
+        terminals=terminals,
+        episode_ends=np.arange(1, n_segments + 1, dtype=np.int64) * segment_len,
+        meta=dict(
+            demos.meta,
+            sliced={"n_segments": n_segments, "segment_len": segment_len, "seed": seed, "starts": chosen.tolist()},
+        ),
+    )
+
+
+demos_from_segments = slice_demos

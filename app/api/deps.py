@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -40,16 +41,39 @@ SessionDep = Annotated[Session, Depends(get_session)]
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 
 
-def _token_from_request(request: Request) -> str | None:
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+def _token_from_request(request: Request) -> tuple[str | None, bool]:
+    """The token and whether it came from the session cookie (not a bearer header)."""
     header = request.headers.get("authorization", "")
     if header.lower().startswith("bearer "):
-        return header[7:].strip()
+        return header[7:].strip(), False
     # Pages sign in once and keep the token in the signed, HttpOnly session cookie.
-    return request.session.get("token") if "session" in request.scope else None
+    if "session" in request.scope:
+        return request.session.get("token"), True
+    return None, False
+
+
+def _check_csrf(request: Request) -> None:
+    """Cookie-authenticated writes must echo the session's CSRF token in X-CSRF-Token.
+
+    A cross-site form can make the browser send the cookie but cannot read the token
+    from our page, so it cannot forge the header. Bearer calls carry no ambient
+    credential and need no such check.
+    """
+    expected = request.session.get("csrf")
+    sent = request.headers.get("x-csrf-token", "")
+    if not expected or not hmac.compare_digest(str(expected), sent):
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "Missing or wrong X-CSRF-Token header: cookie-signed-in writes must send the page's "
+            "csrf-token (from <meta name=\"csrf-token\">), or use 'Authorization: Bearer <token>'.",
+        )
 
 
 def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
-    token = _token_from_request(request)
+    token, via_cookie = _token_from_request(request)
     if not token:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -58,12 +82,18 @@ def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
         )
     with db.read_session() as session:
         labeller = find_labeller_by_token(session, token)
+        if labeller is not None:
+            # Detach with its loaded attributes: the read session's closing rollback would
+            # otherwise expire them, and routes read them after the session is gone.
+            session.expunge(labeller)
     if labeller is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "Unknown or revoked token.",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    if via_cookie and request.method in UNSAFE_METHODS:
+        _check_csrf(request)
     return labeller
 
 

@@ -1,0 +1,50 @@
+"""Label export (admin only), streamed: JSON, JSONL or CSV with filters and paging."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterator
+
+from fastapi import APIRouter, HTTPException, Query, status
+from fastapi.responses import StreamingResponse
+
+from app.api.deps import AdminUser, DatabaseDep
+from app.db import Database
+from app.export import FORMATS, MEDIA_TYPES, ExportFilter, Format, iter_export
+
+router = APIRouter(prefix="/labels", tags=["export"])
+
+
+def _stream(db: Database, fmt: Format, filt: ExportFilter) -> Iterator[str]:
+    # Its own read-only session, opened when streaming starts and closed when it ends:
+    # the response outlives the route function.
+    with db.read_session() as session:
+        yield from iter_export(session, fmt, filt)
+
+
+@router.get(
+    "/export",
+    response_class=StreamingResponse,
+    responses={200: {"content": {m: {} for m in MEDIA_TYPES.values()}, "description": "The labels, streamed."}},
+)
+def export_labels(
+    _admin: AdminUser,
+    db: DatabaseDep,
+    format: Format = Query("jsonl", description=f"One of {', '.join(FORMATS)}."),
+    experiment_id: int | None = None,
+    labeller_id: int | None = None,
+    since_id: int | None = Query(None, description="Only labels with id > since_id."),
+    since: dt.datetime | None = Query(None, description="Only labels created or changed at/after this time (ISO 8601)."),
+    offset: int = Query(0, ge=0),
+    limit: int | None = Query(None, ge=1),
+) -> StreamingResponse:
+    """Export labels, oldest first, as a stream (rows carry schema_version)."""
+    if since is not None and since.tzinfo is None:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "since needs a timezone, e.g. 2026-12-13T10:00:00Z")
+    filt = ExportFilter(experiment_id=experiment_id, labeller_id=labeller_id, since_id=since_id, since=since, offset=offset, limit=limit)
+    name = f"labels{'-e' + str(experiment_id) if experiment_id is not None else ''}.{format}"
+    return StreamingResponse(
+        _stream(db, format, filt),
+        media_type=MEDIA_TYPES[format],
+        headers={"Content-Disposition": f'attachment; filename="{name}"'},
+    )

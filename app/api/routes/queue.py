@@ -1,0 +1,111 @@
+"""What a labeller labels next: their queue, the next pair, their progress."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from urllib.parse import quote
+
+from fastapi import APIRouter, Query
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
+from app.api.routes.experiments import get_experiment
+from app.api.schemas import AssignmentPublic, ClipView, NextPublic, Progress, QueuePublic
+from app.assignment import MAX_QUEUE, next_assignments, queue_remaining
+from app.labelling import COUNTED_CHOICES
+from app.models import Assignment, Clip, Label, utcnow
+
+router = APIRouter(prefix="/experiments", tags=["labelling"])
+
+
+def media_url(video_path: str) -> str:
+    return "/media/" + quote(video_path)
+
+
+def assignment_views(session: Session, assignments: Sequence[Assignment]) -> list[AssignmentPublic]:
+    """Assignments as the page needs them, with both clips (one query for all clips)."""
+    if not assignments:
+        return []
+    ids = {a.left_clip_id for a in assignments} | {a.right_clip_id for a in assignments}
+    clips = {
+        row.id: row
+        for row in session.execute(select(Clip.id, Clip.video_path, Clip.n_steps, Clip.fps).where(Clip.id.in_(ids)))
+    }
+
+    def view(clip_id: int) -> ClipView:
+        c = clips[clip_id]
+        return ClipView(clip_id=c.id, url=media_url(c.video_path), n_steps=c.n_steps, fps=c.fps, duration_s=round(c.n_steps / c.fps, 3))
+
+    return [
+        AssignmentPublic(
+            assignment_id=a.id,
+            comparison_id=a.comparison_id,
+            experiment_id=a.experiment_id,
+            expires_at=a.expires_at,
+            left=view(a.left_clip_id),
+            right=view(a.right_clip_id),
+        )
+        for a in assignments
+    ]
+
+
+def progress_of(session: Session, labeller_id: int, experiment_id: int, *, active: bool = True) -> Progress:
+    """Today's and all-time answers (skips not counted) and what is left, in one query."""
+    now = utcnow()
+    midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
+    mine = (
+        select(func.count())
+        .select_from(Label)
+        .where(Label.labeller_id == labeller_id, Label.experiment_id == experiment_id, Label.choice.in_(COUNTED_CHOICES))
+    )
+    today = mine.where(Label.created_at >= midnight)
+    row = session.execute(
+        select(today.scalar_subquery(), mine.scalar_subquery(), queue_remaining(session, labeller_id, experiment_id, now))
+    ).one()
+    return Progress(labelled_today=row[0], labelled_total=row[1], queue_remaining=max(0, row[2]) if active else 0)
+
+
+def _queue(db: DatabaseDep, labeller_id: int, experiment_id: int, n: int, lease_seconds: int) -> tuple[list[AssignmentPublic], Progress]:
+    # The claim runs in a short write transaction; progress is read afterwards without
+    # the write lock, so on SQLite other labellers wait only for the claim itself.
+    # A paused experiment answers with an empty queue (not 404) so an open page just waits.
+    with db.session() as session:
+        experiment = get_experiment(session, experiment_id)
+        active = experiment.status == "active"
+        items = next_assignments(session, labeller_id, experiment, n, lease_seconds=lease_seconds)
+        views = assignment_views(session, items)
+    with db.read_session() as session:
+        progress = progress_of(session, labeller_id, experiment_id, active=active)
+    return views, progress
+
+
+@router.get("/{experiment_id}/queue")
+def read_queue(
+    experiment_id: int,
+    labeller: CurrentLabeller,
+    db: DatabaseDep,
+    settings: SettingsDep,
+    n: int = Query(2, ge=1, le=MAX_QUEUE, description="How many pairs: the first to show, the rest to prefetch."),
+) -> QueuePublic:
+    """Up to n open pairs for you (your open ones first); empty when nothing is left."""
+    views, progress = _queue(db, labeller.id, experiment_id, n, settings.lease_seconds)
+    return QueuePublic(assignments=views, progress=progress)
+
+
+@router.get("/{experiment_id}/next")
+def read_next(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> NextPublic:
+    """The pair to label now (null when nothing is left), with your progress."""
+    views, progress = _queue(db, labeller.id, experiment_id, 1, settings.lease_seconds)
+    return NextPublic(assignment=views[0] if views else None, progress=progress)
+
+
+@router.get("/{experiment_id}/progress")
+def read_progress(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep) -> Progress:
+    """Your answers today and in total, and how many pairs are left for you."""
+    with db.read_session() as session:
+        experiment = get_experiment(session, experiment_id)
+        return progress_of(session, labeller.id, experiment_id, active=experiment.status == "active")
+
+
+__all__ = ["assignment_views", "media_url", "progress_of", "router"]

@@ -1,0 +1,287 @@
+"""Request and response bodies of the REST API, kept apart from the tables (app/models.py).
+
+Naming: ``XCreate`` is what a client sends, ``XPublic`` what it gets back, ``XsPublic``
+a list ``{data, count}``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from pathlib import PurePosixPath
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES
+
+Choice = Literal["left", "right", "equal", "cant_tell", "skip"]
+Role = Literal["admin", "labeller"]
+Status = Literal["active", "paused", "done"]
+assert set(Choice.__args__) == set(CHOICES)  # type: ignore[attr-defined]
+assert set(Role.__args__) == set(ROLES)  # type: ignore[attr-defined]
+assert set(Status.__args__) == set(EXPERIMENT_STATUSES)  # type: ignore[attr-defined]
+
+MAX_BULK = 10_000
+
+_NAME = Field(min_length=1, max_length=100, pattern=r"^[^\x00-\x1f]+$")
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+# --- me / labellers -------------------------------------------------------------------
+
+
+class MePublic(_Out):
+    id: int
+    name: str
+    role: str
+
+
+class LabellerCreate(BaseModel):
+    name: str = _NAME
+    role: Role = "labeller"
+
+
+class LabellerUpdate(BaseModel):
+    active: bool | None = None
+    role: Role | None = None
+
+
+class LabellerPublic(_Out):
+    id: int
+    name: str
+    role: str
+    active: bool
+    created_at: dt.datetime
+
+
+class LabellerWithToken(LabellerPublic):
+    token: str = Field(description="Shown once: store it now. Sign in with /t/<token>.")
+
+
+class LabellersPublic(BaseModel):
+    data: list[LabellerPublic]
+    count: int
+
+
+# --- experiments ----------------------------------------------------------------------
+
+
+class ExperimentCreate(BaseModel):
+    name: str = _NAME
+    env_id: str = Field(min_length=1, max_length=100, examples=["Hopper-v5"])
+    description: str = Field(default="", max_length=10_000, description="The task, as labellers read it.")
+    config: dict[str, Any] = Field(default_factory=dict)
+
+
+class ExperimentUpdate(BaseModel):
+    description: str | None = Field(default=None, max_length=10_000)
+    status: Status | None = None
+    config: dict[str, Any] | None = None
+
+
+class ExperimentPublic(_Out):
+    id: int
+    name: str
+    env_id: str
+    description: str
+    status: str
+    created_at: dt.datetime
+
+
+class ExperimentDetail(ExperimentPublic):
+    config: dict[str, Any]
+
+
+class ExperimentsPublic(BaseModel):
+    data: list[ExperimentPublic]
+    count: int
+
+
+# --- clips ----------------------------------------------------------------------------
+
+_DRIVE = re.compile(r"^[A-Za-z]:")
+
+
+def check_relative_path(value: str) -> str:
+    """A path under the data dir: relative, forward slashes, no ``..``; returned normalised."""
+    if not value or "\x00" in value or "\\" in value:
+        raise ValueError("must be a non-empty path with forward slashes, relative to the data dir")
+    if value.startswith("/") or _DRIVE.match(value):
+        raise ValueError(f"{value!r} is absolute; give it relative to the data dir (e.g. clips/r0/c1.mp4)")
+    parts = PurePosixPath(value).parts
+    if any(p == ".." for p in parts):
+        raise ValueError(f"{value!r} contains '..'; paths may not leave the data dir")
+    normal = "/".join(p for p in parts if p != ".")
+    if not normal:
+        raise ValueError("path names no file")
+    return normal
+
+
+class ClipCreate(BaseModel):
+    key: str = Field(min_length=1, max_length=200, description="Idempotency key chosen by the producer.")
+    video_path: str = Field(max_length=500, description="MP4, relative to the data dir.")
+    segment_path: str | None = Field(default=None, max_length=500, description="NPZ, relative to the data dir.")
+    n_steps: int = Field(ge=1, le=1_000_000)
+    fps: float = Field(gt=0, le=1000)
+    true_return: float | None = None
+    round_index: int | None = Field(default=None, ge=0)
+    info: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("video_path")
+    @classmethod
+    def _video(cls, v: str) -> str:
+        return check_relative_path(v)
+
+    @field_validator("segment_path")
+    @classmethod
+    def _segment(cls, v: str | None) -> str | None:
+        return None if v is None else check_relative_path(v)
+
+
+class ClipsCreate(BaseModel):
+    clips: list[ClipCreate] = Field(max_length=MAX_BULK)
+
+
+class ClipPublic(_Out):
+    id: int
+    experiment_id: int
+    key: str
+    video_path: str
+    segment_path: str | None
+    n_steps: int
+    fps: float
+    true_return: float | None
+    round_index: int | None = None
+    info: dict[str, Any]
+    created_at: dt.datetime
+
+
+class ClipsPublic(BaseModel):
+    data: list[ClipPublic]
+    count: int = Field(description="All clips matching, not only this page.")
+
+
+class ClipsInserted(BaseModel):
+    data: list[ClipPublic] = Field(description="One per clip sent, in order (existing ones as stored).")
+    count: int
+    created: int = Field(description="How many were new.")
+
+
+# --- comparisons ----------------------------------------------------------------------
+
+
+class ComparisonCreate(BaseModel):
+    clip_a_id: int
+    clip_b_id: int
+    priority: float = 0.0
+    labels_wanted: int = Field(default=1, ge=1, le=100)
+    is_gold: bool = False
+    round_index: int | None = Field(default=None, ge=0)
+
+    @model_validator(mode="after")
+    def _distinct(self) -> "ComparisonCreate":
+        if self.clip_a_id == self.clip_b_id:
+            raise ValueError(f"clip_a_id and clip_b_id are both {self.clip_a_id}; a pair needs two clips")
+        return self
+
+
+class ComparisonsCreate(BaseModel):
+    comparisons: list[ComparisonCreate] = Field(max_length=MAX_BULK)
+
+
+class ComparisonPublic(_Out):
+    id: int
+    experiment_id: int
+    clip_a_id: int
+    clip_b_id: int
+    priority: float
+    labels_wanted: int
+    labels_done: int
+    is_gold: bool
+    round_index: int | None = None
+    created_at: dt.datetime
+
+
+class ComparisonsPublic(BaseModel):
+    data: list[ComparisonPublic]
+    count: int
+
+
+class ComparisonsInserted(BaseModel):
+    data: list[ComparisonPublic]
+    count: int
+    created: int
+
+
+# --- labelling ------------------------------------------------------------------------
+
+
+class ClipView(BaseModel):
+    clip_id: int
+    url: str
+    n_steps: int
+    fps: float
+    duration_s: float
+
+
+class AssignmentPublic(BaseModel):
+    assignment_id: int
+    comparison_id: int
+    experiment_id: int
+    expires_at: dt.datetime
+    left: ClipView
+    right: ClipView
+
+
+class Progress(BaseModel):
+    labelled_today: int = Field(description="Your answers (not skips) in this experiment since 00:00 UTC.")
+    labelled_total: int = Field(description="Your answers (not skips) in this experiment.")
+    queue_remaining: int = Field(description="Pairs you could still be given (your open ones included).")
+
+
+class NextPublic(BaseModel):
+    assignment: AssignmentPublic | None
+    progress: Progress
+
+
+class QueuePublic(BaseModel):
+    assignments: list[AssignmentPublic]
+    progress: Progress
+
+
+class LabelCreate(BaseModel):
+    assignment_id: int
+    choice: Choice
+    response_ms: int | None = Field(default=None, ge=0, le=86_400_000)
+
+
+class LabelUpdate(BaseModel):
+    choice: Choice
+    response_ms: int | None = Field(default=None, ge=0, le=86_400_000)
+
+
+class LabelPublic(_Out):
+    id: int
+    comparison_id: int
+    experiment_id: int
+    left_clip_id: int
+    right_clip_id: int
+    chosen_clip_id: int | None
+    choice: str
+    response_ms: int | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+class LabelsPublic(BaseModel):
+    data: list[LabelPublic]
+    count: int
+
+
+class UndoPublic(BaseModel):
+    undone: int
+    assignment: AssignmentPublic

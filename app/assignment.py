@@ -1,0 +1,270 @@
+"""Which pair a labeller sees next: the one rule, in one function (``next_assignments``).
+
+The rule, in order:
+
+1. The labeller's own live assignments (unanswered, lease not expired) come first:
+   pairs they just undid, then oldest first. A page that reloads gets the same pair back.
+2. Then new pairs from the experiment, highest ``priority`` first, ties oldest first,
+   among comparisons that still want labels. A comparison wants ``labels_wanted``
+   answers from different labellers; it is *available* to labeller L while
+   ``labels_done`` + live leases held by others < ``labels_wanted`` and L has neither
+   labelled it (any choice, skip included: a skipped pair is never offered to the same
+   labeller again) nor holds a lease on it.
+3. Which clip is on the left is drawn per assignment and stored with it; the label
+   copies it, so a preference is always stored against clip ids.
+
+Leases expire after ``settings.lease_seconds``; an expired, unanswered lease no longer
+holds a slot. An answered lease ends at the answer (``expires_at`` is set to the answer
+time), so a live lease is ``completed_at IS NULL AND expires_at > now``.
+
+Concurrency: two labellers asking at the same moment must never both get the last slot
+of a pair.
+
+- SQLite: every read-write transaction starts with ``BEGIN IMMEDIATE`` (app/db.py), so
+  the candidate query and the insert of the lease run under the database write lock:
+  nobody can claim in between.
+- PostgreSQL: candidates are read with ``SELECT ... FOR UPDATE OF comparison SKIP
+  LOCKED``, so a concurrent claimer skips the rows this transaction is claiming instead
+  of waiting for them. Locking alone is not enough under READ COMMITTED: the candidate
+  query's snapshot can predate a claim that committed just before we got the lock (the
+  other claimer inserted an assignment but did not change the comparison row, so
+  PostgreSQL does not re-check the row). So after taking the locks we re-count slots in
+  a new statement, whose snapshot sees every claim that committed before our lock was
+  granted; any later claimer has to wait for (or skip) our lock. Label writes lock the
+  comparison row too (app/labelling.py), so ``labels_done`` is read under the same lock.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import random
+from collections.abc import Sequence
+
+from sqlalchemy import and_, exists, func, select
+from sqlalchemy.orm import Session, aliased
+
+from app.models import Assignment, Comparison, Experiment, Label, utcnow
+
+MAX_QUEUE = 5
+# How many times to retry the claim when a PostgreSQL re-check finds a candidate taken.
+_CLAIM_ATTEMPTS = 5
+
+_rng = random.SystemRandom()
+
+
+def _is_live(a: type[Assignment] | Assignment, now: dt.datetime):  # type: ignore[no-untyped-def]
+    return and_(a.completed_at.is_(None), a.expires_at > now)
+
+
+def _others_live_leases(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
+    """Scalar subquery: live leases on the current comparison held by other labellers."""
+    other = aliased(Assignment)
+    return (
+        select(func.count())
+        .where(other.comparison_id == Comparison.id, other.labeller_id != labeller_id, _is_live(other, now))
+        .correlate(Comparison)
+        .scalar_subquery()
+    )
+
+
+def _labelled_by(labeller_id: int):  # type: ignore[no-untyped-def]
+    return exists().where(Label.comparison_id == Comparison.id, Label.labeller_id == labeller_id)
+
+
+def _leased_by(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
+    mine = aliased(Assignment)
+    return exists().where(mine.comparison_id == Comparison.id, mine.labeller_id == labeller_id, _is_live(mine, now))
+
+
+def available_condition(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
+    """SQL condition on ``Comparison``: it has a free slot that this labeller may take."""
+    return and_(
+        Comparison.needs_labels == True,  # noqa: E712  (index column; `IS true` defeats the index)
+        ~_labelled_by(labeller_id),
+        ~_leased_by(labeller_id, now),
+        Comparison.labels_done + _others_live_leases(labeller_id, now) < Comparison.labels_wanted,
+    )
+
+
+def has_free_slot(session: Session, comparison_id: int, labeller_id: int, now: dt.datetime) -> bool:
+    """Whether ``labeller_id`` could take a slot on this comparison now, ignoring their own lease.
+
+    Used when an expired lease is answered late, or a skip is taken back: the answer is
+    accepted only if it would not push the pair past ``labels_wanted``. Call with the
+    comparison row locked (app/labelling.py does).
+    """
+    row = session.execute(
+        select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases(labeller_id, now)).where(
+            Comparison.id == comparison_id
+        )
+    ).one()
+    done, wanted, others = row
+    return done + others < wanted
+
+
+def own_open_assignments(
+    session: Session, labeller_id: int, experiment_id: int, now: dt.datetime, limit: int = MAX_QUEUE
+) -> list[Assignment]:
+    """The labeller's live leases in this experiment: just-undone first, then oldest first."""
+    return list(
+        session.scalars(
+            select(Assignment)
+            .where(
+                Assignment.labeller_id == labeller_id,
+                Assignment.experiment_id == experiment_id,
+                _is_live(Assignment, now),
+            )
+            .order_by(Assignment.reopened_at.desc().nulls_last(), Assignment.created_at, Assignment.id)
+            .limit(limit)
+        )
+    )
+
+
+def next_assignments(
+    session: Session,
+    labeller_id: int,
+    experiment: Experiment,
+    n: int = 1,
+    *,
+    lease_seconds: int,
+    now: dt.datetime | None = None,
+    rng: random.Random | None = None,
+) -> list[Assignment]:
+    """Up to ``n`` open assignments for this labeller, by the rule in the module docstring.
+
+    Writes the new leases (the caller commits). Returns an empty list when nothing is
+    left for this labeller, or when the experiment is not active.
+    """
+    if not 1 <= n <= MAX_QUEUE:
+        raise ValueError(f"n must be between 1 and {MAX_QUEUE}, got {n}")
+    if experiment.status != "active":
+        return []
+    now = now or utcnow()
+    rng = rng or _rng
+    result = own_open_assignments(session, labeller_id, experiment.id, now, n)
+    attempts = 0
+    while len(result) < n and attempts < _CLAIM_ATTEMPTS:
+        attempts += 1
+        claimed, exhausted = _claim(session, labeller_id, experiment.id, n - len(result), lease_seconds, now, rng)
+        result.extend(claimed)
+        if exhausted:
+            break
+    return result
+
+
+def _claim(
+    session: Session,
+    labeller_id: int,
+    experiment_id: int,
+    want: int,
+    lease_seconds: int,
+    now: dt.datetime,
+    rng: random.Random,
+) -> tuple[list[Assignment], bool]:
+    """Claim up to ``want`` new pairs; the bool says no more candidates exist right now."""
+    postgres = session.get_bind().dialect.name == "postgresql"
+    stmt = (
+        select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id)
+        .where(Comparison.experiment_id == experiment_id, available_condition(labeller_id, now))
+        .order_by(Comparison.priority.desc(), Comparison.id)
+        .limit(want)
+    )
+    if postgres:
+        stmt = stmt.with_for_update(of=Comparison, skip_locked=True)
+    candidates = session.execute(stmt).all()
+    if not candidates:
+        return [], True
+    if postgres:
+        # The re-check described in the module docstring: a fresh statement, rows locked.
+        ids = [c.id for c in candidates]
+        still = set(
+            session.scalars(
+                select(Comparison.id).where(Comparison.id.in_(ids), available_condition(labeller_id, now))
+            )
+        )
+        fresh = [c for c in candidates if c.id in still]
+    else:
+        fresh = list(candidates)
+    expires = now + dt.timedelta(seconds=lease_seconds)
+    # A labeller may hold an old row for the pair (a lease that expired unanswered):
+    # the row is unique per (comparison, labeller), so it is renewed, keeping its sides.
+    old = {
+        a.comparison_id: a
+        for a in session.scalars(
+            select(Assignment).where(
+                Assignment.labeller_id == labeller_id, Assignment.comparison_id.in_([c.id for c in fresh])
+            )
+        )
+    } if fresh else {}
+    claimed: list[Assignment] = []
+    for c in fresh:
+        a = old.get(c.id)
+        if a is not None:
+            a.created_at, a.expires_at, a.completed_at, a.reopened_at = now, expires, None, None
+        else:
+            left, right = (c.clip_a_id, c.clip_b_id) if rng.random() < 0.5 else (c.clip_b_id, c.clip_a_id)
+            a = Assignment(
+                experiment_id=experiment_id,
+                comparison_id=c.id,
+                labeller_id=labeller_id,
+                left_clip_id=left,
+                right_clip_id=right,
+                created_at=now,
+                expires_at=expires,
+            )
+            session.add(a)
+        claimed.append(a)
+    session.flush()
+    return claimed, len(candidates) < want and len(fresh) == len(candidates)
+
+
+def queue_remaining(session: Session, labeller_id: int, experiment_id: int, now: dt.datetime | None = None):  # type: ignore[no-untyped-def]
+    """Scalar SQL expression: pairs this labeller could still be given (own live leases included).
+
+    = pairs still wanting labels − those this labeller labelled − those whose free slots
+    are all leased by others. Written as three counts so each one walks an index instead
+    of testing every open pair.
+    """
+    now = now or utcnow()
+    open_pairs = (
+        select(func.count())
+        .select_from(Comparison)
+        .where(Comparison.experiment_id == experiment_id, Comparison.needs_labels == True)  # noqa: E712
+        .scalar_subquery()
+    )
+    labelled_open = (
+        select(func.count())
+        .select_from(Label)
+        .join(Comparison, Comparison.id == Label.comparison_id)
+        .where(Label.labeller_id == labeller_id, Label.experiment_id == experiment_id, Comparison.needs_labels == True)  # noqa: E712
+        .scalar_subquery()
+    )
+    leased = aliased(Assignment)
+    leased_by_others = (
+        select(leased.comparison_id)
+        .where(leased.experiment_id == experiment_id, leased.expires_at > now, leased.completed_at.is_(None))
+        .where(leased.labeller_id != labeller_id)
+    )
+    full_for_me = (
+        select(func.count())
+        .select_from(Comparison)
+        .where(
+            Comparison.id.in_(leased_by_others),
+            Comparison.needs_labels == True,  # noqa: E712
+            ~_labelled_by(labeller_id),
+            ~_leased_by(labeller_id, now),
+            Comparison.labels_done + _others_live_leases(labeller_id, now) >= Comparison.labels_wanted,
+        )
+        .scalar_subquery()
+    )
+    return open_pairs - labelled_open - full_for_me
+
+
+__all__: Sequence[str] = (
+    "MAX_QUEUE",
+    "available_condition",
+    "has_free_slot",
+    "next_assignments",
+    "own_open_assignments",
+    "queue_remaining",
+)

@@ -1,0 +1,192 @@
+"""Label export as JSON, JSONL or CSV: one streaming generator behind the API and ``preflab export``.
+
+Rows are read in batches by label id (keyset paging: each batch is ``id > last``), so an
+export of millions of labels holds one batch in memory and never an OFFSET scan. The
+caller passes a read-only session: on SQLite it does not take the write lock, so
+labellers keep answering while an export streams; on PostgreSQL the export runs in one
+REPEATABLE READ snapshot, so its rows are consistent with each other.
+
+Each row carries ``schema_version``; bump it when a field changes meaning.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import io
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, aliased
+
+from app.models import Comparison, Label, Labeller, Round
+
+SCHEMA_VERSION = 1
+FORMATS = ("jsonl", "json", "csv")
+Format = Literal["jsonl", "json", "csv"]
+MEDIA_TYPES = {"jsonl": "application/x-ndjson", "json": "application/json", "csv": "text/csv; charset=utf-8"}
+
+FIELDS = (
+    "schema_version",
+    "label_id",
+    "experiment_id",
+    "comparison_id",
+    "labeller_id",
+    "labeller",
+    "left_clip_id",
+    "right_clip_id",
+    "chosen_clip_id",
+    "choice",
+    "response_ms",
+    "created_at",
+    "updated_at",
+    "clip_a_id",
+    "clip_b_id",
+    "round_index",
+)
+
+
+@dataclass(frozen=True)
+class ExportFilter:
+    """Which labels: all filters are optional and combine with AND.
+
+    ``since`` compares with ``updated_at``, so a label changed after ``since`` is
+    exported again. ``offset``/``limit`` page over the filtered rows in id order.
+    """
+
+    experiment_id: int | None = None
+    labeller_id: int | None = None
+    since_id: int | None = None
+    since: dt.datetime | None = None
+    offset: int = 0
+    limit: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.offset < 0:
+            raise ValueError("offset must be >= 0")
+        if self.limit is not None and self.limit < 0:
+            raise ValueError("limit must be >= 0")
+        if self.since is not None and self.since.tzinfo is None:
+            raise ValueError("since needs a timezone, e.g. 2026-12-13T10:00:00Z")
+
+
+def _iso(value: dt.datetime) -> str:
+    return value.astimezone(dt.timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> Iterator[dict[str, Any]]:
+    """Export rows as dicts, oldest label first."""
+    if session.get_bind().dialect.name == "postgresql" and not session.in_transaction():
+        session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+    rnd = aliased(Round)
+    base = (
+        select(
+            Label.id,
+            Label.experiment_id,
+            Label.comparison_id,
+            Label.labeller_id,
+            Labeller.name,
+            Label.left_clip_id,
+            Label.right_clip_id,
+            Label.choice,
+            Label.response_ms,
+            Label.created_at,
+            Label.updated_at,
+            Comparison.clip_a_id,
+            Comparison.clip_b_id,
+            rnd.index,
+        )
+        .join(Labeller, Labeller.id == Label.labeller_id)
+        .join(Comparison, Comparison.id == Label.comparison_id)
+        .outerjoin(rnd, rnd.id == Comparison.round_id)
+        .order_by(Label.id)
+    )
+    if filt.experiment_id is not None:
+        base = base.where(Label.experiment_id == filt.experiment_id)
+    if filt.labeller_id is not None:
+        base = base.where(Label.labeller_id == filt.labeller_id)
+    if filt.since_id is not None:
+        base = base.where(Label.id > filt.since_id)
+    if filt.since is not None:
+        base = base.where(Label.updated_at >= filt.since)
+    remaining = filt.limit
+    last_id: int | None = None
+    first = True
+    while remaining is None or remaining > 0:
+        size = batch_size if remaining is None else min(batch_size, remaining)
+        stmt = base.limit(size)
+        if first:
+            stmt = stmt.offset(filt.offset)
+        else:
+            stmt = stmt.where(Label.id > last_id)
+        first = False
+        rows = session.execute(stmt).all()
+        for r in rows:
+            chosen = r.left_clip_id if r.choice == "left" else r.right_clip_id if r.choice == "right" else None
+            yield {
+                "schema_version": SCHEMA_VERSION,
+                "label_id": r.id,
+                "experiment_id": r.experiment_id,
+                "comparison_id": r.comparison_id,
+                "labeller_id": r.labeller_id,
+                "labeller": r.name,
+                "left_clip_id": r.left_clip_id,
+                "right_clip_id": r.right_clip_id,
+                "chosen_clip_id": chosen,
+                "choice": r.choice,
+                "response_ms": r.response_ms,
+                "created_at": _iso(r.created_at),
+                "updated_at": _iso(r.updated_at),
+                "clip_a_id": r.clip_a_id,
+                "clip_b_id": r.clip_b_id,
+                "round_index": r.index,
+            }
+        if len(rows) < size:
+            return
+        last_id = rows[-1].id
+        if remaining is not None:
+            remaining -= len(rows)
+
+
+def iter_export(session: Session, fmt: Format, filt: ExportFilter, batch_size: int = 1000) -> Iterator[str]:
+    """The export as text in ``fmt``, in chunks of about 64 kB (a chunk is one network write)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown export format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    pending: list[str] = []
+    size = 0
+    for piece in _pieces(session, fmt, filt, batch_size):
+        pending.append(piece)
+        size += len(piece)
+        if size >= 64_000:
+            yield "".join(pending)
+            pending, size = [], 0
+    if pending:
+        yield "".join(pending)
+
+
+def _pieces(session: Session, fmt: Format, filt: ExportFilter, batch_size: int) -> Iterator[str]:
+    rows = iter_rows(session, filt, batch_size)
+    if fmt == "jsonl":
+        for row in rows:
+            yield json.dumps(row, separators=(",", ":")) + "\n"
+    elif fmt == "json":
+        # A JSON array, streamed: "[" row ("," row)* "]".
+        yield "["
+        sep = "\n"
+        for row in rows:
+            yield sep + json.dumps(row, separators=(",", ":"))
+            sep = ",\n"
+        yield "\n]\n"
+    else:
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=FIELDS, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(row)
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+        yield buf.getvalue()

@@ -1,0 +1,213 @@
+"""The rules for answering, changing and undoing a label (what POST/PUT/DELETE /labels do).
+
+- One label per (pair, labeller). Repeating the same answer is a no-op (idempotent, so a
+  retried request after a lost response is safe); a *different* second answer is refused
+  (409): changing an answer is explicit (``change_label``), never a silent overwrite.
+- ``labels_done`` on the comparison counts every choice except ``skip``: left, right,
+  equal and cant_tell are answers (a "can't tell" from a person is information about the
+  pair, and re-asking others forever would stall it); a skip gives the slot back so
+  someone else can answer. A skip is final for that labeller's queue (the pair is not
+  offered to them again) until they undo it.
+- A skip can be taken back (undo, or change to an answer) only while the pair still
+  has a free slot; otherwise the pair would get more answers than it wants.
+- An answer to an expired lease is accepted if the pair still has a free slot for the
+  labeller; otherwise it is refused with 410 (the pair went to others meanwhile).
+
+Every function locks the comparison row first (``SELECT ... FOR UPDATE`` on
+PostgreSQL; on SQLite the transaction already holds the write lock), so label counts and
+lease counts are read and written under one lock (see app/assignment.py).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.assignment import has_free_slot
+from app.models import CHOICES, Assignment, Comparison, Label, utcnow
+
+# Choices that use up one of the comparison's labels_wanted slots.
+COUNTED_CHOICES: frozenset[str] = frozenset(c for c in CHOICES if c != "skip")
+
+
+class LabelError(Exception):
+    """A refused label operation; ``status_code`` is the HTTP status the API answers with."""
+
+    status_code = 400
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class NotFound(LabelError):
+    status_code = 404
+
+
+class Conflict(LabelError):
+    status_code = 409
+
+
+class Gone(LabelError):
+    status_code = 410
+
+
+def _check_choice(choice: str) -> None:
+    if choice not in CHOICES:
+        raise LabelError(f"unknown choice {choice!r}; expected one of {', '.join(CHOICES)}")
+
+
+def _lock_comparison(session: Session, comparison_id: int) -> Comparison:
+    comparison = session.get(Comparison, comparison_id, with_for_update=True, populate_existing=True)
+    if comparison is None:  # the comparison was deleted under the assignment (cascade race)
+        raise NotFound(f"comparison {comparison_id} no longer exists")
+    return comparison
+
+
+def _count(comparison: Comparison, delta: int) -> None:
+    comparison.labels_done += delta
+    comparison.needs_labels = comparison.labels_done < comparison.labels_wanted
+
+
+def _own_label(session: Session, labeller_id: int, label_id: int) -> Label:
+    label = session.get(Label, label_id)
+    if label is None or label.labeller_id != labeller_id:
+        # Someone else's label reads exactly like a missing one: ids say nothing.
+        raise NotFound(f"you have no label {label_id}; list yours with GET /api/v1/labels/mine")
+    return label
+
+
+def submit_label(
+    session: Session,
+    labeller_id: int,
+    assignment_id: int,
+    choice: str,
+    response_ms: int | None = None,
+    *,
+    now: dt.datetime | None = None,
+) -> tuple[Label, bool]:
+    """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat."""
+    _check_choice(choice)
+    now = now or utcnow()
+    assignment = session.get(Assignment, assignment_id)
+    if assignment is None or assignment.labeller_id != labeller_id:
+        raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
+    comparison = _lock_comparison(session, assignment.comparison_id)
+    existing = session.scalar(
+        select(Label).where(Label.comparison_id == comparison.id, Label.labeller_id == labeller_id)
+    )
+    if existing is not None:
+        if existing.choice == choice:
+            return existing, False
+        raise Conflict(
+            f"you already answered this pair with {existing.choice!r} (label {existing.id}); "
+            f"change it with PUT /api/v1/labels/{existing.id} or undo it with DELETE /api/v1/labels/{existing.id}"
+        )
+    session.refresh(assignment)
+    expired = assignment.completed_at is None and assignment.expires_at <= now
+    if expired and choice in COUNTED_CHOICES and not has_free_slot(session, comparison.id, labeller_id, now):
+        raise Gone(
+            f"assignment {assignment_id} expired at {assignment.expires_at.isoformat()} and the pair "
+            "went to other labellers meanwhile; ask /next for a new pair"
+        )
+    label = Label(
+        experiment_id=comparison.experiment_id,
+        comparison_id=comparison.id,
+        labeller_id=labeller_id,
+        left_clip_id=assignment.left_clip_id,
+        right_clip_id=assignment.right_clip_id,
+        choice=choice,
+        response_ms=response_ms,
+        created_at=now,
+        updated_at=now,
+    )
+    session.add(label)
+    assignment.completed_at = now
+    assignment.expires_at = min(assignment.expires_at, now)
+    if choice in COUNTED_CHOICES:
+        _count(comparison, +1)
+    session.flush()
+    return label, True
+
+
+def change_label(
+    session: Session,
+    labeller_id: int,
+    label_id: int,
+    choice: str,
+    response_ms: int | None = None,
+    *,
+    now: dt.datetime | None = None,
+) -> Label:
+    """Change one's own answer (the label keeps its id and sides; ``updated_at`` moves)."""
+    _check_choice(choice)
+    now = now or utcnow()
+    label = _own_label(session, labeller_id, label_id)
+    comparison = _lock_comparison(session, label.comparison_id)
+    session.refresh(label)
+    was, will = label.choice in COUNTED_CHOICES, choice in COUNTED_CHOICES
+    if will and not was and not has_free_slot(session, comparison.id, labeller_id, now):
+        raise Conflict(
+            f"label {label_id} is a skip and the pair has since got all the answers it wants; "
+            "your skip stays"
+        )
+    if label.choice == choice and response_ms is None:
+        return label
+    label.choice = choice
+    if response_ms is not None:
+        label.response_ms = response_ms
+    label.updated_at = now
+    if will != was:
+        _count(comparison, +1 if will else -1)
+    session.flush()
+    return label
+
+
+def undo_label(
+    session: Session,
+    labeller_id: int,
+    label_id: int,
+    *,
+    lease_seconds: int,
+    now: dt.datetime | None = None,
+) -> Assignment:
+    """Delete one's own label and give the pair back to them as a fresh lease, same sides.
+
+    Returns the reopened assignment; it goes first in the labeller's queue.
+    """
+    now = now or utcnow()
+    label = _own_label(session, labeller_id, label_id)
+    comparison = _lock_comparison(session, label.comparison_id)
+    session.refresh(label)
+    counted = label.choice in COUNTED_CHOICES
+    if not counted and not has_free_slot(session, comparison.id, labeller_id, now):
+        raise Conflict(
+            f"label {label_id} is a skip and the pair has since got all the answers it wants; "
+            "your skip stays"
+        )
+    assignment = session.scalar(
+        select(Assignment).where(Assignment.comparison_id == comparison.id, Assignment.labeller_id == labeller_id)
+    )
+    if assignment is None:  # labels written without an assignment (imports): make one
+        assignment = Assignment(
+            experiment_id=comparison.experiment_id,
+            comparison_id=comparison.id,
+            labeller_id=labeller_id,
+            left_clip_id=label.left_clip_id,
+            right_clip_id=label.right_clip_id,
+            created_at=now,
+            expires_at=now,
+        )
+        session.add(assignment)
+    # The lease's sides are the label's sides: the labeller sees the pair as they answered it.
+    assignment.left_clip_id, assignment.right_clip_id = label.left_clip_id, label.right_clip_id
+    assignment.completed_at = None
+    assignment.reopened_at = now
+    assignment.expires_at = now + dt.timedelta(seconds=lease_seconds)
+    session.delete(label)
+    if counted:
+        _count(comparison, -1)
+    session.flush()
+    return assignment

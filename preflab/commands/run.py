@@ -1,0 +1,108 @@
+"""``preflab run``: the whole BC + preference loop in one process, labelled by a synthetic
+teacher, no database. Heavy imports happen inside the command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def _parse_params(items: list[str]) -> dict[str, float]:
+    params: dict[str, float] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"{item!r} is not KEY=VALUE (e.g. eps_mistake=0.2)", param_hint="--teacher-param")
+        try:
+            params[key.strip()] = float(value)
+        except ValueError:
+            raise typer.BadParameter(f"{item!r}: {value!r} is not a number", param_hint="--teacher-param") from None
+    return params
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("run")
+    def run(
+        out: Annotated[Path, typer.Option("--out", help="Run directory: metrics.csv, labels, checkpoints (resumes if it exists).")],
+        env: Annotated[str, typer.Option("--env", help="Gymnasium MuJoCo env id.")] = "Hopper-v5",
+        demos: Annotated[
+            Optional[Path], typer.Option("--demos", help="Demo file (.npz); default: the bundled demos of --env.")
+        ] = None,
+        teacher: Annotated[
+            str, typer.Option("--teacher", help="Synthetic labeller: oracle, stoc, mistake, skip, myopic, equal.")
+        ] = "oracle",
+        teacher_param: Annotated[
+            list[str], typer.Option("--teacher-param", help="Override a teacher knob, KEY=VALUE (repeatable).")
+        ] = [],
+        labels: Annotated[int, typer.Option("--labels", min=1, help="Preference labels in total.")] = 500,
+        steps: Annotated[int, typer.Option("--steps", min=1, help="PPO env steps in total.")] = 1_000_000,
+        rounds: Annotated[int, typer.Option("--rounds", min=1, help="Label → reward fit → PPO rounds.")] = 10,
+        seed: Annotated[int, typer.Option("--seed")] = 0,
+        method: Annotated[
+            str, typer.Option("--method", help="bc_pref | pref_only | bc_only | true_reward.")
+        ] = "bc_pref",
+        n_demo_segments: Annotated[
+            int, typer.Option("--n-demo-segments", min=0, help="Demo windows BC trains on (0: all demos).")
+        ] = 5,
+        demo_segment_len: Annotated[int, typer.Option("--demo-segment-len", min=1, help="Steps per demo window.")] = 60,
+        query: Annotated[str, typer.Option("--query", help="Pair choice: disagreement | uniform.")] = "disagreement",
+        segments_per_round: Annotated[
+            int, typer.Option("--segments-per-round", min=0, help="Segments rolled out per round (0: automatic).")
+        ] = 0,
+        eval_episodes: Annotated[int, typer.Option("--eval-episodes", min=1, help="True-env episodes per evaluation.")] = 10,
+        ensemble: Annotated[int, typer.Option("--ensemble", min=1, help="Reward ensemble members.")] = 3,
+        reward_epochs: Annotated[int, typer.Option("--reward-epochs", min=1, help="Reward fit epochs per round.")] = 40,
+        bc_updates: Annotated[int, typer.Option("--bc-updates", min=1, help="BC gradient steps.")] = 1000,
+        bc_coef: Annotated[float, typer.Option("--bc-coef", min=0.0, help="BC term weight during PPO (0: off).")] = 1.0,
+        value_warmup: Annotated[
+            int, typer.Option("--value-warmup", min=0, help="Critic-only PPO steps before the first policy update.")
+        ] = 20_000,
+        n_envs: Annotated[int, typer.Option("--n-envs", min=1, help="Parallel envs (one process).")] = 4,
+    ) -> None:
+        """Train from demos + synthetic preferences in-process; write metrics per round."""
+        import gymnasium as gym
+
+        if env not in gym.registry:
+            raise typer.BadParameter(f"unknown gymnasium env id {env!r}; use e.g. Hopper-v5", param_hint="--env")
+        if demos is not None and not demos.is_file():
+            raise typer.BadParameter(f"demo file {demos} does not exist", param_hint="--demos")
+        from trainer.run import RunConfig, run as run_loop
+        from trainer.teachers import make_teacher
+        from trainer.types import DemoFormatError
+
+        params = _parse_params(teacher_param)
+        try:
+            make_teacher(teacher, **params)
+            config = RunConfig(
+                env_id=env,
+                demos=str(demos.resolve()) if demos else None,
+                teacher=teacher,
+                teacher_params=params,
+                labels=labels,
+                steps=steps,
+                rounds=rounds,
+                seed=seed,
+                method=method,
+                n_demo_segments=n_demo_segments,
+                demo_segment_len=demo_segment_len,
+                segments_per_round=segments_per_round,
+                query_strategy=query,
+                eval_episodes=eval_episodes,
+                ensemble_size=ensemble,
+                reward_epochs=reward_epochs,
+                bc_updates=bc_updates,
+                bc_coef=bc_coef,
+                value_warmup_timesteps=value_warmup,
+                n_envs=n_envs,
+            )
+            config.check()
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
+        try:
+            metrics = run_loop(config, out, log=lambda line: typer.echo(line))
+        except (DemoFormatError, FileNotFoundError, RuntimeError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(code=1) from None
+        typer.echo(f"metrics: {metrics}")

@@ -1,0 +1,460 @@
+// The labelling page: shows the pair at the head of the labeller's queue, takes an
+// answer by key or button, and moves to the next (already loaded) pair at once while
+// the answer travels to the server through the Outbox.
+//
+// window.preflabStats exposes what the page measured (the browser test reads it):
+// switchMs is, per answer, the time from the keypress (event timestamp) to both clips
+// of the next pair firing "playing".
+
+import { Api, ApiError } from "./api.js";
+import { Outbox } from "./outbox.js";
+import { PairPlayer } from "./player.js";
+
+const QUEUE_N = 3;          // the pair on screen and two more loading behind it
+const EMPTY_POLL_MS = 4000; // how often an empty queue asks again
+const KEEP_HISTORY = 20;    // answers that can be undone, newest last
+
+const CHOICE_KEYS = {
+  ArrowLeft: "left",
+  ArrowRight: "right",
+  ArrowUp: "equal",
+  e: "equal",
+  ArrowDown: "cant_tell",
+  c: "cant_tell",
+  s: "skip",
+};
+const CHOICE_TEXT = { left: "Left is better", right: "Right is better", equal: "Equal", cant_tell: "Can't tell", skip: "Skipped" };
+
+const root = document.getElementById("label-app");
+const experimentId = Number(root.dataset.experimentId);
+const labellerId = Number(root.dataset.labellerId);
+const csrf = document.querySelector('meta[name="csrf-token"]').content;
+const api = new Api(root.dataset.apiBase, csrf);
+
+const el = {
+  stage: document.getElementById("stage"),
+  stageMessage: document.getElementById("stage-message"),
+  today: document.getElementById("labelled-today"),
+  remaining: document.getElementById("queue-remaining"),
+  saveState: document.getElementById("save-state"),
+  notice: document.getElementById("notice"),
+  toggle: document.getElementById("btn-toggle"),
+  replay: document.getElementById("btn-replay"),
+  undo: document.getElementById("btn-undo"),
+  help: document.getElementById("help"),
+  helpButton: document.getElementById("btn-help"),
+  answers: Array.from(document.querySelectorAll("button[data-choice]")),
+};
+
+const stats = {
+  switchMs: [],         // keypress -> both next clips "playing", one entry per answer
+  firstFrameMs: [],     // keypress -> both next clips presented a frame
+  lastSwitchMs: null,
+  undoMs: [],           // undo -> the undone pair playing again
+  initialMs: null,      // page navigation start -> first pair playing
+  driftCorrections: 0,
+  answers: 0,
+  undos: 0,
+  state: "loading",     // loading | playing | empty | error | offline
+  current: null,        // snapshot of the pair on screen
+  outbox: null,
+  errors: [],
+};
+window.preflabStats = stats;
+
+let current = null;     // PairPlayer on screen
+let ahead = [];         // PairPlayers loaded and waiting, in queue order
+let history = [];       // [{ref, assignment, choice}] answers this tab can undo
+let pendingSwitch = null; // {t0} while waiting for the next pair to play
+let pollTimer = 0;
+let refilling = null;
+let refillAgain = false;
+let signedOut = false;
+let lastRefillFailed = false;
+
+const outbox = new Outbox(api, experimentId, `preflab:outbox:v1:${labellerId}:${experimentId}`, onOutboxChange);
+
+// ---------------------------------------------------------------- the queue
+
+function onPage(comparisonId) {
+  if (current && current.assignment.comparison_id === comparisonId) return true;
+  return ahead.some((p) => p.assignment.comparison_id === comparisonId);
+}
+
+function makePlayer(assignment) {
+  return new PairPlayer(assignment, el.stage, { onBothPlaying, onError: onClipError, onSlow: onClipSlow });
+}
+
+/** Ask the server for the head of the queue and start loading what is not loaded yet. */
+function refill() {
+  if (refilling) {
+    refillAgain = true;
+    return refilling;
+  }
+  refilling = (async () => {
+    try {
+      do {
+        refillAgain = false;
+        const { data } = await api.queue(experimentId, QUEUE_N);
+        showProgress(data.progress);
+        const pending = outbox.pendingIds();
+        for (const a of data.assignments || []) {
+          // Answered here but not yet acknowledged: the server still lists it as open.
+          if (pending.assignments.has(a.assignment_id) || pending.comparisons.has(a.comparison_id)) continue;
+          // Already on screen or loading (an undone pair may come back under a new id).
+          if (onPage(a.comparison_id)) continue;
+          ahead.push(makePlayer(a));
+        }
+        lastRefillFailed = false;
+        setOffline(false);
+      } while (refillAgain);
+    } catch (err) {
+      handleFetchError(err);
+    } finally {
+      refilling = null;
+    }
+    if (!current) showNext(null);
+  })();
+  return refilling;
+}
+
+function handleFetchError(err) {
+  if (err instanceof ApiError && err.status === 401) {
+    signedOut = true;
+    showStageMessage("You are signed out. ", { href: `/login?next=/label/${experimentId}`, text: "Sign in again" });
+    stats.state = "error";
+    return;
+  }
+  if (err instanceof ApiError && err.status === 404) {
+    showStageMessage(`This experiment is not taking labels: ${err.detail}`);
+    stats.state = "error";
+    return;
+  }
+  lastRefillFailed = true;
+  setOffline(true, err.message);
+  schedulePoll();
+}
+
+function setOffline(offline, why) {
+  if (offline) {
+    stats.state = current ? stats.state : "offline";
+    notice(`Cannot reach the server (${why}). Answers are kept in this browser and sent when it is back.`, "warn");
+  } else if (el.notice.dataset.kind === "warn" && el.notice.textContent.startsWith("Cannot reach")) {
+    notice("");
+  }
+}
+
+function schedulePoll() {
+  clearTimeout(pollTimer);
+  pollTimer = setTimeout(() => {
+    pollTimer = 0;
+    if (!current && !signedOut) refill();
+  }, EMPTY_POLL_MS);
+}
+
+/** Put the next loaded pair on screen; t0 is the keypress that asked for it. */
+function showNext(t0, kind = "answer") {
+  if (current) {
+    current.dispose();
+    current = null;
+  }
+  const next = ahead.shift();
+  if (!next) {
+    stats.current = null;
+    updateButtons();
+    if (refilling) {
+      // The look-ahead ran dry (answers faster than the server hands out pairs):
+      // the wait until the next pair plays still counts as switch latency.
+      showStageMessage("Loading the next pair…");
+      stats.state = "loading";
+      pendingSwitch = t0 === null ? pendingSwitch : { t0, kind };
+    } else if (signedOut || stats.state === "error") {
+      pendingSwitch = null;
+    } else if (lastRefillFailed) {
+      showStageMessage("Cannot reach the server — trying again every few seconds.");
+      stats.state = "offline";
+      pendingSwitch = null;
+    } else {
+      showStageMessage("No pairs waiting — checking again every few seconds.");
+      stats.state = "empty";
+      pendingSwitch = null;
+      schedulePoll();
+    }
+    return;
+  }
+  hideStageMessage();
+  current = next;
+  pendingSwitch = t0 === null ? pendingSwitch : { t0, kind };
+  current.start();
+  stats.state = "playing";
+  stats.current = current.snapshot();
+  updateButtons();
+  if (ahead.length < QUEUE_N - 1) refill();
+}
+
+function onBothPlaying(player) {
+  if (player !== current) return;
+  const now = player.bothPlayingAt;
+  if (stats.initialMs === null) stats.initialMs = Math.round(now);
+  if (pendingSwitch) {
+    const ms = Math.round((now - pendingSwitch.t0) * 10) / 10;
+    const { t0, kind } = pendingSwitch;
+    pendingSwitch = null;
+    if (kind === "undo") {
+      stats.undoMs.push(ms);
+      return;
+    }
+    stats.switchMs.push(ms);
+    stats.lastSwitchMs = ms;
+    // The first presented frames arrive a moment later; record them when they do.
+    const waitFrames = () => {
+      if (player.bothFramesAt !== null) stats.firstFrameMs.push(Math.round((player.bothFramesAt - t0) * 10) / 10);
+      else if (player === current && performance.now() - t0 < 3000) requestAnimationFrame(waitFrames);
+    };
+    waitFrames();
+  }
+  stats.current = player.snapshot();
+}
+
+function onClipError(player) {
+  if (player !== current) return;
+  const sides = Object.entries(player.errors).map(([side, why]) => `the ${side} clip (${why})`);
+  showStageMessage(`Could not load ${sides.join(" and ")}. Press S or “Skip” to move on; the operator can see skipped pairs.`, null, true);
+  stats.errors.push({ assignmentId: player.assignment.assignment_id, errors: { ...player.errors } });
+  stats.state = "clip-error";
+}
+
+function onClipSlow(player) {
+  if (player !== current) return;
+  showStageMessage("The clips are slow to load… You can wait, or press S to skip this pair.", null, true);
+}
+
+// ---------------------------------------------------------------- answers
+
+function answer(choice, t0) {
+  if (!current || signedOut) return;
+  const player = current;
+  const a = player.assignment;
+  // The time the labeller watched both clips; null if they answered before both played.
+  const responseMs = player.bothPlayingAt === null ? null : Math.max(0, Math.round(t0 - player.bothPlayingAt));
+  const ref = outbox.post({
+    assignmentId: a.assignment_id,
+    comparisonId: a.comparison_id,
+    choice,
+    responseMs,
+    restoreOf: a.restoreOf || null,
+  });
+  history.push({ ref, assignment: a, choice });
+  if (history.length > KEEP_HISTORY) history.shift();
+  stats.answers += 1;
+  notice(`${CHOICE_TEXT[choice]} — saving…`);
+  flash(choice);
+  showNext(t0);
+}
+
+function undo() {
+  const last = history.pop();
+  if (!last) {
+    notice("Nothing to undo.");
+    return;
+  }
+  const how = outbox.undo(last.ref);
+  stats.undos += 1;
+  // The pair on screen goes back to the front of the queue, still loaded.
+  if (current) {
+    current.stop();
+    ahead.unshift(current);
+    current = null;
+  }
+  // Same clips, same sides. If the answer reached the server, the server hands the pair
+  // back on DELETE (possibly under a new assignment id): the next answer goes there.
+  const restored = { ...last.assignment, restoreOf: how === "queued" ? last.ref : last.assignment.restoreOf || null };
+  ahead.unshift(makePlayer(restored));
+  showNext(performance.now(), "undo");
+  notice(`Undone: ${CHOICE_TEXT[last.choice]}. Answer this pair again.`);
+}
+
+function onOutboxChange(state) {
+  stats.outbox = state;
+  const s = el.saveState;
+  if (state.blocked) {
+    s.dataset.state = "failed";
+    s.textContent = `Not saved: ${state.blocked} ${state.pending} answer(s) kept in this browser.`;
+    if (state.blocked.startsWith("You are signed out")) {
+      signedOut = true;
+      showStageMessage("You are signed out. Your answers are kept in this browser. ", { href: `/login?next=/label/${experimentId}`, text: "Sign in again" });
+    }
+  } else if (state.retryAt !== null) {
+    const secs = Math.max(1, Math.round((state.retryAt - Date.now()) / 1000));
+    s.dataset.state = "failed";
+    s.textContent = `Not sent yet (${state.lastError}) — retrying in ${secs} s; ${state.pending} waiting`;
+  } else if (state.pending > 0) {
+    s.dataset.state = "saving";
+    s.textContent = state.pending === 1 ? "Saving…" : `Saving ${state.pending} answers…`;
+  } else if (state.sent > 0 || state.failed > 0) {
+    s.dataset.state = state.failed > 0 ? "failed" : "saved";
+    s.textContent = state.failed > 0 ? `Saved; ${state.failed} answer(s) refused` : "All answers saved";
+  }
+  if (state.refused) {
+    const op = state.done;
+    notice(`An answer was not saved: ${state.refused.message}.`, "warn");
+    stats.errors.push({ refused: state.refused.status, op });
+  } else if (state.done && state.done.kind === "post") {
+    notice(`${CHOICE_TEXT[state.done.choice]} — saved.`);
+  }
+  if (state.done) refill(); // the server's queue has moved on; top up the look-ahead
+  updateButtons();
+}
+
+// ---------------------------------------------------------------- page furniture
+
+function showProgress(p) {
+  if (!p) return;
+  el.today.textContent = String(p.labelled_today);
+  el.remaining.textContent = String(p.queue_remaining);
+}
+
+function showStageMessage(text, link = null, overlay = false) {
+  const m = el.stageMessage;
+  m.textContent = text;
+  if (link) {
+    const a = document.createElement("a");
+    a.href = link.href;
+    a.textContent = link.text;
+    m.append(a);
+  }
+  m.classList.toggle("overlay", overlay);
+  m.hidden = false;
+}
+
+function hideStageMessage() {
+  el.stageMessage.hidden = true;
+  el.stageMessage.textContent = "";
+}
+
+function notice(text, kind = "info") {
+  el.notice.textContent = text;
+  el.notice.dataset.kind = kind;
+}
+
+function flash(choice) {
+  const b = el.answers.find((x) => x.dataset.choice === choice);
+  if (!b) return;
+  b.classList.remove("flash");
+  void b.offsetWidth; // restart the animation
+  b.classList.add("flash");
+}
+
+function updateButtons() {
+  const has = current !== null && !signedOut;
+  for (const b of el.answers) b.disabled = !has;
+  el.toggle.disabled = !has;
+  el.replay.disabled = !has;
+  el.undo.disabled = history.length === 0 || signedOut;
+  el.toggle.querySelector(".btn-label").textContent = current && current.paused ? "Play" : "Pause";
+}
+
+function togglePlay() {
+  if (!current) return;
+  current.toggle();
+  updateButtons();
+}
+
+function replay() {
+  if (!current) return;
+  current.replay();
+  updateButtons();
+}
+
+function toggleHelp() {
+  if (el.help.open) el.help.close();
+  else el.help.showModal();
+}
+
+// ---------------------------------------------------------------- input
+
+function onKeyDown(e) {
+  if (e.defaultPrevented || e.isComposing) return;
+  const t = e.target;
+  if (t && (t.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(t.tagName))) return;
+  if (el.help.open) {
+    if (e.key === "?") {
+      e.preventDefault();
+      el.help.close();
+    }
+    return; // Esc and Tab belong to the dialog
+  }
+  const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
+  const t0 = e.timeStamp > 0 ? e.timeStamp : performance.now();
+  if ((e.ctrlKey || e.metaKey) && key === "z") {
+    e.preventDefault();
+    if (!e.repeat) undo();
+    return;
+  }
+  if (e.ctrlKey || e.metaKey || e.altKey) return; // leave browser shortcuts alone
+  if (key === "?") {
+    e.preventDefault();
+    toggleHelp();
+    return;
+  }
+  if (key === " ") {
+    e.preventDefault(); // no page scroll, and no "click" of a focused button
+    if (!e.repeat) togglePlay();
+    return;
+  }
+  if (key === "r") {
+    e.preventDefault();
+    replay();
+    return;
+  }
+  if (key === "u" || key === "Backspace") {
+    e.preventDefault();
+    if (!e.repeat) undo();
+    return;
+  }
+  const choice = CHOICE_KEYS[key];
+  if (choice) {
+    e.preventDefault();
+    if (!e.repeat) answer(choice, t0); // a held key must not answer several pairs
+  }
+}
+
+// Space on a focused button would click it on keyup; Space means pause/play here.
+function onKeyUp(e) {
+  if (e.key === " " && !el.help.open) e.preventDefault();
+}
+
+document.addEventListener("keydown", onKeyDown);
+document.addEventListener("keyup", onKeyUp);
+for (const b of el.answers) {
+  b.addEventListener("click", (e) => answer(b.dataset.choice, e.timeStamp > 0 ? e.timeStamp : performance.now()));
+}
+el.toggle.addEventListener("click", togglePlay);
+el.replay.addEventListener("click", replay);
+el.undo.addEventListener("click", undo);
+el.helpButton.addEventListener("click", toggleHelp);
+window.addEventListener("beforeunload", (e) => {
+  // Unsent answers survive in localStorage, but say so rather than let the tab close silently.
+  if (outbox.pendingCount > 0) {
+    e.preventDefault();
+    e.returnValue = "";
+  }
+});
+// Keep the snapshot the test reads fresh (cheap: a few numbers, four times a second).
+setInterval(() => {
+  if (current) {
+    stats.current = current.snapshot();
+    stats.driftCorrections = current.driftCorrections;
+  }
+}, 250);
+// Keep the retry countdown honest.
+setInterval(() => {
+  if (outbox.retryAt !== null) onOutboxChange(outbox.state());
+}, 1000);
+
+window.preflabSnapshot = () => (current ? current.snapshot() : null);
+
+updateButtons();
+onOutboxChange(outbox.state());
+outbox.flushNow(); // answers left unsent by an earlier visit go first
+refill();

@@ -1,0 +1,362 @@
+"""Demonstrations: expert training/resume, demo collection, Minari/imitation import, slicing, CLI."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from preflab.cli import app
+from trainer.demos import (
+    bundled_demos_path,
+    bundled_expert_dir,
+    collect_demos,
+    evaluate_expert,
+    import_imitation,
+    import_minari,
+    latest_checkpoint,
+    load_expert,
+    slice_demos,
+    train_expert,
+)
+from trainer.types import DemoFormatError, Demos
+
+torch.set_num_threads(1)
+runner = CliRunner()
+
+
+def flat(output: str) -> str:
+    """CLI output without rich's box drawing and line wrapping, for substring checks."""
+    return re.sub(r"[\s│╭╮╰╯─]+", " ", output)
+
+# Small enough to train in a few seconds; big enough to exercise rollouts, updates, checkpoints.
+TINY_PPO = {"n_steps": 256, "batch_size": 128, "n_epochs": 1, "policy_kwargs": {"net_arch": [16, 16]}}
+
+
+@pytest.fixture(scope="module")
+def tiny_expert(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("expert")
+    train_expert(
+        "Hopper-v5", out, 512, seed=3, checkpoint_dir=out.parent / "ckpt", checkpoint_every=256,
+        hyperparams=TINY_PPO, eval_episodes=2, log=lambda s: None, command="test",
+    )  # fmt: skip
+    return out
+
+
+def random_episodes(env_id: str, n: int, max_steps: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Real env rollouts with random actions, Minari-style: T+1 observations per episode."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    eps = []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        rows: dict[str, list] = {"observations": [obs], "actions": [], "rewards": [], "terminations": [], "truncations": []}
+        for t in range(max_steps):
+            act = env.action_space.sample()
+            obs, rew, term, trunc, _ = env.step(act)
+            rows["observations"].append(obs)
+            rows["actions"].append(act)
+            rows["rewards"].append(rew)
+            rows["terminations"].append(term)
+            rows["truncations"].append(trunc or (t == max_steps - 1 and not term))
+            if term or trunc:
+                break
+        eps.append({k: np.asarray(v) for k, v in rows.items()})
+    env.close()
+    return eps
+
+
+# ----------------------------------------------------------------------------- expert
+
+
+def test_train_expert_writes_a_loadable_expert_with_provenance(tiny_expert: Path) -> None:
+    assert {p.name for p in tiny_expert.iterdir()} >= {"model.zip", "vecnormalize.pkl", "expert.json"}
+    meta = json.loads((tiny_expert / "expert.json").read_text())
+    assert meta["env_id"] == "Hopper-v5" and meta["seed"] == 3 and meta["timesteps"] == 512
+    assert meta["eval"]["episodes"] == 2 and np.isfinite(meta["eval"]["mean_return"])
+    assert meta["wall_time_s"] > 0 and meta["command"] == "test"
+    model, vecnorm = load_expert(tiny_expert)
+    assert model.observation_space.shape == (11,)
+    assert vecnorm.training is False and vecnorm.norm_reward is False
+    # The saved statistics are the trained ones, not a fresh normaliser.
+    assert not np.allclose(vecnorm.obs_rms.mean, 0.0)
+
+
+def test_training_resumes_from_the_latest_checkpoint(tmp_path: Path) -> None:
+    ckpt = tmp_path / "ckpt"
+    train_expert("Hopper-v5", tmp_path / "a", 512, seed=1, checkpoint_dir=ckpt, checkpoint_every=256,
+                 hyperparams=TINY_PPO, eval_episodes=1, log=lambda s: None)  # fmt: skip
+    assert latest_checkpoint(ckpt)[2] == 512
+    state = json.loads((ckpt / "train_state.json").read_text())
+    assert state["hyperparams"]["n_steps"] == 256 and state["wall_time_s"] > 0
+
+    logs: list[str] = []
+    result = train_expert("Hopper-v5", tmp_path / "b", 1024, seed=99, checkpoint_dir=ckpt, checkpoint_every=256,
+                          resume=True, eval_episodes=1, log=logs.append)  # fmt: skip
+    assert result.timesteps == 1024  # continued to the total, did not start again from 0
+    assert any("resuming Hopper-v5 from expert_512_steps.zip" in line for line in logs)
+    meta = json.loads((tmp_path / "b" / "expert.json").read_text())
+    assert meta["seed"] == 1 and meta["hyperparams"]["n_steps"] == 256  # the run's own settings
+    assert meta["wall_time_s"] >= state["wall_time_s"]
+    # Old checkpoints are pruned to the newest few.
+    assert len(list(ckpt.glob("expert_*_steps.zip"))) == 3
+
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train_expert("Hopper-v5", tmp_path / "c", 512, checkpoint_dir=tmp_path / "empty", resume=True, log=lambda s: None)
+    with pytest.raises(ValueError, match="for 'Hopper-v5', not 'Walker2d-v5'"):
+        train_expert("Walker2d-v5", tmp_path / "d", 2048, checkpoint_dir=ckpt, resume=True, log=lambda s: None)
+
+
+def test_collected_demos_are_raw_observations_and_true_rewards(tmp_path: Path, tiny_expert: Path) -> None:
+    demos = collect_demos(tiny_expert, n_episodes=2, seed=5, command="t")
+    assert demos.n_episodes == 2 and demos.meta["source"] == "expert" and demos.meta["env_id"] == "Hopper-v5"
+    assert demos.meta["seed"] == 5 and "mean" in demos.meta["expert_return"]
+    assert demos.meta["expert_return"]["mean"] == pytest.approx(demos.episode_returns().mean(), rel=1e-5)
+    # Replaying the recorded actions in a fresh env gives back the same raw observations
+    # and rewards: nothing was normalised, nothing was made up.
+    env = gym.make("Hopper-v5")
+    for i, ep in enumerate(demos.episodes()):
+        obs, _ = env.reset(seed=5 + i)
+        for t in range(ep.start, ep.stop):
+            np.testing.assert_allclose(demos.obs[t], obs, rtol=1e-5, atol=1e-5)
+            obs, rew, term, trunc, _ = env.step(demos.actions[t])
+            assert demos.rewards[t] == pytest.approx(rew, rel=1e-5, abs=1e-5)
+            assert demos.terminals[t] == term
+        assert term or trunc  # each episode was recorded to its end
+    again = Demos.load(demos.save(tmp_path / "demos.npz"))
+    np.testing.assert_array_equal(again.actions, demos.actions)
+    assert again.meta["expert_return"] == demos.meta["expert_return"]
+
+
+def test_bundled_hopper_expert_and_demos_are_good() -> None:
+    expert_dir = bundled_expert_dir("Hopper-v5")
+    meta = json.loads((expert_dir / "expert.json").read_text())
+    assert meta["eval"]["mean_return"] > 2500, meta["eval"]
+    demos = Demos.load(bundled_demos_path("Hopper-v5"))
+    assert demos.n_episodes == 10 and demos.obs.shape[1] == 11 and demos.meta["source"] == "expert"
+    assert demos.episode_returns().mean() > 2500
+    # The shipped expert still performs in this install (model, stats and env agree).
+    returns, _ = evaluate_expert(expert_dir, n_episodes=1)
+    assert returns[0] > 2000
+    total = sum(p.stat().st_size for p in expert_dir.rglob("*") if p.is_file())
+    assert total < 8_000_000, "bundled files should stay small (no checkpoints)"
+
+
+def test_no_bundled_files_for_other_envs_says_how_to_make_them() -> None:
+    with pytest.raises(FileNotFoundError, match="preflab expert train --env Walker2d-v5"):
+        bundled_expert_dir("Walker2d-v5")
+    with pytest.raises(FileNotFoundError, match="preflab demos collect"):
+        bundled_demos_path("Walker2d-v5")
+
+
+# ----------------------------------------------------------------------------- Minari
+
+
+def write_minari_h5(root: Path, episodes: list[dict[str, np.ndarray]], env_id: str | None, legacy: bool = False) -> Path:
+    """Minari's hdf5 storage layout: <root>/data/{metadata.json, main_data.hdf5}."""
+    data = root / "data"
+    data.mkdir(parents=True)
+    meta = {"total_episodes": len(episodes), "total_steps": sum(len(e["actions"]) for e in episodes),
+            "data_format": "hdf5", "dataset_id": "test/hopper/random-v0"}  # fmt: skip
+    if env_id:
+        meta["env_spec"] = json.dumps({"id": env_id, "max_episode_steps": 1000})
+    with h5py.File(data / "main_data.hdf5", "w") as f:
+        if legacy:  # Minari < 0.4 kept the metadata as file attributes
+            f.attrs.update({k: v for k, v in meta.items()})
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i}")
+            g.attrs["id"] = i
+            for key, value in ep.items():
+                g.create_dataset(key, data=value)
+    if not legacy:
+        (data / "metadata.json").write_text(json.dumps(meta))
+    return root
+
+
+def test_import_minari_reads_episodes_and_drops_the_final_observation(tmp_path: Path) -> None:
+    eps = random_episodes("Hopper-v5", 3, 40)
+    demos = import_minari(write_minari_h5(tmp_path / "ds", eps, "Hopper-v5"))
+    lengths = [len(e["actions"]) for e in eps]
+    assert demos.n_episodes == 3 and list(demos.episode_ends) == list(np.cumsum(lengths))
+    assert demos.meta["env_id"] == "Hopper-v5" and demos.meta["source"] == "minari"
+    np.testing.assert_allclose(demos.obs[: lengths[0]], eps[0]["observations"][:-1], rtol=1e-6)
+    np.testing.assert_allclose(demos.episode_returns(), [e["rewards"].sum() for e in eps], rtol=1e-5)
+    assert demos.terminals.sum() == sum(int(e["terminations"].any()) for e in eps)
+
+    legacy = import_minari(write_minari_h5(tmp_path / "old", eps, "Hopper-v5", legacy=True) / "data" / "main_data.hdf5")
+    np.testing.assert_array_equal(legacy.actions, demos.actions)
+    assert legacy.meta["env_id"] == "Hopper-v5"
+
+
+def test_import_minari_reads_a_dataset_written_by_minari_itself(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    minari = pytest.importorskip("minari")
+    from minari.data_collector import EpisodeBuffer
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    eps = random_episodes("Hopper-v5", 2, 30, seed=7)
+    buffers = [EpisodeBuffer(seed=7 + i, **ep) for i, ep in enumerate(eps)]
+    env = gym.make("Hopper-v5")
+    ds = minari.create_dataset_from_buffers(
+        "preflab/hopper/random-v0", buffers, env=env, algorithm_name="random", author="preflab",
+        author_email="preflab@example.org", code_permalink="https://example.org", description="test", eval_env=env,
+    )  # fmt: skip
+    demos = import_minari(tmp_path / "preflab" / "hopper" / "random-v0")
+    assert demos.meta["env_id"] == "Hopper-v5" and demos.meta["dataset_id"] == "preflab/hopper/random-v0"
+    assert len(demos.obs) == ds.total_steps and demos.n_episodes == ds.total_episodes == 2
+    np.testing.assert_allclose(demos.actions[: len(eps[0]["actions"])], eps[0]["actions"], rtol=1e-6)
+
+
+def test_import_minari_names_what_is_wrong(tmp_path: Path) -> None:
+    eps = random_episodes("Hopper-v5", 2, 20)
+    with pytest.raises(DemoFormatError, match="does not exist"):
+        import_minari(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DemoFormatError, match="no main_data.hdf5"):
+        import_minari(tmp_path / "empty")
+    bad = [dict(e) for e in eps]
+    del bad[1]["rewards"]
+    with pytest.raises(DemoFormatError, match=r"episode_1 lacks \['rewards'\]"):
+        import_minari(write_minari_h5(tmp_path / "missing", bad, "Hopper-v5"))
+    short = [dict(e) for e in eps]
+    short[0]["observations"] = short[0]["observations"][:-3]
+    with pytest.raises(DemoFormatError, match="'observations' has .* rows"):
+        import_minari(write_minari_h5(tmp_path / "short", short, "Hopper-v5"))
+    with pytest.raises(DemoFormatError, match="observations have 11 dims but Humanoid-v5 observations have 348"):
+        import_minari(write_minari_h5(tmp_path / "wrongenv", eps, "Hopper-v5"), env_id="Humanoid-v5")
+    (tmp_path / "garbage" / "data").mkdir(parents=True)
+    (tmp_path / "garbage" / "data" / "main_data.hdf5").write_bytes(b"not hdf5 at all")
+    with pytest.raises(DemoFormatError, match="not a readable HDF5"):
+        import_minari(tmp_path / "garbage")
+
+
+# ----------------------------------------------------------------------------- imitation
+
+
+def write_imitation_npz(path: Path, eps: list[dict[str, np.ndarray]], with_rews: bool = True) -> Path:
+    """imitation's old ``types.save`` layout: flat arrays + split ``indices``."""
+    lengths = [len(e["actions"]) for e in eps]
+    arrays = {
+        "obs": np.concatenate([e["observations"] for e in eps]),
+        "acts": np.concatenate([e["actions"] for e in eps]),
+        "terminal": np.array([bool(e["terminations"][-1]) for e in eps]),
+        "indices": np.cumsum(lengths)[:-1],
+    }
+    if with_rews:
+        arrays["rews"] = np.concatenate([e["rewards"] for e in eps])
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def test_import_imitation_npz(tmp_path: Path) -> None:
+    eps = random_episodes("Hopper-v5", 3, 30, seed=2)
+    demos = import_imitation(write_imitation_npz(tmp_path / "t.npz", eps), env_id="Hopper-v5")
+    lengths = [len(e["actions"]) for e in eps]
+    assert demos.n_episodes == 3 and len(demos.obs) == sum(lengths)
+    assert demos.meta == demos.meta | {"env_id": "Hopper-v5", "source": "imitation"}
+    start = lengths[0]
+    np.testing.assert_allclose(demos.obs[start : start + lengths[1]], eps[1]["observations"][:-1], rtol=1e-6)
+    np.testing.assert_allclose(demos.episode_returns(), [e["rewards"].sum() for e in eps], rtol=1e-5)
+    ends = demos.episode_ends - 1
+    assert list(demos.terminals[ends]) == [bool(e["terminations"][-1]) for e in eps]
+    assert demos.terminals.sum() == demos.terminals[ends].sum()  # only at episode ends
+
+    no_rews = import_imitation(write_imitation_npz(tmp_path / "n.npz", eps, with_rews=False))
+    assert np.isnan(no_rews.rewards).all() and no_rews.meta["expert_return"] is None
+
+
+def test_import_imitation_names_what_is_wrong(tmp_path: Path) -> None:
+    eps = random_episodes("Hopper-v5", 2, 20)
+    with pytest.raises(DemoFormatError, match="do not exist"):
+        import_imitation(tmp_path / "nope.npz")
+    np.savez(tmp_path / "k.npz", obs=np.zeros((3, 11)), acts=np.zeros((2, 3)))
+    with pytest.raises(DemoFormatError, match=r"lacks \['terminal', 'indices'\]"):
+        import_imitation(tmp_path / "k.npz")
+    path = write_imitation_npz(tmp_path / "o.npz", eps)
+    data = dict(np.load(path))
+    data["obs"] = data["obs"][:-1]
+    np.savez(tmp_path / "o2.npz", **data)
+    with pytest.raises(DemoFormatError, match="one final observation per trajectory"):
+        import_imitation(tmp_path / "o2.npz")
+    with pytest.raises(DemoFormatError, match="observations have 11 dims but Walker2d-v5 observations have 17"):
+        import_imitation(path, env_id="Walker2d-v5")
+    import pickle
+
+    (tmp_path / "p.pkl").write_bytes(pickle.dumps([1, 2, 3]))
+    with pytest.raises(DemoFormatError, match="pickle"):
+        import_imitation(tmp_path / "p.pkl")
+    (tmp_path / "dir").mkdir()
+    with pytest.raises(DemoFormatError, match="not a saved HuggingFace dataset"):
+        import_imitation(tmp_path / "dir")
+
+
+# ----------------------------------------------------------------------------- slicing
+
+
+def test_slice_demos_cuts_windows_inside_episodes() -> None:
+    rng = np.random.default_rng(0)
+    lengths = [100, 50, 200]
+    n = sum(lengths)
+    # obs[:, 0] = global step index, obs[:, 1] = episode id: lets us check where windows came from.
+    ep_id = np.repeat(np.arange(3), lengths)
+    obs = np.stack([np.arange(n), ep_id, rng.normal(size=n)], 1).astype(np.float32)
+    terminals = np.zeros(n, bool)
+    terminals[99] = True
+    src = Demos(obs, rng.normal(size=(n, 2)).astype(np.float32), np.ones(n, np.float32), terminals,
+                np.cumsum(lengths), {"env_id": "X", "source": "expert"})  # fmt: skip
+    out = slice_demos(src, n_segments=8, segment_len=60, seed=1)
+    assert out.n_episodes == 8 and len(out.obs) == 480
+    assert list(out.episode_ends) == list(range(60, 481, 60))
+    for s in out.episodes():
+        steps, eps = out.obs[s, 0], out.obs[s, 1]
+        assert np.all(np.diff(steps) == 1), "a window must be contiguous"
+        assert len(set(eps)) == 1 and eps[0] != 1, "windows never cross episodes; the 50-step one is too short"
+    assert out.meta["env_id"] == "X" and out.meta["sliced"]["segment_len"] == 60
+    assert out.terminals.sum() == sum(1 for s in out.episodes() if out.obs[s.stop - 1, 0] == 99)
+    again = slice_demos(src, 8, 60, seed=1)
+    np.testing.assert_array_equal(again.obs, out.obs)
+    assert not np.array_equal(slice_demos(src, 8, 60, seed=2).obs, out.obs)
+    with pytest.raises(ValueError, match="longest episode has 200 steps"):
+        slice_demos(src, 1, 201)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_demos_collect_info_and_import(tmp_path: Path, tiny_expert: Path) -> None:
+    out = tmp_path / "d.npz"
+    res = runner.invoke(app, ["demos", "collect", "--expert", str(tiny_expert), "--episodes", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "episodes:  2" in res.output and out.is_file()
+    res = runner.invoke(app, ["demos", "info", str(out)])
+    assert res.exit_code == 0 and "Hopper-v5" in res.output and "expert_return" in res.output
+
+    eps = random_episodes("Hopper-v5", 2, 20)
+    src = write_imitation_npz(tmp_path / "im.npz", eps)
+    res = runner.invoke(app, ["demos", "import", "--format", "imitation", str(src), "--out", str(tmp_path / "i.npz"), "--env", "Hopper-v5"])
+    assert res.exit_code == 0, res.output
+    assert Demos.load(tmp_path / "i.npz").meta["command"].startswith("preflab")
+
+
+def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["demos", "info", str(tmp_path / "missing.npz")])
+    assert res.exit_code == 2 and "does not exist" in flat(res.output)
+    res = runner.invoke(app, ["demos", "import", "--format", "minari", str(tmp_path), "--out", str(tmp_path / "o.npz")])
+    assert res.exit_code == 2 and "main_data.hdf5" in flat(res.output)
+    res = runner.invoke(app, ["demos", "collect", "--expert", str(tmp_path), "--out", str(tmp_path / "o.npz")])
+    assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
+    res = runner.invoke(app, ["demos", "collect", "--expert", str(tmp_path), "--out", str(tmp_path / "o.txt")])
+    assert res.exit_code == 2 and ".npz" in flat(res.output)
+    res = runner.invoke(app, ["expert", "train", "--env", "Hoper-v5", "--out", str(tmp_path / "e")])
+    assert res.exit_code == 2 and "unknown gymnasium env id" in flat(res.output)
+    res = runner.invoke(app, ["expert", "train", "--env", "Hopper-v5", "--out", str(tmp_path / "e"), "--resume"])
+    assert res.exit_code == 2 and "no checkpoint to resume" in flat(res.output)
+    res = runner.invoke(app, ["expert", "eval", "--expert", str(tmp_path)])
+    assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
+

@@ -1,0 +1,197 @@
+"""Behavioural cloning into the actor of an SB3 PPO policy.
+
+BC trains the PPO's own ``policy`` object, so PPO fine-tuning continues from exactly
+the cloned network (SB3 has no "start PPO from this BC net" API; sharing the object is
+the way). Choices, and why (also in docs/trainer.md):
+
+- **Network**: PPO ``MlpPolicy`` with ``net_arch=dict(pi=[256,256,256], vf=[256,256,256])``,
+  tanh: three hidden layers for the policy as in the paper, and a critic of the same size
+  trained separately (value warm-up in ``trainer.ppo``).
+- **Loss**: mean squared error between the Gaussian's mean and the demo action. Experts
+  are (near) deterministic, so the negative log-likelihood with a learned std would push
+  log_std towards −∞ on a few hundred transitions and leave PPO nothing to explore with.
+  MSE is the NLL with a fixed std.
+- **log_std after BC**: set to ``log_std`` (default −1, std ≈ 0.37 on actions in [−1, 1]):
+  PPO then samples near the demos. A cloned policy left at log_std 0 acts nearly randomly.
+- **Batch size**: 10 000 (the paper's), or the whole dataset when smaller; the number of
+  gradient steps is fixed (``n_updates``) so five 60-step segments train as long as
+  fifty episodes do.
+- **Observation normalisation**: mean/var of the demo observations (std floored at
+  ``min_obs_std``, so a near-constant feature does not explode off the demos), stored as
+  an SB3 ``VecNormalize`` with ``training=False``: frozen, because the actor's input
+  mapping must stay the one BC fitted; running stats would drift under it during PPO.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trainer.types import Demos
+
+
+@dataclass
+class BCConfig:
+    """Settings of one BC fit."""
+
+    batch_size: int = 10_000
+    n_updates: int = 1000
+    """Gradient steps in total; epochs = ceil(n_updates / batches per epoch)."""
+    lr: float = 1e-3
+    log_std: float = -1.0
+    """The actor's log std after BC (the exploration PPO starts with)."""
+    val_fraction: float = 0.0
+    """Transitions held out to report a validation loss (0: none)."""
+    min_obs_std: float = 0.05
+
+
+@dataclass
+class BCReport:
+    """The loss curve (one row per epoch) and the final losses."""
+
+    rows: list[dict[str, float]] = field(default_factory=list)
+    n_train: int = 0
+    n_val: int = 0
+    seconds: float = 0.0
+
+    @property
+    def train_loss(self) -> float:
+        return self.rows[-1]["train_loss"] if self.rows else float("nan")
+
+    @property
+    def val_loss(self) -> float:
+        return self.rows[-1]["val_loss"] if self.rows else float("nan")
+
+
+def obs_stats(obs: np.ndarray, min_std: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance of demo observations, the std floored at ``min_std``."""
+    obs = np.asarray(obs, dtype=np.float64)
+    return obs.mean(axis=0), np.maximum(obs.var(axis=0), min_std**2)
+
+
+def train_bc(
+    policy: Any,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    *,
+    config: BCConfig | None = None,
+    rng: np.random.Generator,
+    log_path: str | Path | None = None,
+) -> BCReport:
+    """Fit the actor mean of an SB3 ``ActorCriticPolicy`` to (normalised obs, action) pairs.
+
+    Only the actor (policy MLP and action head) is trained; the critic is untouched.
+    Afterwards ``policy.log_std`` is set to ``config.log_std``. Writes the per-epoch loss
+    curve to ``log_path`` (CSV: epoch, updates, train_loss, val_loss) when given.
+    """
+    from trainer.ppo import actor_parameters, mean_actions
+
+    config = config or BCConfig()
+    torch.set_num_threads(1)
+    start_time = time.perf_counter()
+    obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+    act_t = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
+    if len(obs_t) != len(act_t) or len(obs_t) == 0:
+        raise ValueError(f"BC needs as many observations as actions (got {len(obs_t)} and {len(act_t)})")
+    perm = rng.permutation(len(obs_t))
+    n_val = int(round(config.val_fraction * len(obs_t))) if config.val_fraction > 0 else 0
+    val_idx, train_idx = perm[:n_val], perm[n_val:]
+    if len(train_idx) == 0:
+        raise ValueError("val_fraction leaves no transitions to train on")
+    params = [p for p in actor_parameters(policy) if p is not getattr(policy, "log_std", None)]
+    opt = torch.optim.Adam(params, lr=config.lr)
+    bs = min(config.batch_size, len(train_idx))
+    batches_per_epoch = math.ceil(len(train_idx) / bs)
+    n_epochs = max(1, math.ceil(config.n_updates / batches_per_epoch))
+    report = BCReport(n_train=len(train_idx), n_val=n_val)
+    policy.set_training_mode(True)
+    updates = 0
+    for epoch in range(n_epochs):
+        order = train_idx[rng.permutation(len(train_idx))]
+        total, count = 0.0, 0
+        for b in range(batches_per_epoch):
+            idx = torch.as_tensor(order[b * bs : (b + 1) * bs])
+            loss = torch.nn.functional.mse_loss(mean_actions(policy, obs_t[idx]), act_t[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            updates += 1
+            total += loss.item() * len(idx)
+            count += len(idx)
+        val_loss = float("nan")
+        if n_val:
+            with torch.no_grad():
+                vi = torch.as_tensor(val_idx)
+                val_loss = float(torch.nn.functional.mse_loss(mean_actions(policy, obs_t[vi]), act_t[vi]))
+        report.rows.append({"epoch": epoch, "updates": updates, "train_loss": total / count, "val_loss": val_loss})
+    policy.set_training_mode(False)
+    with torch.no_grad():
+        policy.log_std.fill_(config.log_std)
+    policy.optimizer.zero_grad(set_to_none=True)
+    report.seconds = time.perf_counter() - start_time
+    if log_path is not None:
+        path = Path(log_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["epoch", "updates", "train_loss", "val_loss"])
+            w.writeheader()
+            w.writerows(report.rows)
+    return report
+
+
+def clone(
+    demos: Demos,
+    env_id: str,
+    out_dir: str | Path | None = None,
+    *,
+    seed: int = 0,
+    config: BCConfig | None = None,
+    ppo_config: Any = None,
+) -> tuple[Any, BCReport]:
+    """BC from ``demos`` into a fresh PPO; returns ``(PolicyBundle, BCReport)``.
+
+    With ``out_dir`` the policy directory is written: ``policy.zip``,
+    ``vecnormalize.pkl`` (obs stats of the demos, frozen), ``ppo_config.json``,
+    ``bc_loss.csv`` (the per-epoch curve) and ``bc.json`` (settings and final losses).
+    """
+    from trainer.ppo import new_bundle
+
+    config = config or BCConfig()
+    demo_env = demos.meta.get("env_id")
+    if demo_env and demo_env != env_id:
+        raise ValueError(f"the demos are for {demo_env}, not {env_id}; pass demos recorded on {env_id}")
+    mean, var = obs_stats(demos.obs, config.min_obs_std)
+    bundle = new_bundle(env_id, seed=seed, config=ppo_config, obs_mean=mean, obs_var=var)
+    if demos.obs.shape[1] != bundle.vecnorm.observation_space.shape[0]:
+        raise ValueError(
+            f"demo observations have {demos.obs.shape[1]} features but {env_id} observes "
+            f"{bundle.vecnorm.observation_space.shape[0]}"
+        )
+    norm_obs = bundle.vecnorm.normalize_obs(demos.obs.astype(np.float32))
+    log_path = Path(out_dir) / "bc_loss.csv" if out_dir is not None else None
+    report = train_bc(
+        bundle.model.policy, norm_obs, demos.actions, config=config, rng=np.random.default_rng(seed), log_path=log_path
+    )
+    if out_dir is not None:
+        bundle.save(out_dir)
+        info = {
+            "env_id": env_id,
+            "seed": seed,
+            "n_transitions": int(len(demos.obs)),
+            "n_episodes": int(demos.n_episodes),
+            "config": asdict(config),
+            "train_loss": report.train_loss,
+            "val_loss": report.val_loss,
+            "seconds": report.seconds,
+            "demo_meta": {k: v for k, v in demos.meta.items() if isinstance(v, (str, int, float, bool))},
+        }
+        (Path(out_dir) / "bc.json").write_text(json.dumps(info, indent=2))
+    return bundle, report

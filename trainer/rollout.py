@@ -1,0 +1,203 @@
+"""Running a policy: cutting rollouts into segments, and measuring its true return.
+
+A *policy* here is anything that maps a batch of observations to a batch of actions:
+an SB3 model (``.predict``), an SB3 policy, or a plain callable. The optional
+*obs normaliser* (an SB3 ``VecNormalize`` or a callable) is applied first, so a policy
+trained behind ``VecNormalize`` runs on raw env observations here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from trainer.envs import evaluation_env, get_state, segment_steps, training_env
+from trainer.types import Segment
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+class _Predictor(Protocol):
+    def predict(self, observation: np.ndarray, deterministic: bool = ...) -> tuple[np.ndarray, Any]: ...
+
+
+def as_policy_fn(policy: Any, obs_normalizer: Any = None, *, deterministic: bool = True) -> PolicyFn:
+    """Wrap an SB3 model/policy or a callable into ``obs (N, d) -> actions (N, a)``."""
+    if obs_normalizer is None:
+        norm: Callable[[np.ndarray], np.ndarray] = lambda o: o  # noqa: E731
+    elif hasattr(obs_normalizer, "normalize_obs"):
+        norm = obs_normalizer.normalize_obs
+    elif callable(obs_normalizer):
+        norm = obs_normalizer
+    else:
+        raise TypeError(f"obs_normalizer must be a VecNormalize or a callable, got {type(obs_normalizer).__name__}")
+    if hasattr(policy, "predict"):
+        predictor: _Predictor = policy
+
+        def fn(obs: np.ndarray) -> np.ndarray:
+            actions, _ = predictor.predict(norm(np.asarray(obs, dtype=np.float32)), deterministic=deterministic)
+            return np.asarray(actions)
+
+        return fn
+    if callable(policy):
+        return lambda obs: np.asarray(policy(norm(np.asarray(obs, dtype=np.float32))))
+    raise TypeError(f"a policy must have .predict or be callable, got {type(policy).__name__}")
+
+
+def collect_segments(
+    policy: Any,
+    env_id: str,
+    n_segments: int,
+    *,
+    seed: int,
+    obs_normalizer: Any = None,
+    deterministic: bool = False,
+    seg_len: int | None = None,
+    horizon: int | None = None,
+    meta: dict[str, Any] | None = None,
+    env: Any = None,
+) -> list[Segment]:
+    """Roll ``policy`` in the training env and cut ``n_segments`` non-overlapping segments.
+
+    Episodes run on the fixed-horizon, no-termination env (``trainer.envs.training_env``)
+    unless ``env`` is given. Each episode is cut into consecutive segments of
+    ``seg_len`` steps (default: 1.5 s) starting at a random offset in the slack the
+    horizon leaves, so clips do not always begin at the reset pose; an episode that ends
+    early (a terminating ``env``) drops its incomplete tail.
+
+    Actions are sampled (``deterministic=False``) by default: these are the behaviours
+    the agent is currently trying, which is what labels should be about.
+    """
+    if n_segments <= 0:
+        return []
+    seg_len = segment_steps(env_id) if seg_len is None else int(seg_len)
+    rng = np.random.default_rng(seed)
+    own_env = env is None
+    if own_env:
+        env = training_env(env_id, **({"horizon": horizon} if horizon else {}))
+    act = as_policy_fn(policy, obs_normalizer, deterministic=deterministic)
+    # SB3 samples actions with torch's global RNG: seed a private copy of it.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        try:
+            return _cut_segments(env, env_id, act, n_segments, seg_len, rng, seed, meta)
+        finally:
+            if own_env:
+                env.close()
+
+
+def _cut_segments(
+    env: Any,
+    env_id: str,
+    act: PolicyFn,
+    n_segments: int,
+    seg_len: int,
+    rng: np.random.Generator,
+    seed: int,
+    meta: dict[str, Any] | None,
+) -> list[Segment]:
+    segments: list[Segment] = []
+    episode = 0
+    low, high = env.action_space.low, env.action_space.high
+    while len(segments) < n_segments:
+        ep_seed = int(rng.integers(2**31 - 1))
+        obs, _ = env.reset(seed=ep_seed)
+        limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
+        slack = limit % seg_len if limit >= seg_len else 0
+        offset = int(rng.integers(0, slack + 1))
+        buf: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "rewards", "qpos", "qvel")}
+        seg_start = offset
+        t = 0
+        done = False
+        while not done and len(segments) < n_segments:
+            qpos, qvel = get_state(env)
+            action = np.clip(act(obs[None])[0], low, high)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            if t >= offset:
+                buf["obs"].append(np.asarray(obs, dtype=np.float32))
+                buf["actions"].append(np.asarray(action, dtype=np.float32))
+                buf["rewards"].append(np.float32(reward))
+                buf["qpos"].append(qpos)
+                buf["qvel"].append(qvel)
+                if len(buf["actions"]) == seg_len:
+                    segments.append(
+                        Segment(
+                            obs=np.stack(buf["obs"]),
+                            actions=np.stack(buf["actions"]),
+                            true_rewards=np.asarray(buf["rewards"], dtype=np.float32),
+                            qpos=np.stack(buf["qpos"]),
+                            qvel=np.stack(buf["qvel"]),
+                            env_id=env_id,
+                            meta=dict(meta or {}, seed=int(seed), episode=episode, episode_seed=ep_seed, start_step=seg_start),
+                        )
+                    )
+                    buf = {k: [] for k in buf}
+                    seg_start = t + 1
+            obs = next_obs
+            t += 1
+            done = bool(terminated or truncated)
+        episode += 1
+        if episode > 100 * n_segments:
+            raise RuntimeError(
+                f"no complete {seg_len}-step segment after {episode} episodes of {env_id}: "
+                "its episodes end too early; use the no-termination training env"
+            )
+    return segments
+
+
+def evaluate(
+    policy: Any,
+    env_id: str,
+    n_episodes: int = 10,
+    seed: int = 0,
+    *,
+    obs_normalizer: Any = None,
+    deterministic: bool = True,
+) -> tuple[float, float]:
+    """Mean and std of the TRUE episode return on the true env (termination on).
+
+    The episodes run in lock-step so that the policy is called once per step for all of
+    them. Episode ``k`` is reset with seed ``seed + k``.
+    """
+    returns = episode_returns(policy, env_id, n_episodes, seed, obs_normalizer=obs_normalizer, deterministic=deterministic)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def episode_returns(
+    policy: Any,
+    env_id: str,
+    n_episodes: int,
+    seed: int,
+    *,
+    obs_normalizer: Any = None,
+    deterministic: bool = True,
+) -> np.ndarray:
+    """True returns of ``n_episodes`` episodes on the evaluation env."""
+    if n_episodes <= 0:
+        raise ValueError("evaluate needs at least one episode")
+    act = as_policy_fn(policy, obs_normalizer, deterministic=deterministic)
+    envs = [evaluation_env(env_id) for _ in range(n_episodes)]
+    try:
+        obs = np.stack([e.reset(seed=seed + k)[0] for k, e in enumerate(envs)])
+        returns = np.zeros(n_episodes)
+        low, high = envs[0].action_space.low, envs[0].action_space.high
+        alive = np.ones(n_episodes, dtype=bool)
+        while alive.any():
+            idx = np.flatnonzero(alive)
+            actions = np.clip(act(obs[idx]), low, high)
+            for row, k in enumerate(idx):
+                o, r, terminated, truncated, _ = envs[k].step(actions[row])
+                returns[k] += float(r)
+                obs[k] = o
+                if terminated or truncated:
+                    alive[k] = False
+        return returns
+    finally:
+        for e in envs:
+            e.close()
+
+
+def segment_returns(segments: Sequence[Segment]) -> np.ndarray:
+    return np.array([s.true_return for s in segments])

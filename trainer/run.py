@@ -1,0 +1,549 @@
+"""The in-process trainer loop: BC → (segments → pairs → labels → reward fit → PPO →
+evaluation) per round, without a database. For benchmarks and power users; the database
+worker reuses the small pieces (``make_round_segments``, ``choose_pairs``,
+``label_pairs``, ``fit_reward``, ``ppo_round``, ``evaluate_bundle``).
+
+Round 0 is the starting policy (BC, or a random one for ``pref_only``) evaluated before
+any preference; round r ≥ 1 labels segments of the policy left by round r−1, refits the
+reward and runs ``steps / rounds`` PPO steps. Everything a round produced is saved under
+``OUT`` before the next starts, so an interrupted run continues from its last complete
+round when started again with the same settings.
+
+Methods (the paper's comparison):
+
+- ``bc_pref``: BC initialisation + preference learning (the product).
+- ``pref_only``: preference learning from a random policy (Christiano et al.).
+- ``bc_only``: the BC policy alone, evaluated once.
+- ``true_reward``: BC initialisation + PPO on the env's true reward (upper bound).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from trainer.labels import CHOICES, preference_target
+from trainer.types import Demos, Segment
+
+METHODS = ("bc_pref", "pref_only", "bc_only", "true_reward")
+METRIC_FIELDS = [
+    "round",
+    "method",
+    "env_steps",
+    "labels",
+    "usable_labels",
+    "true_return_mean",
+    "true_return_std",
+    "normalized_return",
+    "reward_val_acc",
+    "reward_val_loss",
+    "train_loss",
+    "return_corr",
+    "segment_true_return_mean",
+    "wall_time_s",
+]
+STATE_FILE = "state.json"
+
+
+@dataclass
+class RunConfig:
+    """Everything that defines a run; saved to ``OUT/config.json`` and checked on resume."""
+
+    env_id: str = "Hopper-v5"
+    demos: str | None = None
+    """Demo file (``Demos`` npz); default: the bundled demos of ``env_id``."""
+    teacher: str = "oracle"
+    teacher_params: dict[str, float] = field(default_factory=dict)
+    labels: int = 500
+    steps: int = 1_000_000
+    rounds: int = 10
+    seed: int = 0
+    method: str = "bc_pref"
+    n_demo_segments: int = 5
+    """Demo windows BC trains on (0: all demo transitions)."""
+    demo_segment_len: int = 60
+    segments_per_round: int = 0
+    """Segments rolled out per round (0: enough for 10× candidate pairs)."""
+    query_strategy: str = "disagreement"
+    candidates_factor: int = 10
+    val_fraction: float = 0.2
+    ensemble_size: int = 3
+    reward_epochs: int = 40
+    eval_episodes: int = 10
+    bc_updates: int = 1000
+    bc_coef: float = 1.0
+    """Weight of the BC term during PPO (bc_pref only), decaying to 0 over bc_decay_fraction."""
+    bc_decay_fraction: float = 0.25
+    value_warmup_timesteps: int = 20_000
+    """Critic-only PPO steps before the first policy update (round 1)."""
+    value_rewarmup_timesteps: int = 2048
+    """Critic-only steps at the start of later rounds (the reward was refitted)."""
+    n_envs: int = 4
+
+    def check(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.rounds < 1:
+            raise ValueError("--rounds must be at least 1")
+        if self.method in ("bc_pref", "pref_only") and self.labels < self.rounds:
+            raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
+        if self.query_strategy not in ("disagreement", "uniform"):
+            raise ValueError("--query must be 'disagreement' or 'uniform'")
+
+
+# --------------------------------------------------------------------------- pieces
+def load_demos(config: RunConfig) -> tuple[Demos, Demos, float | None]:
+    """(all demos, the part BC trains on, expert return) for a run's settings."""
+    from trainer.demos import bundled_demos_path, slice_demos
+
+    path = Path(config.demos) if config.demos else bundled_demos_path(config.env_id)
+    demos = Demos.load(path)
+    expert = demos.meta.get("expert_return")
+    if expert is None and not np.isnan(demos.rewards).any():
+        expert = float(np.mean(demos.episode_returns()))
+    bc_demos = demos
+    if config.n_demo_segments > 0:
+        bc_demos = slice_demos(demos, config.n_demo_segments, config.demo_segment_len, seed=config.seed)
+    return demos, bc_demos, (float(expert) if expert is not None else None)
+
+
+def make_round_segments(
+    bundle: Any,
+    env_id: str,
+    n_segments: int,
+    *,
+    seed: int,
+    round_index: int,
+    checkpoint: str | None = None,
+) -> list[Segment]:
+    """Roll the bundle's current policy (sampled actions) and cut 1.5 s segments."""
+    from trainer.rollout import collect_segments
+
+    return collect_segments(
+        bundle.model,
+        env_id,
+        n_segments,
+        seed=seed,
+        obs_normalizer=bundle.vecnorm,
+        deterministic=False,
+        horizon=bundle.config.horizon,
+        meta={"round": round_index, "checkpoint": checkpoint},
+    )
+
+
+def choose_pairs(
+    reward_model: Any,
+    segments: Sequence[Segment],
+    n_pairs: int,
+    *,
+    rng: np.random.Generator,
+    strategy: str = "disagreement",
+    candidates_factor: int = 10,
+) -> list[tuple[int, int]]:
+    """Pairs (indices into ``segments``) to label: most-disagreed, or uniform without a model."""
+    from trainer.reward_model import select_pairs
+
+    return select_pairs(
+        reward_model, segments, n_pairs, rng=rng, candidates_factor=candidates_factor, strategy=strategy
+    )
+
+
+def label_pairs(
+    teacher: Any, segments: Sequence[Segment], pairs: Sequence[tuple[int, int]], rng: np.random.Generator
+) -> list[str]:
+    """The teacher's choice for each pair, the first segment shown on the left."""
+    return [teacher.label(segments[i].true_rewards, segments[j].true_rewards, rng) for i, j in pairs]
+
+
+def fit_reward(
+    reward_model: Any,
+    segments: Sequence[Segment],
+    prefs: Sequence[tuple[int, int, float]],
+    *,
+    rng: np.random.Generator,
+    val_mask: Sequence[bool] | None = None,
+    recent_segments: Sequence[Segment] | None = None,
+    ensemble_size: int = 3,
+    epochs: int | None = None,
+    log_path: str | Path | None = None,
+    round_index: int | None = None,
+    seed: int = 0,
+) -> tuple[Any, Any]:
+    """Refit (or create and fit) the reward ensemble; renormalise on ``recent_segments``.
+
+    Returns ``(reward_model, FitReport)``.
+    """
+    from trainer.reward_model import RewardModel, RewardModelConfig
+
+    if reward_model is None:
+        first = segments[0]
+        reward_model = RewardModel(
+            RewardModelConfig(
+                obs_dim=first.obs.shape[1], act_dim=first.actions.shape[1], n_members=ensemble_size, env_id=first.env_id
+            ),
+            seed=seed,
+        )
+    report = reward_model.fit(
+        segments, prefs, rng=rng, val_mask=val_mask, epochs=epochs, log_path=log_path, round_index=round_index
+    )
+    reward_model.update_normalization(recent_segments if recent_segments else segments)
+    return reward_model, report
+
+
+def ppo_round(
+    bundle: Any,
+    reward_model: Any,
+    env_id: str,
+    steps: int,
+    *,
+    seed: int,
+    value_warmup_timesteps: int,
+    bc_demos: Demos | None = None,
+    bc_coef: float = 0.0,
+    bc_decay_timesteps: int = 1,
+    out_dir: str | Path | None = None,
+) -> Any:
+    """``steps`` more PPO steps of ``bundle`` on ``reward_model`` (None: the true reward)."""
+    from trainer.ppo import finetune
+
+    return finetune(
+        bundle,
+        reward_model,
+        env_id,
+        steps,
+        seed=seed,
+        value_warmup_timesteps=value_warmup_timesteps,
+        bc_obs=None if bc_demos is None else bc_demos.obs,
+        bc_actions=None if bc_demos is None else bc_demos.actions,
+        bc_coef=bc_coef if bc_demos is not None else 0.0,
+        bc_decay_timesteps=bc_decay_timesteps,
+        out_dir=out_dir,
+    )
+
+
+def evaluate_bundle(bundle: Any, env_id: str, n_episodes: int, seed: int) -> tuple[float, float]:
+    """True return (mean, std) of the bundle's deterministic policy on the true env."""
+    from trainer.rollout import evaluate
+
+    return evaluate(bundle.model, env_id, n_episodes, seed, obs_normalizer=bundle.vecnorm, deterministic=True)
+
+
+def segments_per_round(config: RunConfig, pairs_per_round: int) -> int:
+    """Enough segments that 10× candidate pairs exist, and at least 20."""
+    if config.segments_per_round > 0:
+        return config.segments_per_round
+    need = math.ceil((1 + math.sqrt(1 + 8 * config.candidates_factor * pairs_per_round)) / 2) + 1
+    return max(20, need)
+
+
+def labels_schedule(total: int, rounds: int) -> list[int]:
+    """Labels per round 1..R: even split, the remainder to the earliest rounds."""
+    base, extra = divmod(total, rounds)
+    return [base + (1 if r < extra else 0) for r in range(rounds)]
+
+
+# --------------------------------------------------------------------------- the loop
+class Run:
+    """One run directory: config, metrics.csv, labels, checkpoints; resumable by round."""
+
+    def __init__(self, config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> None:
+        config.check()
+        self.config = config
+        self.out = Path(out)
+        self.log = log
+        self.segments_dir = self.out / "segments"
+        self.ckpt_dir = self.out / "checkpoints"
+
+    # -- persistence
+    def _config_dict(self) -> dict[str, Any]:
+        return asdict(self.config)
+
+    def _check_resume(self) -> dict[str, Any] | None:
+        state_path = self.out / STATE_FILE
+        if not state_path.exists():
+            if (self.out / "metrics.csv").exists():
+                raise RuntimeError(f"{self.out} holds metrics but no {STATE_FILE}; pass a new --out")
+            return None
+        state = json.loads(state_path.read_text())
+        saved = json.loads((self.out / "config.json").read_text())
+        if saved != json.loads(json.dumps(self._config_dict())):
+            diff = sorted(k for k in set(saved) | set(self._config_dict()) if saved.get(k) != self._config_dict().get(k))
+            raise RuntimeError(
+                f"{self.out} holds a run with other settings (differs in: {', '.join(diff)}); "
+                "rerun with the same settings to resume it, or pass a new --out"
+            )
+        return state
+
+    def _drop_rows_after(self, completed_round: int) -> None:
+        """Forget metrics/labels a round wrote before it was interrupted (it reruns)."""
+        for name in ("metrics.csv", "labels.csv", "reward_fit.csv"):
+            path = self.out / name
+            if not path.exists():
+                continue
+            with path.open() as f:
+                rows = list(csv.reader(f))
+            if not rows:
+                continue
+            col = rows[0].index("round")
+            kept = [rows[0]] + [row for row in rows[1:] if int(row[col]) <= completed_round]
+            if len(kept) != len(rows):
+                with path.open("w", newline="") as f:
+                    csv.writer(f).writerows(kept)
+
+    def _write_state(self, state: dict[str, Any]) -> None:
+        tmp = self.out / (STATE_FILE + ".tmp")
+        tmp.write_text(json.dumps(state, indent=2))
+        tmp.replace(self.out / STATE_FILE)
+
+    def _append_metrics(self, row: dict[str, Any]) -> None:
+        path = self.out / "metrics.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+
+    def _append_labels(self, rows: list[dict[str, Any]]) -> None:
+        path = self.out / "labels.csv"
+        new = not path.exists()
+        fields = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            if new:
+                w.writeheader()
+            w.writerows(rows)
+
+    def _load_labelled(self) -> tuple[list[Segment], dict[str, int], list[tuple[int, int, float]], list[bool], int]:
+        """Labelled segments and usable preferences saved by finished rounds."""
+        segments: list[Segment] = []
+        index: dict[str, int] = {}
+        prefs: list[tuple[int, int, float]] = []
+        val: list[bool] = []
+        n_labels = 0
+        path = self.out / "labels.csv"
+        if not path.exists():
+            return segments, index, prefs, val, n_labels
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                n_labels += 1
+                for name in (row["left"], row["right"]):
+                    if name not in index:
+                        index[name] = len(segments)
+                        segments.append(Segment.load(self.segments_dir / name))
+                target = preference_target(row["choice"], index[row["left"]], index[row["right"]])
+                if target is not None:
+                    prefs.append(target)
+                    val.append(row["is_val"] == "1")
+        return segments, index, prefs, val, n_labels
+
+    # -- the run
+    def run(self) -> Path:
+        """Run (or resume) every round; returns the path of metrics.csv."""
+        import torch
+
+        from trainer.bc import BCConfig, clone
+        from trainer.ppo import PPOConfig, load_bundle, new_bundle
+        from trainer.reward_model import RewardModel, return_correlation
+        from trainer.teachers import make_teacher
+
+        torch.set_num_threads(1)
+        cfg = self.config
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = self._check_resume()
+        (self.out / "config.json").write_text(json.dumps(self._config_dict(), indent=2))
+        ppo_config = PPOConfig(n_envs=cfg.n_envs)
+        uses_demos = cfg.method != "pref_only"
+        uses_prefs = cfg.method in ("bc_pref", "pref_only")
+        bc_demos: Demos | None = None
+        expert: float | None = None
+        if uses_demos:
+            _, bc_demos, expert = load_demos(cfg)
+        teacher = make_teacher(cfg.teacher, **cfg.teacher_params) if uses_prefs else None
+        schedule = labels_schedule(cfg.labels, cfg.rounds) if uses_prefs else [0] * cfg.rounds
+        steps_per_round = max(1, cfg.steps // cfg.rounds)
+        started = time.perf_counter()
+
+        if state is None:
+            wall0 = 0.0
+            if uses_demos:
+                assert bc_demos is not None
+                self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
+                bundle, bc_report = clone(
+                    bc_demos,
+                    cfg.env_id,
+                    self.ckpt_dir / "round_000",
+                    seed=cfg.seed,
+                    config=BCConfig(n_updates=cfg.bc_updates),
+                    ppo_config=ppo_config,
+                )
+                bc_demos.save(self.out / "bc_demos.npz")
+                self.log(f"BC done: train loss {bc_report.train_loss:.4g} in {bc_report.seconds:.1f}s")
+            else:
+                bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=ppo_config)
+                bundle.save(self.ckpt_dir / "round_000")
+            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=10_000)
+            row = {
+                "round": 0,
+                "method": cfg.method,
+                "env_steps": 0,
+                "labels": 0,
+                "usable_labels": 0,
+                "true_return_mean": mean,
+                "true_return_std": std,
+                "normalized_return": mean / expert if expert else "",
+                "wall_time_s": time.perf_counter() - started,
+            }
+            self._append_metrics(row)
+            self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
+            state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert}
+            self._write_state(state)
+            reward_model = None
+        else:
+            wall0 = float(state["wall_time_s"])
+            done = int(state["completed_round"])
+            self.log(f"resuming {self.out} after round {done}")
+            self._drop_rows_after(done)
+            bundle = load_bundle(self.ckpt_dir / f"round_{done:03d}", cfg.env_id, seed=cfg.seed + done, config=ppo_config)
+            rm_dir = self.ckpt_dir / f"round_{done:03d}" / "reward_model"
+            reward_model = RewardModel.load(rm_dir) if (rm_dir / "reward_model.json").exists() else None
+            if (self.out / "bc_demos.npz").exists():
+                bc_demos = Demos.load(self.out / "bc_demos.npz")
+            started = time.perf_counter() - wall0
+
+        if cfg.method == "bc_only":
+            bundle.close()
+            return self.out / "metrics.csv"
+
+        segments, seg_index, prefs, val_mask, n_labels = self._load_labelled()
+        for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
+            rng = np.random.default_rng([cfg.seed, r])
+            row: dict[str, Any] = {"round": r, "method": cfg.method}
+            if uses_prefs:
+                assert teacher is not None
+                n_pairs = schedule[r - 1]
+                round_segs = make_round_segments(
+                    bundle,
+                    cfg.env_id,
+                    segments_per_round(cfg, n_pairs),
+                    seed=int(rng.integers(2**31 - 1)),
+                    round_index=r,
+                    checkpoint=f"round_{r - 1:03d}",
+                )
+                strategy = cfg.query_strategy if reward_model is not None else "uniform"
+                pairs = choose_pairs(
+                    reward_model, round_segs, n_pairs, rng=rng, strategy=strategy, candidates_factor=cfg.candidates_factor
+                )
+                # B-Pref's margin: the expected return of one segment under the current policy.
+                teacher.set_margin(float(np.mean([s.true_return for s in round_segs])))
+                choices = label_pairs(teacher, round_segs, pairs, rng)
+                label_rows = []
+                for (i, j), choice in zip(pairs, choices):
+                    names = []
+                    for k in (i, j):
+                        name = f"r{r:03d}_{k:03d}.npz"
+                        if name not in seg_index:
+                            round_segs[k].save(self.segments_dir / name)
+                            seg_index[name] = len(segments)
+                            segments.append(round_segs[k])
+                        names.append(name)
+                    is_val = bool(rng.random() < cfg.val_fraction)
+                    target = preference_target(choice, seg_index[names[0]], seg_index[names[1]])
+                    if target is not None:
+                        prefs.append(target)
+                        val_mask.append(is_val)
+                    label_rows.append(
+                        {
+                            "round": r,
+                            "left": names[0],
+                            "right": names[1],
+                            "choice": choice,
+                            "target": "" if target is None else target[2],
+                            "is_val": int(is_val),
+                            "left_true_return": round_segs[i].true_return,
+                            "right_true_return": round_segs[j].true_return,
+                        }
+                    )
+                n_labels += len(choices)
+                counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
+                if not prefs:
+                    raise RuntimeError(
+                        f"round {r}: no usable label yet ({counts}); the teacher skipped everything — "
+                        "check its thresholds"
+                    )
+                reward_model, fit = fit_reward(
+                    reward_model,
+                    segments,
+                    prefs,
+                    rng=rng,
+                    val_mask=val_mask if any(val_mask) and not all(val_mask) else None,
+                    recent_segments=round_segs,
+                    ensemble_size=cfg.ensemble_size,
+                    epochs=cfg.reward_epochs,
+                    log_path=self.out / "reward_fit.csv",
+                    round_index=r,
+                    seed=cfg.seed,
+                )
+                row.update(
+                    labels=n_labels,
+                    usable_labels=len(prefs),
+                    reward_val_acc=fit.val_acc,
+                    reward_val_loss=fit.val_loss,
+                    train_loss=fit.train_loss,
+                    return_corr=return_correlation(reward_model, round_segs),
+                    segment_true_return_mean=float(np.mean([s.true_return for s in round_segs])),
+                )
+                self.log(
+                    f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, "
+                    f"corr {row['return_corr']:.2f}"
+                )
+            warm = cfg.value_warmup_timesteps if r == 1 else cfg.value_rewarmup_timesteps
+            ckpt = self.ckpt_dir / f"round_{r:03d}"
+            bundle = ppo_round(
+                bundle,
+                reward_model if uses_prefs else None,
+                cfg.env_id,
+                steps_per_round,
+                seed=cfg.seed + r,
+                value_warmup_timesteps=warm,
+                bc_demos=bc_demos if cfg.method == "bc_pref" else None,
+                bc_coef=cfg.bc_coef,
+                bc_decay_timesteps=int(cfg.bc_decay_fraction * cfg.steps),
+                out_dir=ckpt,
+            )
+            if reward_model is not None:
+                reward_model.save(ckpt / "reward_model")
+            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=10_000 + r)
+            expert = state.get("expert_return")
+            row.update(
+                env_steps=int(bundle.model.num_timesteps),
+                labels=n_labels,
+                usable_labels=len(prefs),
+                true_return_mean=mean,
+                true_return_std=std,
+                normalized_return=mean / expert if expert else "",
+                wall_time_s=time.perf_counter() - started,
+            )
+            self._append_metrics(row)
+            if uses_prefs:
+                self._append_labels(label_rows)
+            state.update(completed_round=r, wall_time_s=row["wall_time_s"])
+            self._write_state(state)
+            self.log(
+                f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} "
+                f"({row['wall_time_s']:.0f}s)"
+            )
+        bundle.close()
+        return self.out / "metrics.csv"
+
+
+def run(config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> Path:
+    """Run or resume ``config`` in ``out``; returns the metrics CSV path."""
+    return Run(config, out, log=log).run()
