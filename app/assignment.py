@@ -163,8 +163,11 @@ def _claim(
 ) -> tuple[list[Assignment], bool]:
     """Claim up to ``want`` new pairs; the bool says no more candidates exist right now."""
     postgres = session.get_bind().dialect.name == "postgresql"
+    # has_row: the labeller holds an old row for the pair (a lease that expired unanswered).
+    old_row = aliased(Assignment)
+    has_row = exists().where(old_row.comparison_id == Comparison.id, old_row.labeller_id == labeller_id)
     stmt = (
-        select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id)
+        select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id, has_row.label("has_row"))
         .where(Comparison.experiment_id == experiment_id, available_condition(labeller_id, now))
         .order_by(Comparison.priority.desc(), Comparison.id)
         .limit(want)
@@ -186,16 +189,14 @@ def _claim(
     else:
         fresh = list(candidates)
     expires = now + dt.timedelta(seconds=lease_seconds)
-    # A labeller may hold an old row for the pair (a lease that expired unanswered):
-    # the row is unique per (comparison, labeller), so it is renewed, keeping its sides.
+    # The row is unique per (comparison, labeller): an old one is renewed, keeping its sides.
+    renew = [c.id for c in fresh if c.has_row]
     old = {
         a.comparison_id: a
         for a in session.scalars(
-            select(Assignment).where(
-                Assignment.labeller_id == labeller_id, Assignment.comparison_id.in_([c.id for c in fresh])
-            )
+            select(Assignment).where(Assignment.labeller_id == labeller_id, Assignment.comparison_id.in_(renew))
         )
-    } if fresh else {}
+    } if renew else {}
     claimed: list[Assignment] = []
     for c in fresh:
         a = old.get(c.id)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -65,6 +66,7 @@ class Database:
         else:
             self.read_engine = self.engine
         self.read_sessionmaker = sessionmaker(self.read_engine, expire_on_commit=False)
+        self._write_lock = threading.Lock() if self.is_sqlite else None
 
     @property
     def is_sqlite(self) -> bool:
@@ -72,23 +74,37 @@ class Database:
 
     @contextmanager
     def session(self) -> Iterator[Session]:
-        """A session that commits on success and rolls back on error."""
-        with self.sessionmaker() as session:
-            try:
-                yield session
-                session.commit()
-            except BaseException:
-                session.rollback()
-                raise
+        """A session that commits on success and rolls back on error.
+
+        On SQLite, writers in this process queue on a Python lock first: SQLite allows one
+        writer, and its busy handler retries by sleeping (up to 100 ms a try), which under
+        many threads turns a 1 ms wait into a 100 ms one. Other processes still queue on
+        the busy timeout.
+        """
+        lock = self._write_lock
+        # A plain Lock, not an RLock: FastAPI may enter and leave a yield-dependency in
+        # different threads. The timeout mirrors SQLite's busy timeout.
+        if lock is not None and not lock.acquire(timeout=self.settings.sqlite_busy_timeout_ms / 1000):
+            raise TimeoutError("database is locked: another write transaction in this process did not finish in time")
+        try:
+            with self.sessionmaker() as session:
+                try:
+                    yield session
+                    session.commit()
+                except BaseException:
+                    session.rollback()
+                    raise
+        finally:
+            if lock is not None:
+                lock.release()
 
     @contextmanager
     def read_session(self) -> Iterator[Session]:
         """A session for reads only: on SQLite it does not take the write lock."""
+        # Closing (not rolling back) ends the transaction without expiring loaded objects,
+        # so callers may read them after the block.
         with self.read_sessionmaker() as session:
-            try:
-                yield session
-            finally:
-                session.rollback()
+            yield session
 
     def dispose(self) -> None:
         self.engine.dispose()

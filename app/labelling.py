@@ -91,10 +91,16 @@ def submit_label(
     """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat."""
     _check_choice(choice)
     now = now or utcnow()
-    assignment = session.get(Assignment, assignment_id)
-    if assignment is None or assignment.labeller_id != labeller_id:
+    # One query finds the assignment and locks its comparison row.
+    row = session.execute(
+        select(Assignment, Comparison)
+        .join(Comparison, Comparison.id == Assignment.comparison_id)
+        .where(Assignment.id == assignment_id, Assignment.labeller_id == labeller_id)
+        .with_for_update(of=Comparison)
+    ).one_or_none()
+    if row is None:  # unknown, or someone else's: the same answer, so ids say nothing
         raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
-    comparison = _lock_comparison(session, assignment.comparison_id)
+    assignment, comparison = row
     existing = session.scalar(
         select(Label).where(Label.comparison_id == comparison.id, Label.labeller_id == labeller_id)
     )
@@ -105,7 +111,6 @@ def submit_label(
             f"you already answered this pair with {existing.choice!r} (label {existing.id}); "
             f"change it with PUT /api/v1/labels/{existing.id} or undo it with DELETE /api/v1/labels/{existing.id}"
         )
-    session.refresh(assignment)
     expired = assignment.completed_at is None and assignment.expires_at <= now
     if expired and choice in COUNTED_CHOICES and not has_free_slot(session, comparison.id, labeller_id, now):
         raise Gone(

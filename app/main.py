@@ -23,11 +23,15 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     database = database or Database(settings)
 
     from app.api.main import api_router
+    from app.dashboard import router as dashboard_router
     from app.media import router as media_router
     from app.pages import router as pages_router
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):  # type: ignore[no-untyped-def]
+        import os, anyio.to_thread
+        n = int(os.environ.get("PREFLAB_TMP_THREADS", "40"))
+        anyio.to_thread.current_default_thread_limiter().total_tokens = n
         yield
         database.dispose()
 
@@ -53,6 +57,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     application.include_router(api_router)
     application.include_router(pages_router)
     application.include_router(media_router)
+    application.include_router(dashboard_router)
     application.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @application.get("/healthz", include_in_schema=False)

@@ -65,6 +65,9 @@ window.preflabStats = stats;
 let current = null;     // PairPlayer on screen
 let ahead = [];         // PairPlayers loaded and waiting, in queue order
 let history = [];       // [{ref, assignment, choice}] answers this tab can undo
+// Comparisons answered in this tab (and not undone). A queue reply that left the server
+// before an answer landed still lists that pair as open; it must not come back.
+const answered = new Set();
 let pendingSwitch = null; // {t0} while waiting for the next pair to play
 let pollTimer = 0;
 let refilling = null;
@@ -73,6 +76,8 @@ let signedOut = false;
 let lastRefillFailed = false;
 
 const outbox = new Outbox(api, experimentId, `preflab:outbox:v1:${labellerId}:${experimentId}`, onOutboxChange);
+// Answers left unsent by an earlier visit count as answered here too.
+for (const c of outbox.answeredComparisons()) answered.add(c);
 
 // ---------------------------------------------------------------- the queue
 
@@ -101,6 +106,7 @@ function refill() {
         for (const a of data.assignments || []) {
           // Answered here but not yet acknowledged: the server still lists it as open.
           if (pending.assignments.has(a.assignment_id) || pending.comparisons.has(a.comparison_id)) continue;
+          if (answered.has(a.comparison_id)) continue;
           // Already on screen or loading (an undone pair may come back under a new id).
           if (onPage(a.comparison_id)) continue;
           ahead.push(makePlayer(a));
@@ -245,6 +251,7 @@ function answer(choice, t0) {
     restoreOf: a.restoreOf || null,
   });
   history.push({ ref, assignment: a, choice });
+  answered.add(a.comparison_id);
   if (history.length > KEEP_HISTORY) history.shift();
   stats.answers += 1;
   notice(`${CHOICE_TEXT[choice]} — saving…`);
@@ -259,6 +266,7 @@ function undo() {
     return;
   }
   const how = outbox.undo(last.ref);
+  answered.delete(last.assignment.comparison_id);
   stats.undos += 1;
   // The pair on screen goes back to the front of the queue, still loaded.
   if (current) {

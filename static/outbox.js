@@ -83,6 +83,16 @@ export class Outbox {
     return { assignments, comparisons };
   }
 
+  /** Comparisons the log answers (a later undo in the log takes its answer back). */
+  answeredComparisons() {
+    const byRef = new Map();
+    for (const op of this.ops) {
+      if (op.kind === "post") byRef.set(op.ref, op.comparisonId);
+      else byRef.delete(op.ref);
+    }
+    return new Set(byRef.values());
+  }
+
   get pendingCount() {
     return this.ops.length;
   }

@@ -45,8 +45,9 @@ RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 class PPOConfig:
     """PPO settings for fine-tuning (documented in docs/trainer.md)."""
 
-    n_envs: int = 4
-    n_steps: int = 512
+    n_envs: int = 8
+    """Envs stepped together: one policy/reward forward pass serves all of them."""
+    n_steps: int = 256
     """Steps per env per rollout: n_envs × n_steps = 2048 transitions per update."""
     batch_size: int = 256
     n_epochs: int = 10
@@ -61,7 +62,8 @@ class PPOConfig:
     target_kl: float | None = 0.03
     pi_layers: tuple[int, ...] = (256, 256, 256)
     vf_layers: tuple[int, ...] = (256, 256, 256)
-    log_std_init: float = -1.0
+    log_std_init: float = 0.0
+    """SB3's default, for a policy that starts random; BC overwrites it (``BCConfig.log_std``)."""
     horizon: int = TRAINING_HORIZON
 
     def policy_kwargs(self) -> dict[str, Any]:

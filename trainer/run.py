@@ -85,7 +85,9 @@ class RunConfig:
     """Critic-only PPO steps before the first policy update (round 1)."""
     value_rewarmup_timesteps: int = 2048
     """Critic-only steps at the start of later rounds (the reward was refitted)."""
-    n_envs: int = 4
+    n_envs: int = 8
+    ppo_n_steps: int = 0
+    """Steps per env per PPO update (0: 2048 / n_envs)."""
 
     def check(self) -> None:
         if self.method not in METHODS:
@@ -359,7 +361,7 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         state = self._check_resume()
         (self.out / "config.json").write_text(json.dumps(self._config_dict(), indent=2))
-        ppo_config = PPOConfig(n_envs=cfg.n_envs)
+        ppo_config = PPOConfig(n_envs=cfg.n_envs, n_steps=cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs))
         uses_demos = cfg.method != "pref_only"
         uses_prefs = cfg.method in ("bc_pref", "pref_only")
         bc_demos: Demos | None = None

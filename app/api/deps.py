@@ -15,11 +15,13 @@ from app.models import Labeller
 from app.settings import Settings
 
 
-def get_database(request: Request) -> Database:
+# Trivial dependencies are async: FastAPI runs sync ones in the thread pool, and a
+# thread hop per dependency is most of the cost of a small request.
+async def get_database(request: Request) -> Database:
     return request.app.state.database
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -100,7 +102,7 @@ def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
 CurrentLabeller = Annotated[Labeller, Depends(get_current_labeller)]
 
 
-def get_admin(labeller: CurrentLabeller) -> Labeller:
+async def get_admin(labeller: CurrentLabeller) -> Labeller:
     if labeller.role != "admin":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "This route needs an admin token.")
     return labeller

@@ -9,6 +9,7 @@ from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, queue
+from app.api.routes import status as status_routes
 
 api_router = APIRouter(prefix="/api/v1")
 api_router.include_router(me.router)
@@ -19,6 +20,7 @@ api_router.include_router(comparisons.router)
 api_router.include_router(export.router)  # before labels: /labels/export is not a label id
 api_router.include_router(labels.router)
 api_router.include_router(labellers.router)
+api_router.include_router(status_routes.router)
 
 
 class BodySizeLimitMiddleware:

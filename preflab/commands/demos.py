@@ -44,17 +44,17 @@ def _summary(demos) -> str:  # noqa: ANN001 - Demos, imported lazily
     rets = demos.episode_returns()
     lengths = np.diff(np.concatenate([[0], demos.episode_ends]))
     lines = [
-        f"env:       {demos.meta.get('env_id') or 'unknown'}",
-        f"source:    {demos.meta.get('source', 'unknown')}",
-        f"episodes:  {demos.n_episodes}",
-        f"steps:     {len(demos.obs)} (episode length {lengths.min()}..{lengths.max()}, mean {lengths.mean():.1f})",
-        f"obs dim:   {demos.obs.shape[1]}   action dim: {demos.actions.shape[1]}",
-        f"terminals: {int(demos.terminals.sum())} episodes ended by termination",
+        f"env:              {demos.meta.get('env_id') or 'unknown'}",
+        f"source:           {demos.meta.get('source', 'unknown')}",
+        f"episodes:         {demos.n_episodes}",
+        f"steps:            {len(demos.obs)} (episode length {lengths.min()}..{lengths.max()}, mean {lengths.mean():.1f})",
+        f"obs dim:          {demos.obs.shape[1]}   action dim: {demos.actions.shape[1]}",
+        f"terminals:        {int(demos.terminals.sum())} episodes ended by termination",
     ]
     if np.all(np.isnan(rets)):
-        lines.append("returns:   unknown (the source had no rewards)")
+        lines.append("returns:          unknown (the source had no rewards)")
     else:
-        lines.append(f"returns:   mean {np.nanmean(rets):.1f} ± {np.nanstd(rets):.1f}  (min {np.nanmin(rets):.1f}, max {np.nanmax(rets):.1f})")
+        lines.append(f"returns:          mean {np.nanmean(rets):.1f} ± {np.nanstd(rets):.1f}  (min {np.nanmin(rets):.1f}, max {np.nanmax(rets):.1f})")
     return "\n".join(lines)
 
 
@@ -135,4 +135,4 @@ def info(
                 value = meta[key]
                 if isinstance(value, dict) and {"mean", "std"} <= value.keys():
                     value = f"{value['mean']:.1f} ± {value['std']:.1f}"
-                typer.echo(f"{key + ':':<11}{value}")
+                typer.echo(f"{key + ':':<18}{value}")

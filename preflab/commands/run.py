@@ -59,7 +59,12 @@ def register(app: typer.Typer) -> None:
         value_warmup: Annotated[
             int, typer.Option("--value-warmup", min=0, help="Critic-only PPO steps before the first policy update.")
         ] = 20_000,
-        n_envs: Annotated[int, typer.Option("--n-envs", min=1, help="Parallel envs (one process).")] = 4,
+        n_envs: Annotated[
+            int, typer.Option("--n-envs", min=1, help="Parallel envs (one process); 2048 steps per PPO update in all.")
+        ] = 8,
+        ppo_n_steps: Annotated[
+            int, typer.Option("--ppo-n-steps", min=0, help="Steps per env per PPO update (0: 2048 / --n-envs).")
+        ] = 0,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -96,6 +101,7 @@ def register(app: typer.Typer) -> None:
                 bc_coef=bc_coef,
                 value_warmup_timesteps=value_warmup,
                 n_envs=n_envs,
+                ppo_n_steps=ppo_n_steps,
             )
             config.check()
         except ValueError as exc:

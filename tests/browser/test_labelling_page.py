@@ -31,9 +31,21 @@ NEW_PAIR_JS = """(prev) => {
 }"""
 
 
+PAGE_STATE_JS = """() => JSON.stringify({
+  stats: window.preflabStats, pair: window.preflabSnapshot && window.preflabSnapshot(),
+  stage: document.getElementById('stage-message').textContent,
+  notice: document.getElementById('notice').textContent,
+  saved: document.getElementById('save-state').textContent})"""
+
+
 def wait_new_pair(page, previous: int | None = None, timeout: float = 15_000) -> dict:
     """The snapshot of the next pair on screen once both its clips are playing."""
-    handle = page.wait_for_function(NEW_PAIR_JS, arg=previous, timeout=timeout)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        handle = page.wait_for_function(NEW_PAIR_JS, arg=previous, timeout=timeout)
+    except PlaywrightTimeout:
+        raise AssertionError(f"no new pair playing (previous {previous}); page: {page.evaluate(PAGE_STATE_JS)}") from None
     return handle.json_value()
 
 
@@ -117,11 +129,7 @@ def test_label_with_keyboard_undo_and_the_database_holds_what_was_shown(
                 # The pair that was on screen when undo was pressed is next again.
                 assert snap["comparisonId"] == second["comparisonId"]
 
-    try:
-        page.wait_for_selector("#stage-message:has-text('No pairs waiting')")
-    except Exception:
-        print("DEBUG", page.evaluate("() => JSON.stringify({s: window.preflabStats, snap: window.preflabSnapshot(), msg: document.getElementById('stage-message').outerHTML, notice: document.getElementById('notice').textContent, save: document.getElementById('save-state').textContent})"))
-        raise
+    page.wait_for_selector("#stage-message:has-text('No pairs waiting')")
     wait_all_saved(page)
     page.wait_for_function("() => document.getElementById('save-state').dataset.state === 'saved'")
     page.wait_for_function("() => document.getElementById('labelled-today').textContent === '4'")
@@ -187,9 +195,9 @@ def test_a_clip_that_fails_to_load_is_reported_and_can_be_skipped(sqlite_live_se
     s = seed(server, clip_files, [(0, 1), (2, 3)], missing=(1,), name="broken-test")
     page.goto(f"{server.url}/t/{s.token}")
     page.wait_for_selector("#stage-message:has-text('Could not load')")
-    error = page.locator(".pair:not([hidden]) .clip-error:visible")
-    error.wait_for()
-    assert "missing on the server (HTTP 404)" in error.inner_text()
+    # First the browser's own error, then (after a HEAD request) why: the file is missing.
+    page.wait_for_selector(".pair:not([hidden]) .clip-error:has-text('missing on the server (HTTP 404)')")
+    assert page.locator(".pair:not([hidden]) .clip-error:visible").count() == 1  # only the broken side
     broken = page.evaluate("() => window.preflabSnapshot()")
     assert broken["comparisonId"] == s.comparison_ids[0]
     page.screenshot(path=str(artifacts / "labelling-broken-clip.png"))

@@ -14,7 +14,7 @@ from trainer.rollout import as_policy_fn, collect_segments
 @pytest.fixture(scope="module")
 def cloned(scripted_demos, tmp_path_factory):
     out = tmp_path_factory.mktemp("bc") / "policy"
-    bundle, report = clone(scripted_demos, "Hopper-v5", out, seed=0, config=BCConfig(n_updates=400))
+    bundle, report = clone(scripted_demos, "Hopper-v5", out, seed=0, config=BCConfig(n_updates=300))
     return bundle, report, out
 
 

@@ -333,7 +333,7 @@ def test_cli_demos_collect_info_and_import(tmp_path: Path, tiny_expert: Path) ->
     out = tmp_path / "d.npz"
     res = runner.invoke(app, ["demos", "collect", "--expert", str(tiny_expert), "--episodes", "2", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "episodes:  2" in res.output and out.is_file()
+    assert "episodes:         2" in res.output and out.is_file()
     res = runner.invoke(app, ["demos", "info", str(out)])
     assert res.exit_code == 0 and "Hopper-v5" in res.output and "expert_return" in res.output
 

@@ -7,7 +7,7 @@ from preflab.cli import app
 from trainer.run import METRIC_FIELDS, RunConfig, labels_schedule, run
 
 TINY = [
-    "--labels", "16", "--steps", "2048", "--rounds", "2", "--n-envs", "2", "--value-warmup", "512",
+    "--labels", "16", "--steps", "2048", "--rounds", "2", "--n-envs", "2", "--ppo-n-steps", "256", "--value-warmup", "512",
     "--reward-epochs", "5", "--bc-updates", "50", "--eval-episodes", "2", "--segments-per-round", "12",
 ]
 
@@ -43,7 +43,7 @@ def test_preflab_run_writes_metrics_per_round(demos_file, tmp_path):
 
 def _config(demos_file, **kw):
     base = dict(
-        env_id="Hopper-v5", demos=str(demos_file), labels=16, steps=2048, rounds=2, n_envs=2,
+        env_id="Hopper-v5", demos=str(demos_file), labels=16, steps=2048, rounds=2, n_envs=2, ppo_n_steps=256,
         value_warmup_timesteps=512, reward_epochs=5, bc_updates=50, eval_episodes=2, segments_per_round=12,
     )
     base.update(kw)

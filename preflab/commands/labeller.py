@@ -1,0 +1,111 @@
+"""``preflab labeller``: add labellers (prints their token and sign-in link), list, rotate, deactivate."""
+
+from __future__ import annotations
+
+import typer
+
+from preflab.commands._common import database, fail
+
+labeller_app = typer.Typer(help="Labellers and their sign-in tokens.", no_args_is_help=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(labeller_app, name="labeller")
+
+
+def _base_url(base_url: str | None) -> str:
+    if base_url:
+        return base_url.rstrip("/")
+    from app.settings import get_settings
+
+    s = get_settings()
+    host = "127.0.0.1" if s.host in ("0.0.0.0", "::", "") else s.host
+    return f"http://{host}:{s.port}"
+
+
+def _find(session, who: str):  # type: ignore[no-untyped-def]
+    from sqlalchemy import select
+
+    from app.models import Labeller
+
+    labeller = session.scalar(select(Labeller).where(Labeller.name == who))
+    if labeller is None and who.isdigit():
+        labeller = session.get(Labeller, int(who))
+    if labeller is None:
+        fail(f"No labeller named or numbered {who!r}; see `preflab labeller list`.")
+    return labeller
+
+
+def _show_token(name: str, token: str, base_url: str | None) -> None:
+    typer.echo(f"token for {name}: {token}")
+    typer.echo(f"sign-in link:  {_base_url(base_url)}/t/{token}")
+    typer.echo("The token is shown only now (only its hash is stored).")
+
+
+@labeller_app.command("add")
+def add(
+    name: str = typer.Argument(..., help="Unique name, e.g. alice."),
+    admin: bool = typer.Option(False, "--admin", help="May use the admin API (experiments, clips, export)."),
+    base_url: str = typer.Option(None, help="Server address for the link (default http://PREFLAB_HOST:PREFLAB_PORT)."),
+) -> None:
+    """Create a labeller and print their token and sign-in link."""
+    from sqlalchemy import select
+
+    from app.auth import create_labeller
+    from app.models import Labeller
+
+    with database() as db, db.session() as s:
+        if s.scalar(select(Labeller.id).where(Labeller.name == name)) is not None:
+            fail(f"A labeller named {name!r} exists; pick another name or `preflab labeller rotate {name}`.")
+        _, token = create_labeller(s, name, role="admin" if admin else "labeller")
+    _show_token(name, token, base_url)
+
+
+@labeller_app.command("list")
+def list_() -> None:
+    """List labellers (id, name, role, active)."""
+    from sqlalchemy import select
+
+    from app.models import Labeller
+
+    with database() as db, db.read_session() as s:
+        rows = s.scalars(select(Labeller).order_by(Labeller.id)).all()
+        for l in rows:
+            typer.echo(f"{l.id:>4}  {l.name:<24} {l.role:<9} {'active' if l.active else 'inactive'}")
+        if not rows:
+            typer.echo("No labellers yet: `preflab labeller add NAME`.")
+
+
+@labeller_app.command("rotate")
+def rotate(
+    who: str = typer.Argument(..., help="Name or id."),
+    base_url: str = typer.Option(None, help="Server address for the link."),
+) -> None:
+    """Give a labeller a new token (the old one stops working)."""
+    from app.auth import rotate_token
+
+    with database() as db, db.session() as s:
+        labeller = _find(s, who)
+        token = rotate_token(s, labeller)
+        name = labeller.name
+    _show_token(name, token, base_url)
+
+
+@labeller_app.command("deactivate")
+def deactivate(who: str = typer.Argument(..., help="Name or id.")) -> None:
+    """Revoke a labeller's access (their labels stay)."""
+    with database() as db, db.session() as s:
+        labeller = _find(s, who)
+        labeller.active = False
+        name = labeller.name
+    typer.echo(f"{name} can no longer sign in (undo with `preflab labeller activate {name}`).")
+
+
+@labeller_app.command("activate")
+def activate(who: str = typer.Argument(..., help="Name or id.")) -> None:
+    """Let a deactivated labeller sign in again (with their current token)."""
+    with database() as db, db.session() as s:
+        labeller = _find(s, who)
+        labeller.active = True
+        name = labeller.name
+    typer.echo(f"{name} is active again.")

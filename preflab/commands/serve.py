@@ -1,0 +1,43 @@
+"""``preflab serve``: the labelling server (uvicorn running ``app.main:app_factory``)."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("serve")
+    def serve(
+        host: str = typer.Option(None, help="Listen address (default PREFLAB_HOST, 127.0.0.1)."),
+        port: int = typer.Option(None, help="Port (default PREFLAB_PORT, 8000)."),
+        workers: int = typer.Option(1, min=1, help="Server processes. One is plenty on SQLite."),
+        upgrade: bool = typer.Option(True, help="Apply database migrations first (safe to repeat)."),
+        log_level: str = typer.Option("info", help="uvicorn log level."),
+    ) -> None:
+        """Serve the labelling pages and the REST API (/docs) from the configured database."""
+        from app.settings import InsecureSettingsError, get_settings
+
+        settings = get_settings()
+        try:
+            settings.check_secret()
+        except InsecureSettingsError as exc:
+            typer.secho(str(exc), fg="red", err=True)
+            raise typer.Exit(2) from exc
+        if upgrade:
+            from app.db import upgrade as do_upgrade
+
+            try:
+                do_upgrade(settings.resolved_database_url)
+            except Exception as exc:  # unreachable server, bad URL: say what to check
+                typer.secho(f"Could not prepare the database: {exc}", fg="red", err=True)
+                typer.echo("Check PREFLAB_DATABASE_URL and that the database server is running.", err=True)
+                raise typer.Exit(1) from exc
+        import uvicorn
+
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        host = host or settings.host
+        port = port or settings.port
+        typer.echo(f"preflab on http://{host}:{port}  (API docs at /docs, data in {settings.data_dir})")
+        uvicorn.run(
+            "app.main:app_factory", factory=True, host=host, port=port, workers=workers, log_level=log_level
+        )

@@ -1,0 +1,145 @@
+"""Operator commands: serve, labeller, experiment, export (configured by PREFLAB_* env vars)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+from sqlalchemy import select
+from typer.testing import CliRunner
+
+from app.auth import find_labeller_by_token
+from app.models import Experiment
+from app.settings import get_settings
+from tests.app.api_support import opened
+from tests.conftest import free_port, server_env
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def cli_env(migrated_url, tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFLAB_DATABASE_URL", migrated_url)
+    monkeypatch.setenv("PREFLAB_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("PREFLAB_PORT", "8123")
+    get_settings.cache_clear()
+    yield migrated_url
+    get_settings.cache_clear()
+
+
+def preflab(*args: str):  # type: ignore[no-untyped-def]
+    from preflab.cli import app
+
+    return runner.invoke(app, list(args))
+
+
+def token_from(output: str) -> str:
+    line = next(l for l in output.splitlines() if l.startswith("token for"))
+    return line.rsplit(" ", 1)[-1]
+
+
+def test_labeller_add_list_rotate_deactivate(cli_env):
+    r = preflab("labeller", "add", "alice", "--admin")
+    assert r.exit_code == 0, r.output
+    token = token_from(r.output)
+    assert f"http://127.0.0.1:8123/t/{token}" in r.output
+    with opened(cli_env) as db, db.read_session() as s:
+        alice = find_labeller_by_token(s, token)
+        assert alice is not None and alice.role == "admin"
+    again = preflab("labeller", "add", "alice")
+    assert again.exit_code == 1 and "exists" in again.output
+    assert "alice" in preflab("labeller", "list").output
+
+    rotated = preflab("labeller", "rotate", "alice")
+    new = token_from(rotated.output)
+    assert preflab("labeller", "deactivate", "alice").exit_code == 0
+    with opened(cli_env) as db, db.read_session() as s:
+        assert find_labeller_by_token(s, token) is None  # rotated away
+        assert find_labeller_by_token(s, new) is None  # deactivated
+    assert preflab("labeller", "activate", "alice").exit_code == 0
+    with opened(cli_env) as db, db.read_session() as s:
+        assert find_labeller_by_token(s, new) is not None
+    missing = preflab("labeller", "rotate", "nobody")
+    assert missing.exit_code == 1 and "labeller list" in missing.output
+
+
+def test_experiment_create_with_config_and_list(cli_env):
+    r = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5", "--description", "Hop forward.",
+                "--config", '{"fps": 30}', "--set", "segment_seconds=1.5", "--set", "strategy=disagreement")
+    assert r.exit_code == 0, r.output
+    with opened(cli_env) as db, db.read_session() as s:
+        exp = s.scalar(select(Experiment))
+        assert exp.config == {"fps": 30, "segment_seconds": 1.5, "strategy": "disagreement"}
+        assert exp.description == "Hop forward."
+    assert "hop" in preflab("experiment", "list").output
+    bad = preflab("experiment", "create", "--name", "x", "--env", "Hopper-v5", "--config", "{fps: 30}")
+    assert bad.exit_code == 1 and "not valid JSON" in bad.output
+    dup = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5")
+    assert dup.exit_code == 1 and "exists" in dup.output
+
+
+def test_export_writes_the_same_rows_as_the_api(cli_env, tmp_path):
+    from app.assignment import next_assignments
+    from app.labelling import submit_label
+    from tests.app.api_support import add_labeller, seed
+
+    seeded = seed(cli_env, 3)
+    ann, _ = add_labeller(cli_env, "ann")
+    with opened(cli_env) as db:
+        for choice in ("left", "skip", "right"):
+            with db.session() as s:
+                a = next_assignments(s, ann, s.get(Experiment, seeded.experiment_id), 1, lease_seconds=60)[0]
+                submit_label(s, ann, a.id, choice)
+    out = tmp_path / "labels.jsonl"
+    r = preflab("export", "--format", "jsonl", "--experiment", "hopper", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(l) for l in out.read_text().splitlines()]
+    assert [x["choice"] for x in rows] == ["left", "skip", "right"]
+    later = preflab("export", "--format", "csv", "--since-id", str(rows[0]["label_id"]))
+    assert later.exit_code == 0 and len(later.output.strip().splitlines()) == 3  # header + 2 rows
+    assert preflab("export", "--format", "xml").exit_code == 1
+    unknown = preflab("export", "--experiment", "nope")
+    assert unknown.exit_code == 1 and "experiment list" in unknown.output
+
+
+def test_commands_explain_a_missing_schema(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFLAB_DATABASE_URL", f"sqlite:///{tmp_path / 'empty.db'}")
+    get_settings.cache_clear()
+    try:
+        r = preflab("labeller", "list")
+    finally:
+        get_settings.cache_clear()
+    assert r.exit_code == 1 and "preflab db upgrade" in r.output
+
+
+def test_serve_refuses_the_placeholder_secret(tmp_path):
+    env = server_env(f"sqlite:///{tmp_path / 'p.db'}", tmp_path / "data")
+    env.pop("PREFLAB_SECRET")
+    env["PREFLAB_DEV"] = "0"
+    r = subprocess.run([sys.executable, "-m", "preflab", "serve"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "PREFLAB_SECRET" in r.stderr
+
+
+def test_serve_migrates_and_answers(tmp_path):
+    port = free_port()
+    env = server_env(f"sqlite:///{tmp_path / 'p.db'}", tmp_path / "data", PREFLAB_PORT=str(port))
+    proc = subprocess.Popen([sys.executable, "-m", "preflab", "serve", "--log-level", "warning"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            assert proc.poll() is None, proc.stdout.read().decode()
+            try:
+                r = httpx.get(f"http://127.0.0.1:{port}/api/v1/me", timeout=1)
+                break
+            except httpx.HTTPError:
+                assert time.monotonic() < deadline, "preflab serve did not answer in 30 s"
+                time.sleep(0.2)
+        assert r.status_code == 401  # up, schema in place, asking for a token
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -1,0 +1,111 @@
+"""Label export: the rows, the three formats, filters and paging (app/export.py and the route)."""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import io
+import json
+
+import pytest
+from sqlalchemy import update
+
+from app.assignment import next_assignments
+from app.export import FIELDS, SCHEMA_VERSION, ExportFilter, iter_export, iter_rows
+from app.labelling import submit_label
+from app.models import Experiment, Label
+from tests.app.api_support import add_labeller, bearer, client, opened, seed
+
+
+@pytest.fixture
+def labelled(migrated_url):
+    """Two experiments; ann labels 4 pairs of the first, bob 2 of the first and 1 of the second."""
+    first = seed(migrated_url, 6, name="hop")
+    second = seed(migrated_url, 2, name="walk")
+    ann, _ = add_labeller(migrated_url, "ann")
+    bob, _ = add_labeller(migrated_url, "bob")
+    plan = [(ann, first, "left"), (ann, first, "right"), (bob, first, "equal"), (ann, first, "skip"),
+            (bob, first, "cant_tell"), (ann, first, "left"), (bob, second, "right")]
+    with opened(migrated_url) as db:
+        for lid, seeded, choice in plan:
+            with db.session() as s:
+                a = next_assignments(s, lid, s.get(Experiment, seeded.experiment_id), 1, lease_seconds=600)[0]
+                submit_label(s, lid, a.id, choice, 700)
+    return dict(url=migrated_url, first=first, second=second, ann=ann, bob=bob)
+
+
+def rows(url: str, **filt) -> list[dict]:
+    with opened(url) as db, db.read_session() as s:
+        return list(iter_rows(s, ExportFilter(**filt), batch_size=2))
+
+
+def test_rows_carry_the_contract_fields(labelled):
+    out = rows(labelled["url"])
+    assert len(out) == 7
+    assert [r["label_id"] for r in out] == sorted(r["label_id"] for r in out)
+    for r in out:
+        assert tuple(r) == FIELDS and r["schema_version"] == SCHEMA_VERSION
+        assert {r["left_clip_id"], r["right_clip_id"]} == {r["clip_a_id"], r["clip_b_id"]}
+        expected = {"left": r["left_clip_id"], "right": r["right_clip_id"]}.get(r["choice"])
+        assert r["chosen_clip_id"] == expected
+        assert r["created_at"].endswith("Z") and r["response_ms"] == 700
+    assert {r["labeller"] for r in out} == {"ann", "bob"}
+
+
+def test_filters_and_paging(labelled):
+    url, first, ann = labelled["url"], labelled["first"], labelled["ann"]
+    everything = rows(url)
+    assert len(rows(url, experiment_id=first.experiment_id)) == 6
+    assert {r["labeller_id"] for r in rows(url, labeller_id=ann)} == {ann}
+    cut = everything[2]["label_id"]
+    assert [r["label_id"] for r in rows(url, since_id=cut)] == [r["label_id"] for r in everything[3:]]
+    # offset/limit page over the filtered rows, across keyset batches (batch_size=2).
+    assert [r["label_id"] for r in rows(url, offset=1, limit=5)] == [r["label_id"] for r in everything[1:6]]
+    assert rows(url, offset=10) == []
+    assert rows(url, limit=0) == []
+    # since filters on updated_at: move one label into the future and ask for it.
+    future = dt.datetime.now(dt.timezone.utc) + dt.timedelta(hours=1)
+    with opened(url) as db, db.session() as s:
+        s.execute(update(Label).where(Label.id == cut).values(updated_at=future))
+    assert [r["label_id"] for r in rows(url, since=future - dt.timedelta(seconds=1))] == [cut]
+
+
+def test_formats_parse_back_to_the_same_rows(labelled):
+    url = labelled["url"]
+    expected = rows(url)
+    with opened(url) as db:
+        with db.read_session() as s:
+            jsonl = "".join(iter_export(s, "jsonl", ExportFilter()))
+        with db.read_session() as s:
+            as_json = "".join(iter_export(s, "json", ExportFilter()))
+        with db.read_session() as s:
+            as_csv = "".join(iter_export(s, "csv", ExportFilter()))
+    assert [json.loads(line) for line in jsonl.splitlines()] == expected
+    assert json.loads(as_json) == expected
+    parsed = list(csv.DictReader(io.StringIO(as_csv)))
+    assert [int(r["label_id"]) for r in parsed] == [r["label_id"] for r in expected]
+    assert parsed[2]["chosen_clip_id"] == ""  # equal: no chosen clip
+    assert tuple(parsed[0]) == FIELDS
+
+
+def test_export_of_nothing_is_valid_in_every_format(migrated_url):
+    with opened(migrated_url) as db:
+        for fmt, check in [("json", lambda t: json.loads(t) == []), ("jsonl", lambda t: t == ""),
+                           ("csv", lambda t: t.strip() == ",".join(FIELDS))]:
+            with db.read_session() as s:
+                assert check("".join(iter_export(s, fmt, ExportFilter()))), fmt
+
+
+def test_route_streams_with_filters(labelled, tmp_path):
+    _, admin = add_labeller(labelled["url"], "root", "admin")
+    with client(labelled["url"], tmp_path / "data") as c:
+        r = c.get("/api/v1/labels/export", params={"format": "csv", "labeller_id": labelled["bob"]}, headers=bearer(admin))
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+        assert "attachment" in r.headers["content-disposition"]
+        assert len(list(csv.DictReader(io.StringIO(r.text)))) == 3
+        r = c.get("/api/v1/labels/export", params={"format": "jsonl", "limit": 2, "offset": 1}, headers=bearer(admin))
+        assert [json.loads(x)["label_id"] for x in r.text.splitlines()] == [r_["label_id"] for r_ in rows(labelled["url"])[1:3]]
+        since = "2000-01-01T00:00:00Z"
+        assert len(c.get("/api/v1/labels/export", params={"format": "json", "since": since}, headers=bearer(admin)).json()) == 7
+        assert c.get("/api/v1/labels/export", params={"format": "xml"}, headers=bearer(admin)).status_code == 422
+        assert c.get("/api/v1/labels/export", params={"since": "2026-01-01T00:00:00"}, headers=bearer(admin)).status_code == 422

@@ -1,0 +1,257 @@
+"""End to end: the real server (uvicorn) and the real worker as separate processes on one
+database, a synthetic teacher labelling over HTTP; then the same with the worker SIGKILLed
+mid-round and restarted."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from app.db import Database
+from app.models import Clip, Comparison, Experiment, Label, Metric, Round, WorkerState
+from app.settings import Settings
+from tests.conftest import make_admin, server_env, start_server
+
+pytestmark = pytest.mark.slow
+
+TINY = {
+    "segments_per_round": 5,
+    "pairs_per_round": 6,
+    "labels_per_round": 4,
+    "min_labels": 2,
+    "max_backlog": 12,
+    "min_backlog": 3,
+    "segment_seconds": 0.4,
+    "ppo_steps_per_round": 512,
+    "n_envs": 1,
+    "value_warmup_timesteps": 256,
+    "value_rewarmup_timesteps": 0,
+    "bc_updates": 20,
+    "bc_decay_timesteps": 512,
+    "eval_episodes": 1,
+    "reward_epochs": 5,
+    "poll_seconds": 0.5,
+    "width": 160,
+    "height": 120,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_demos(tmp_path_factory) -> Path:
+    """Two short Hopper episodes of a fixed, hand-written gait (enough to exercise BC)."""
+    import gymnasium as gym
+
+    from trainer.types import Demos
+
+    env = gym.make("Hopper-v5")
+    obs_l, act_l, rew_l, term_l, ends = [], [], [], [], []
+    for ep in range(2):
+        obs, _ = env.reset(seed=ep)
+        for t in range(120):
+            action = np.clip(np.sin(0.2 * t + np.arange(3)), -1, 1).astype(np.float32)
+            nxt, r, term, trunc, _ = env.step(action)
+            obs_l.append(obs), act_l.append(action), rew_l.append(r), term_l.append(term)
+            obs = nxt
+            if term or trunc:
+                break
+        ends.append(len(obs_l))
+    env.close()
+    demos = Demos(
+        obs=np.array(obs_l, dtype=np.float32),
+        actions=np.array(act_l, dtype=np.float32),
+        rewards=np.array(rew_l, dtype=np.float32),
+        terminals=np.array(term_l),
+        episode_ends=np.array(ends),
+        meta={"env_id": "Hopper-v5", "source": "test gait"},
+    )
+    return demos.save(tmp_path_factory.mktemp("demos") / "demos.npz")
+
+
+def _setup(db_url: str, data_dir: Path, demos: Path, **overrides) -> tuple[int, str, str]:
+    """Experiment + admin + teacher labeller; returns (experiment id, admin token, teacher token)."""
+    from app.auth import create_labeller
+
+    admin = make_admin(db_url)
+    db = Database(Settings(), url=db_url)
+    with db.session() as s:
+        exp = Experiment(
+            name="hop", env_id="Hopper-v5", description="hop forward", config=dict(TINY, demos=str(demos), **overrides)
+        )
+        s.add(exp)
+        s.flush()
+        exp_id = exp.id
+        _, teacher = create_labeller(s, "oracle-teacher")
+    db.dispose()
+    return exp_id, admin, teacher
+
+
+def _start_worker(db_url: str, data_dir: Path, log: Path, *args: str) -> subprocess.Popen:
+    env = server_env(db_url, data_dir, MUJOCO_GL="egl")
+    return subprocess.Popen(
+        [sys.executable, "-m", "preflab", "worker", "--experiment", "hop", *args],
+        env=env,
+        stdout=open(log, "ab"),
+        stderr=subprocess.STDOUT,
+    )
+
+
+def _teacher_thread(base_url: str, exp_id: int, teacher_token: str, admin: str, data_dir: Path):
+    from trainer.teacher_client import TeacherClient
+
+    client = TeacherClient(
+        base_url, exp_id, labeller_token=teacher_token, admin_token=admin, teacher="oracle", data_dir=data_dir
+    )
+    stop = threading.Event()
+    thread = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.3}, daemon=True)
+    thread.start()
+    return client, stop, thread
+
+
+def _wait(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None, log: Path | None = None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if proc is not None and proc.poll() is not None and not predicate():
+            raise AssertionError(f"worker exited ({proc.returncode}) before {what}: {log.read_text()[-3000:] if log else ''}")
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}" + (f"; worker log: {log.read_text()[-3000:]}" if log else ""))
+
+
+def _counts(db: Database, exp_id: int) -> dict[str, int]:
+    with db.read_session() as s:
+        def n(model):
+            return s.scalar(select(func.count()).select_from(model).where(model.experiment_id == exp_id))
+
+        done = s.scalar(
+            select(func.count()).select_from(Round).where(Round.experiment_id == exp_id, Round.status == "done")
+        )
+        return {"clips": n(Clip), "pairs": n(Comparison), "labels": n(Label), "metrics": n(Metric), "rounds_done": done}
+
+
+def _export_ids(base_url: str, admin: str, exp_id: int) -> list[int]:
+    resp = httpx.get(
+        f"{base_url}/api/v1/labels/export",
+        params={"format": "jsonl", "experiment_id": exp_id},
+        headers={"Authorization": f"Bearer {admin}"},
+        timeout=30,
+    )
+    assert resp.status_code == 200, resp.text
+    return [json.loads(line)["label_id"] for line in resp.text.splitlines() if line.strip()]
+
+
+def _assert_no_duplicates(db: Database, exp_id: int) -> None:
+    with db.read_session() as s:
+        keys = s.scalars(select(Clip.key).where(Clip.experiment_id == exp_id)).all()
+        videos = s.scalars(select(Clip.video_path).where(Clip.experiment_id == exp_id)).all()
+        pairs = s.execute(select(Comparison.clip_a_id, Comparison.clip_b_id).where(Comparison.experiment_id == exp_id)).all()
+    assert len(keys) == len(set(keys)) and len(videos) == len(set(videos)), "duplicated clips"
+    unordered = [tuple(sorted(p)) for p in pairs]
+    assert len(unordered) == len(set(unordered)), "duplicated pairs"
+
+
+def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_demos):
+    data_dir = tmp_path / "data"
+    server = start_server(db_url, data_dir, tmp_path / "uvicorn.log")
+    exp_id, admin, teacher_token = _setup(db_url, data_dir, tiny_demos, max_rounds=2)
+    log = tmp_path / "worker.log"
+    worker = _start_worker(db_url, data_dir, log)
+    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
+    db = Database(Settings(), url=db_url)
+    try:
+        worker.wait(timeout=400)
+        assert worker.returncode == 0, log.read_text()[-3000:]
+        c = _counts(db, exp_id)
+        assert c["rounds_done"] >= 2, c
+        assert c["clips"] >= 3 * TINY["segments_per_round"], c  # rounds 0, 1, 2 each published clips
+        with db.read_session() as s:
+            names = {m.name for m in s.scalars(select(Metric).where(Metric.experiment_id == exp_id))}
+            rounds_with_return = s.scalars(
+                select(Metric.round_index).where(Metric.experiment_id == exp_id, Metric.name == "true_return_mean")
+            ).all()
+            # Every clip's MP4 was on disk before its row was visible.
+            for path in s.scalars(select(Clip.video_path).where(Clip.experiment_id == exp_id)):
+                assert (data_dir / path).stat().st_size > 1000
+            ws = s.get(WorkerState, exp_id)
+        assert {"bc_return", "true_return_mean", "reward_val_acc", "return_corr", "labels_total"} <= names
+        assert sorted(rounds_with_return) == [0, 1, 2]
+        assert ws.worker_id is None and ws.phase.startswith("finished")
+        stop.set()
+        thread.join(10)
+        acknowledged = {label["id"] for label in client.submitted}
+        assert len(acknowledged) >= 2 * TINY["labels_per_round"]
+        assert acknowledged <= set(_export_ids(server.url, admin, exp_id))
+        _assert_no_duplicates(db, exp_id)
+    finally:
+        stop.set()
+        if worker.poll() is None:
+            worker.kill()
+        server.stop()
+        db.dispose()
+
+
+def test_worker_killed_mid_round_resumes_without_loss_or_duplicates(sqlite_url, tmp_path, tiny_demos):
+    data_dir = tmp_path / "data"
+    server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
+    exp_id, admin, teacher_token = _setup(sqlite_url, data_dir, tiny_demos, max_rounds=2, ppo_steps_per_round=2048)
+    log = tmp_path / "worker.log"
+    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
+    db = Database(Settings(), url=sqlite_url)
+    state_path = data_dir / "experiments" / str(exp_id) / "state.json"
+    try:
+        worker = _start_worker(sqlite_url, data_dir, log)
+
+        def in_ppo() -> bool:
+            return state_path.exists() and json.loads(state_path.read_text()).get("stage") == "ppo"
+
+        _wait(in_ppo, 300, "the worker to reach PPO", worker, log)
+        time.sleep(1.0)
+        worker.send_signal(signal.SIGKILL)
+        worker.wait(10)
+        before = _counts(db, exp_id)
+        # The killed worker's lease is still live: a second worker must refuse ...
+        refused = subprocess.run(
+            [sys.executable, "-m", "preflab", "worker", "--experiment", "hop", "--max-seconds", "5"],
+            env=server_env(sqlite_url, data_dir),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert refused.returncode != 0 and "being trained by worker" in refused.stderr
+        # ... until the lease expires; then a restarted worker finishes the run.
+        with db.session() as s:
+            s.get(WorkerState, exp_id).lease_until = s.get(WorkerState, exp_id).heartbeat_at
+        worker = _start_worker(sqlite_url, data_dir, log)
+        worker.wait(timeout=400)
+        assert worker.returncode == 0, log.read_text()[-3000:]
+        after = _counts(db, exp_id)
+        assert after["rounds_done"] >= 2 and after["labels"] >= before["labels"]
+        stop.set()
+        thread.join(10)
+        acknowledged = {label["id"] for label in client.submitted}
+        assert acknowledged <= set(_export_ids(server.url, admin, exp_id)), "a label was lost"
+        _assert_no_duplicates(db, exp_id)
+        with db.read_session() as s:
+            per_round = s.execute(
+                select(Round.index, func.count(Clip.id)).join(Clip, Clip.round_id == Round.id).where(
+                    Round.experiment_id == exp_id
+                ).group_by(Round.index)
+            ).all()
+        assert all(n == TINY["segments_per_round"] for _, n in per_round), per_round
+    finally:
+        stop.set()
+        if worker.poll() is None:
+            worker.kill()
+        server.stop()
+        db.dispose()

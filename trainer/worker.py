@@ -1,0 +1,773 @@
+"""The trainer worker: the design's trainer loop, run against the database.
+
+Per experiment, one worker at a time (a lease in ``worker_state``) walks these stages,
+each of which writes its output atomically before the stage is marked done in
+``<data>/experiments/<id>/state.json``, so a worker killed at any point continues from
+the last complete step when started again:
+
+``bc``       clone the experiment's demos into policy 0 (skipped if it exists)
+``publish``  roll out policy r → segments (one atomic directory) → MP4 clips → clip rows
+             (idempotent by key) → comparison rows (idempotent by clip pair), ranked by
+             the ensemble's disagreement once a reward model exists
+``wait``     until ≥ ``labels_per_round`` new usable labels (or the timeout with at least
+             ``min_labels``), topping the queue up from the current clips meanwhile
+``fit``      refit the reward ensemble on every usable label up to a frozen label id
+``ppo``      PPO from policy r on the normalised learned reward → policy r+1, evaluate it
+
+Labels are read by id cursor: a poll is one indexed ``COUNT`` over ``label.id > cursor``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import shutil
+import socket
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from sqlalchemy import delete, exists, func, select, update
+from sqlalchemy.exc import IntegrityError
+
+from app.db import Database
+from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
+from trainer.labels import preference_target
+from trainer.types import Segment
+
+log = logging.getLogger("preflab.worker")
+
+USABLE = ("left", "right", "equal")
+STAGES = ("bc", "publish", "wait", "fit", "ppo")
+
+
+class WorkerLockedError(RuntimeError):
+    """Another live worker holds this experiment."""
+
+
+class LostLeaseError(RuntimeError):
+    """This worker's lease was taken over (it stalled past the lease); it must stop."""
+
+
+@dataclass
+class WorkerConfig:
+    """The experiment's trainer settings (``experiment.config`` overrides any field)."""
+
+    seed: int = 0
+    demos: str | None = None
+    """Demo file; default: the bundled demos of the env."""
+    n_demo_segments: int = 0
+    """BC on this many demo windows of ``demo_segment_len`` (0: every demo transition)."""
+    demo_segment_len: int = 60
+    bc_updates: int = 1000
+    segment_seconds: float = 1.5
+    segments_per_round: int = 24
+    pairs_per_round: int = 40
+    labels_per_pair: int = 1
+    labels_per_round: int = 30
+    """New usable labels (left/right/equal) that trigger a refit."""
+    min_labels: int = 5
+    label_timeout_s: float = 900.0
+    """After this long waiting, refit with at least ``min_labels`` new labels."""
+    max_backlog: int = 60
+    """Open pairs never exceed this: the queue is not flooded with a stale policy's pairs."""
+    min_backlog: int = 10
+    """Below this many open pairs the worker adds pairs from the current clips."""
+    query_strategy: str = "disagreement"
+    candidates_factor: int = 10
+    ensemble_size: int = 3
+    reward_epochs: int = 40
+    val_every: int = 5
+    """Every n-th label (by id) is held out for reward-model validation."""
+    ppo_steps_per_round: int = 50_000
+    n_envs: int = 4
+    value_warmup_timesteps: int = 20_000
+    value_rewarmup_timesteps: int = 2048
+    bc_coef: float = 1.0
+    bc_decay_timesteps: int = 200_000
+    max_rounds: int = 0
+    """Stop after this many PPO rounds (0: keep going)."""
+    eval_episodes: int = 5
+    width: int = 320
+    height: int = 240
+    fps: float = 30.0
+    poll_seconds: float = 2.0
+
+    @classmethod
+    def from_experiment(cls, config: dict[str, Any]) -> "WorkerConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(config) - names)
+        if unknown:
+            raise ValueError(
+                f"unknown experiment setting(s) {unknown}; valid ones: {', '.join(sorted(names))}"
+            )
+        return cls(**config)
+
+
+def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with tmp.open("w") as f:
+        json.dump(data, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def atomic_dir(final: Path, build: Callable[[Path], None]) -> Path:
+    """Build a directory under a temporary name, then rename it into place."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    try:
+        build(tmp)
+        if final.exists():  # a previous attempt finished after all: keep the complete one
+            shutil.rmtree(tmp)
+        else:
+            tmp.rename(final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+class ExperimentWorker:
+    """Runs the trainer loop of one experiment; ``run()`` until stopped or max_rounds."""
+
+    def __init__(
+        self,
+        db: Database,
+        experiment_id: int,
+        *,
+        data_dir: Path | None = None,
+        worker_id: str | None = None,
+        lease_seconds: float = 60.0,
+        heartbeat_seconds: float = 5.0,
+    ) -> None:
+        self.db = db
+        self.experiment_id = experiment_id
+        self.data_dir = Path(data_dir or db.settings.data_dir).resolve()
+        self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.lease_seconds = lease_seconds
+        self.heartbeat_seconds = heartbeat_seconds
+        with db.read_session() as s:
+            exp = s.get(Experiment, experiment_id)
+            if exp is None:
+                raise ValueError(f"no experiment with id {experiment_id}; see `preflab experiment list`")
+            self.env_id = exp.env_id
+            self.name = exp.name
+            self.config = WorkerConfig.from_experiment(dict(exp.config or {}))
+        self.root = self.data_dir / "experiments" / str(experiment_id)
+        self.state_path = self.root / "state.json"
+        self.stop_event = threading.Event()
+        self.lost_lease = threading.Event()
+        self._phase = "starting"
+        self._progress: Callable[[], float | None] = lambda: None
+        self._hb_thread: threading.Thread | None = None
+        self._renderer: Any = None
+        self._pairs_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ paths
+    def policy_dir(self, r: int) -> Path:
+        return self.root / "policies" / f"round_{r:03d}"
+
+    def reward_dir(self, r: int) -> Path:
+        return self.root / "reward" / f"round_{r:03d}"
+
+    def segments_dir(self, r: int) -> Path:
+        return self.root / "segments" / f"round_{r:03d}"
+
+    def clip_rel(self, r: int, i: int) -> str:
+        return f"clips/{self.experiment_id}/r{r:03d}_{i:03d}.mp4"
+
+    # ------------------------------------------------------------------ state
+    def load_state(self) -> dict[str, Any]:
+        if self.state_path.exists():
+            return json.loads(self.state_path.read_text())
+        return {"round": 0, "stage": "bc", "label_cursor": 0, "fit_upto": None, "wait_started": None}
+
+    def save_state(self, state: dict[str, Any]) -> None:
+        atomic_write_json(self.state_path, state)
+
+    # ------------------------------------------------------------------ lease + heartbeat
+    def acquire(self) -> None:
+        """Take the experiment's lease, or raise WorkerLockedError if a live worker holds it."""
+        import datetime as dt
+
+        for _ in range(3):
+            try:
+                with self.db.session() as s:
+                    now = utcnow()
+                    row = s.execute(
+                        select(WorkerState).where(WorkerState.experiment_id == self.experiment_id).with_for_update()
+                    ).scalar_one_or_none()
+                    if row is None:
+                        row = WorkerState(experiment_id=self.experiment_id)
+                        s.add(row)
+                    elif row.worker_id and row.worker_id != self.worker_id and row.lease_until and row.lease_until > now:
+                        raise WorkerLockedError(
+                            f"experiment {self.name!r} is being trained by worker {row.worker_id} "
+                            f"(heartbeat {row.heartbeat_at:%H:%M:%S} UTC); stop it first or wait "
+                            f"{(row.lease_until - now).total_seconds():.0f} s for its lease to expire"
+                        )
+                    row.worker_id = self.worker_id
+                    row.lease_until = now + dt.timedelta(seconds=self.lease_seconds)
+                    row.heartbeat_at = now
+                    row.phase = "starting"
+                    row.progress = None
+                return
+            except IntegrityError:  # two workers inserted the row at once: look again
+                continue
+        raise WorkerLockedError(f"could not take the lease of experiment {self.name!r}")
+
+    def heartbeat(self) -> None:
+        """Renew the lease and publish the phase; flags ``lost_lease`` if someone took it."""
+        import datetime as dt
+
+        now = utcnow()
+        try:
+            progress = self._progress()
+        except Exception:
+            progress = None
+        with self.db.session() as s:
+            res = s.execute(
+                update(WorkerState)
+                .where(WorkerState.experiment_id == self.experiment_id, WorkerState.worker_id == self.worker_id)
+                .values(
+                    heartbeat_at=now,
+                    lease_until=now + dt.timedelta(seconds=self.lease_seconds),
+                    phase=self._phase[:200],
+                    progress=progress,
+                )
+            )
+            if res.rowcount == 0:
+                self.lost_lease.set()
+
+    def release(self) -> None:
+        with self.db.session() as s:
+            s.execute(
+                update(WorkerState)
+                .where(WorkerState.experiment_id == self.experiment_id, WorkerState.worker_id == self.worker_id)
+                .values(
+                    worker_id=None,
+                    lease_until=None,
+                    phase=self._phase if self._phase.startswith("finished") else f"stopped ({self._phase})"[:200],
+                    progress=None,
+                    heartbeat_at=utcnow(),
+                )
+            )
+
+    def set_phase(self, phase: str, progress: Callable[[], float | None] | None = None) -> None:
+        self._phase = phase
+        self._progress = progress or (lambda: None)
+        log.info("[%s] %s", self.name, phase)
+        self._beat_safely()
+
+    def _beat_safely(self) -> None:
+        try:
+            self.heartbeat()
+        except Exception as exc:  # a briefly unreachable database must not kill training
+            log.warning("heartbeat failed (%s); retrying", exc)
+
+    def _heartbeat_loop(self) -> None:
+        while not self.stop_event.wait(self.heartbeat_seconds):
+            self._beat_safely()
+            if self.lost_lease.is_set():
+                return
+            try:
+                self.top_up()
+            except Exception as exc:
+                log.warning("queue top-up failed: %s", exc)
+
+    def check_lease(self) -> None:
+        if self.lost_lease.is_set():
+            raise LostLeaseError(f"worker {self.worker_id} lost the lease of experiment {self.name!r}")
+
+    # ------------------------------------------------------------------ database helpers
+    def put_metrics(self, round_index: int | None, values: dict[str, float | None], step: int | None = None) -> None:
+        """Replace this round's metrics of these names (idempotent on re-run)."""
+        clean = {k: float(v) for k, v in values.items() if v is not None and np.isfinite(v)}
+        if not clean:
+            return
+        with self.db.session() as s:
+            cond = Metric.round_index.is_(None) if round_index is None else Metric.round_index == round_index
+            s.execute(
+                delete(Metric).where(Metric.experiment_id == self.experiment_id, cond, Metric.name.in_(list(clean)))
+            )
+            s.add_all(
+                Metric(experiment_id=self.experiment_id, round_index=round_index, step=step, name=k, value=v)
+                for k, v in clean.items()
+            )
+
+    def round_row(self, r: int, checkpoint: Path | None = None, status: str | None = None) -> int:
+        with self.db.session() as s:
+            row = s.scalar(select(Round).where(Round.experiment_id == self.experiment_id, Round.index == r))
+            if row is None:
+                row = Round(experiment_id=self.experiment_id, index=r)
+                s.add(row)
+            if checkpoint is not None:
+                row.checkpoint_path = str(checkpoint.relative_to(self.data_dir))
+            if status is not None:
+                row.status = status
+                if status == "done":
+                    row.finished_at = utcnow()
+            s.flush()
+            return row.id
+
+    def open_pairs(self, s: Any) -> int:
+        """Pairs still wanting labels (what a labeller could be given)."""
+        return int(
+            s.scalar(
+                select(func.count())
+                .select_from(Comparison)
+                .where(Comparison.experiment_id == self.experiment_id, Comparison.labels_done < Comparison.labels_wanted)
+            )
+            or 0
+        )
+
+    def usable_labels_after(self, cursor: int) -> tuple[int, int]:
+        """(count of usable labels with id > cursor, max label id) for this experiment."""
+        with self.db.read_session() as s:
+            n = s.scalar(
+                select(func.count())
+                .select_from(Label)
+                .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.choice.in_(USABLE))
+            )
+            top = s.scalar(select(func.max(Label.id)).where(Label.experiment_id == self.experiment_id))
+        return int(n or 0), int(top or 0)
+
+    def insert_comparisons(self, round_id: int, pairs: list[tuple[int, int, float]]) -> int:
+        """Insert (clip_a, clip_b, priority) pairs not already present; returns how many were new."""
+        if not pairs:
+            return 0
+        cfg = self.config
+        ids = sorted({p[0] for p in pairs} | {p[1] for p in pairs})
+        with self.db.session() as s:
+            existing = set(
+                s.execute(
+                    select(Comparison.clip_a_id, Comparison.clip_b_id).where(
+                        Comparison.experiment_id == self.experiment_id,
+                        Comparison.clip_a_id.in_(ids),
+                        Comparison.clip_b_id.in_(ids),
+                    )
+                ).tuples()
+            )
+            new = [
+                Comparison(
+                    experiment_id=self.experiment_id,
+                    clip_a_id=a,
+                    clip_b_id=b,
+                    round_id=round_id,
+                    priority=float(priority),
+                    labels_wanted=cfg.labels_per_pair,
+                )
+                for a, b, priority in pairs
+                if (a, b) not in existing and (b, a) not in existing
+            ]
+            s.add_all(new)
+        return len(new)
+
+    # ------------------------------------------------------------------ stages
+    def stage_bc(self, state: dict[str, Any]) -> None:
+        from trainer.bc import BCConfig, clone
+        from trainer.demos import bundled_demos_path, slice_demos
+        from trainer.ppo import PPOConfig
+        from trainer.run import evaluate_bundle
+        from trainer.types import Demos
+
+        cfg = self.config
+        out = self.policy_dir(0)
+        demos_path = Path(cfg.demos) if cfg.demos else bundled_demos_path(self.env_id)
+        demos = Demos.load(demos_path)
+        if not out.exists():
+            self.set_phase("behavioural cloning from demos")
+            bc_demos = demos
+            if cfg.n_demo_segments > 0:
+                bc_demos = slice_demos(demos, cfg.n_demo_segments, cfg.demo_segment_len, seed=cfg.seed)
+
+            def build(tmp: Path) -> None:
+                bundle, _ = clone(
+                    bc_demos,
+                    self.env_id,
+                    tmp,
+                    seed=cfg.seed,
+                    config=BCConfig(n_updates=cfg.bc_updates),
+                    ppo_config=PPOConfig(n_envs=cfg.n_envs),
+                )
+                bc_demos.save(tmp / "bc_demos.npz")
+                bundle.close()
+
+            atomic_dir(out, build)
+        self.set_phase("evaluating the BC policy")
+        from trainer.ppo import load_bundle
+
+        bundle = load_bundle(out, self.env_id, seed=cfg.seed)
+        mean, std = evaluate_bundle(bundle, self.env_id, cfg.eval_episodes, seed=10_000)
+        bundle.close()
+        expert = demos.meta.get("expert_return")
+        if expert is None and not np.isnan(demos.rewards).any():
+            expert = float(np.mean(demos.episode_returns()))
+        self.put_metrics(None, {"bc_return": mean, "expert_return": expert})
+        self.put_metrics(0, {"true_return_mean": mean, "true_return_std": std, "env_steps": 0})
+        self.round_row(0, checkpoint=out)
+        state.update(stage="publish", round=0)
+
+    def _renderer_for(self) -> Any:
+        if self._renderer is None:
+            from trainer.render import Renderer
+
+            self._renderer = Renderer(self.env_id, width=self.config.width, height=self.config.height)
+        return self._renderer
+
+    def stage_publish(self, state: dict[str, Any]) -> None:
+        from trainer.envs import segment_steps
+        from trainer.ppo import load_bundle
+        from trainer.rollout import collect_segments
+
+        cfg = self.config
+        r = int(state["round"])
+        seg_dir = self.segments_dir(r)
+        if not seg_dir.exists():
+            self.set_phase(f"round {r}: rolling out policy {r}")
+            bundle = load_bundle(self.policy_dir(r), self.env_id, seed=cfg.seed + r)
+            segs = collect_segments(
+                bundle.model,
+                self.env_id,
+                cfg.segments_per_round,
+                seed=int(np.random.default_rng([cfg.seed, r, 7]).integers(2**31 - 1)),
+                obs_normalizer=bundle.vecnorm,
+                deterministic=False,
+                seg_len=segment_steps(self.env_id, cfg.segment_seconds),
+                horizon=bundle.config.horizon,
+                meta={"round": r, "checkpoint": f"round_{r:03d}"},
+            )
+            bundle.close()
+
+            def build(tmp: Path) -> None:
+                tmp.mkdir(parents=True)
+                for i, seg in enumerate(segs):
+                    seg.save(tmp / f"r{r:03d}_{i:03d}.npz")
+
+            atomic_dir(seg_dir, build)
+        files = sorted(seg_dir.glob("*.npz"))
+        segments = [Segment.load(p) for p in files]
+        renderer = self._renderer_for()
+        done = [0]
+        self.set_phase(f"round {r}: rendering {len(files)} clips", lambda: done[0] / max(1, len(files)))
+        for i, seg in enumerate(segments):
+            out = self.data_dir / self.clip_rel(r, i)
+            if not out.exists():
+                out.parent.mkdir(parents=True, exist_ok=True)
+                renderer.render_segment(seg, out, fps=cfg.fps)
+            done[0] = i + 1
+            self.check_lease()
+        round_id = self.round_row(r, checkpoint=self.policy_dir(r))
+        clip_ids = self.insert_clips(r, round_id, files, segments)
+        self.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round)
+        state.update(stage="wait", label_cursor=state.get("label_cursor", 0), wait_started=time.time())
+
+    def insert_clips(self, r: int, round_id: int, files: list[Path], segments: list[Segment]) -> list[int]:
+        keys = [f"r{r:03d}_{i:03d}" for i in range(len(files))]
+        with self.db.session() as s:
+            have = dict(
+                s.execute(
+                    select(Clip.key, Clip.id).where(Clip.experiment_id == self.experiment_id, Clip.key.in_(keys))
+                ).all()
+            )
+            for i, (path, seg) in enumerate(zip(files, segments)):
+                if keys[i] in have:
+                    continue
+                clip = Clip(
+                    experiment_id=self.experiment_id,
+                    round_id=round_id,
+                    key=keys[i],
+                    video_path=self.clip_rel(r, i),
+                    segment_path=str(path.relative_to(self.data_dir)),
+                    n_steps=seg.n_steps,
+                    fps=self.config.fps,
+                    true_return=seg.true_return,
+                    info={"round": r, "checkpoint": f"round_{r:03d}", "start": seg.meta.get("start")},
+                )
+                s.add(clip)
+                s.flush()
+                have[keys[i]] = clip.id
+        return [have[k] for k in keys]
+
+    def publish_pairs(
+        self, r: int, round_id: int, clip_ids: list[int], segments: list[Segment], n_pairs: int
+    ) -> int:
+        """Choose up to ``n_pairs`` new pairs among this round's clips and insert them."""
+        with self._pairs_lock:  # the heartbeat thread tops up too
+            return self._publish_pairs(r, round_id, clip_ids, segments, n_pairs)
+
+    def _publish_pairs(
+        self, r: int, round_id: int, clip_ids: list[int], segments: list[Segment], n_pairs: int
+    ) -> int:
+        from trainer.reward_model import RewardModel, pair_disagreement, select_pairs
+
+        cfg = self.config
+        with self.db.session() as s:
+            # Pairs of earlier rounds that nobody has started are a stale policy's: retire them.
+            stale = select(Comparison.id).where(
+                Comparison.experiment_id == self.experiment_id,
+                Comparison.round_id != round_id,
+                Comparison.labels_done == 0,
+                ~exists().where(Assignment.comparison_id == Comparison.id),
+                ~exists().where(Label.comparison_id == Comparison.id),
+            )
+            s.execute(delete(Comparison).where(Comparison.id.in_(stale)))
+            room = cfg.max_backlog - self.open_pairs(s)
+            index = {cid: i for i, cid in enumerate(clip_ids)}
+            taken = {
+                (index[a], index[b])
+                for a, b in s.execute(
+                    select(Comparison.clip_a_id, Comparison.clip_b_id).where(Comparison.round_id == round_id)
+                )
+                if a in index and b in index
+            }
+        n = min(n_pairs, room)
+        if n <= 0:
+            return 0
+        model = None
+        if r > 0 and (self.reward_dir(r - 1) / "reward_model.json").exists():
+            model = RewardModel.load(self.reward_dir(r - 1))
+        rng = np.random.default_rng([cfg.seed, r, len(taken)])
+        strategy = cfg.query_strategy if model is not None else "uniform"
+        pairs = select_pairs(
+            model, segments, n, rng=rng, candidates_factor=cfg.candidates_factor, strategy=strategy, exclude=taken
+        )
+        prio = pair_disagreement(model, segments, pairs) if model is not None else np.zeros(len(pairs))
+        # Newer rounds first; within a round, most-disagreed first.
+        rows = [(clip_ids[i], clip_ids[j], r * 10.0 + float(p)) for (i, j), p in zip(pairs, prio)]
+        return self.insert_comparisons(round_id, rows)
+
+    def top_up(self) -> int:
+        """Keep labellers busy while the worker trains: add pairs from the newest clips."""
+        state = self.load_state()
+        r = int(state.get("round", 0))
+        seg_dir = self.segments_dir(r)
+        if state.get("stage") in ("bc", "publish") or not seg_dir.exists():
+            return 0
+        with self.db.read_session() as s:
+            if self.open_pairs(s) >= self.config.min_backlog:
+                return 0
+            round_id = s.scalar(select(Round.id).where(Round.experiment_id == self.experiment_id, Round.index == r))
+            clips = s.execute(
+                select(Clip.id, Clip.segment_path)
+                .where(Clip.experiment_id == self.experiment_id, Clip.round_id == round_id)
+                .order_by(Clip.key)
+            ).all()
+        if round_id is None or len(clips) < 2:
+            return 0
+        segments = [Segment.load(self.data_dir / p) for _, p in clips]
+        added = self.publish_pairs(r, round_id, [c for c, _ in clips], segments, self.config.min_backlog)
+        if added:
+            log.info("[%s] topped the queue up with %d pairs", self.name, added)
+        return added
+
+    def stage_wait(self, state: dict[str, Any]) -> bool:
+        """True when enough new labels arrived (the fit cursor is then frozen in state)."""
+        cfg = self.config
+        cursor = int(state.get("label_cursor", 0))
+        n_new, top = self.usable_labels_after(cursor)
+        waited = time.time() - float(state.get("wait_started") or time.time())
+        r = int(state["round"])
+        self.set_phase(
+            f"round {r}: waiting for labels ({n_new}/{cfg.labels_per_round})",
+            lambda: min(1.0, n_new / max(1, cfg.labels_per_round)),
+        )
+        if n_new >= cfg.labels_per_round or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
+            state.update(stage="fit", fit_upto=top)
+            return True
+        return False
+
+    def load_preferences(self, upto: int) -> tuple[list[Segment], list[tuple[int, int, float]], list[bool], int]:
+        """Every usable label with id ≤ upto → (segments, prefs over their indices, val mask, n labels)."""
+        cfg = self.config
+        with self.db.read_session() as s:
+            rows = s.execute(
+                select(Label.id, Label.left_clip_id, Label.right_clip_id, Label.choice)
+                .where(Label.experiment_id == self.experiment_id, Label.id <= upto, Label.choice.in_(USABLE))
+                .order_by(Label.id)
+            ).all()
+            clip_ids = {c for row in rows for c in (row[1], row[2])}
+            paths = dict(s.execute(select(Clip.id, Clip.segment_path).where(Clip.id.in_(clip_ids))).all())
+        index: dict[int, int] = {}
+        segments: list[Segment] = []
+        prefs: list[tuple[int, int, float]] = []
+        val: list[bool] = []
+        for label_id, left, right, choice in rows:
+            for cid in (left, right):
+                if cid not in index:
+                    if not paths.get(cid):
+                        break
+                    index[cid] = len(segments)
+                    segments.append(Segment.load(self.data_dir / paths[cid]))
+            if left not in index or right not in index:
+                continue  # a clip without a segment file (inserted by hand): cannot train on it
+            target = preference_target(choice, index[left], index[right])
+            if target is not None:
+                prefs.append(target)
+                val.append(cfg.val_every > 0 and label_id % cfg.val_every == 0)
+        return segments, prefs, val, len(rows)
+
+    def stage_fit(self, state: dict[str, Any]) -> None:
+        from trainer.reward_model import RewardModel, return_correlation
+        from trainer.run import fit_reward
+
+        cfg = self.config
+        r = int(state["round"])
+        upto = int(state["fit_upto"])
+        out = self.reward_dir(r)
+        if not out.exists():
+            self.set_phase(f"round {r}: fitting the reward model")
+            segments, prefs, val, n_labels = self.load_preferences(upto)
+            if not prefs:
+                raise RuntimeError("no usable labels to fit on; this should not happen after the wait stage")
+            prev = RewardModel.load(self.reward_dir(r - 1)) if r > 0 and self.reward_dir(r - 1).exists() else None
+            recent = [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
+            model, report = fit_reward(
+                prev,
+                segments,
+                prefs,
+                rng=np.random.default_rng([cfg.seed, r, 11]),
+                val_mask=val if any(val) and not all(val) else None,
+                recent_segments=recent,
+                ensemble_size=cfg.ensemble_size,
+                epochs=cfg.reward_epochs,
+                round_index=r,
+                seed=cfg.seed,
+            )
+
+            def build(tmp: Path) -> None:
+                model.save(tmp)
+                atomic_write_json(
+                    tmp / "fit.json",
+                    {"labels_upto": upto, "n_labels": n_labels, "n_prefs": len(prefs), "val_acc": report.val_acc},
+                )
+
+            atomic_dir(out, build)
+            self.put_metrics(
+                r,
+                {
+                    "reward_val_acc": report.val_acc,
+                    "reward_val_loss": report.val_loss,
+                    "reward_train_loss": report.train_loss,
+                    "return_corr": return_correlation(model, recent),
+                    "labels_total": float(n_labels),
+                    "usable_labels": float(len(prefs)),
+                },
+            )
+        state.update(stage="ppo", label_cursor=upto)
+
+    def stage_ppo(self, state: dict[str, Any]) -> None:
+        from trainer.ppo import finetune, load_bundle
+        from trainer.reward_model import RewardModel
+        from trainer.run import evaluate_bundle
+        from trainer.types import Demos
+
+        cfg = self.config
+        r = int(state["round"])
+        out = self.policy_dir(r + 1)
+        if not out.exists():
+            reward = RewardModel.load(self.reward_dir(r))
+            bundle = load_bundle(self.policy_dir(r), self.env_id, seed=cfg.seed + r + 1)
+            start = int(bundle.model.num_timesteps)
+            steps = cfg.ppo_steps_per_round
+            self.set_phase(
+                f"PPO round {r + 1}", lambda: min(1.0, (bundle.model.num_timesteps - start) / max(1, steps))
+            )
+            bc_path = self.policy_dir(0) / "bc_demos.npz"
+            bc = Demos.load(bc_path) if bc_path.exists() and cfg.bc_coef > 0 else None
+            finetune(
+                bundle,
+                reward,
+                self.env_id,
+                steps,
+                seed=cfg.seed + r + 1,
+                value_warmup_timesteps=cfg.value_warmup_timesteps if r == 0 else cfg.value_rewarmup_timesteps,
+                bc_obs=None if bc is None else bc.obs,
+                bc_actions=None if bc is None else bc.actions,
+                bc_coef=cfg.bc_coef if bc is not None else 0.0,
+                bc_decay_timesteps=cfg.bc_decay_timesteps,
+            )
+            self.check_lease()
+            atomic_dir(out, lambda tmp: (bundle.save(tmp), None)[1])
+            bundle.close()
+        self.set_phase(f"round {r + 1}: evaluating the new policy")
+        bundle = load_bundle(out, self.env_id, seed=cfg.seed + r + 1)
+        mean, std = evaluate_bundle(bundle, self.env_id, cfg.eval_episodes, seed=10_000 + r + 1)
+        steps_done = int(bundle.model.num_timesteps)
+        bundle.close()
+        self.put_metrics(r + 1, {"true_return_mean": mean, "true_return_std": std, "env_steps": float(steps_done)})
+        self.round_row(r, status="done")
+        self.round_row(r + 1, checkpoint=out)
+        state.update(stage="publish", round=r + 1, fit_upto=None)
+
+    # ------------------------------------------------------------------ the loop
+    def step(self) -> bool:
+        """Do one stage (or one poll of the wait stage); False when the run is finished."""
+        self.check_lease()
+        state = self.load_state()
+        stage = state.get("stage", "bc")
+        cfg = self.config
+        # The last policy's clips are still published (operators want to see it), but the
+        # worker does not wait for labels it will never train on.
+        if cfg.max_rounds and int(state.get("round", 0)) >= cfg.max_rounds and stage == "wait":
+            self.set_phase(f"finished: {cfg.max_rounds} rounds done")
+            return False
+        if stage == "bc":
+            self.stage_bc(state)
+        elif stage == "publish":
+            self.stage_publish(state)
+        elif stage == "wait":
+            if not self.stage_wait(state):
+                self.stop_event.wait(cfg.poll_seconds)
+                return True
+        elif stage == "fit":
+            self.stage_fit(state)
+        elif stage == "ppo":
+            self.stage_ppo(state)
+        else:
+            raise RuntimeError(f"{self.state_path} names an unknown stage {stage!r}")
+        self.save_state(state)
+        return True
+
+    def run(self, max_seconds: float | None = None) -> None:
+        """Hold the lease and loop until stopped, finished, or ``max_seconds`` pass."""
+        import torch
+
+        torch.set_num_threads(1)
+        random.seed(self.config.seed)
+        self.acquire()
+        self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+        self._hb_thread.start()
+        deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        try:
+            while not self.stop_event.is_set():
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+                if not self.step():
+                    break
+        finally:
+            self.stop_event.set()
+            if self._hb_thread is not None:
+                self._hb_thread.join(timeout=10)
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
+            if not self.lost_lease.is_set():
+                self.release()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+def default_worker_config(**overrides: Any) -> dict[str, Any]:
+    """The full settings dict an experiment starts with (what `experiment create` stores)."""
+    return asdict(WorkerConfig(**overrides))
