@@ -63,6 +63,7 @@ const stats = {
 window.preflabStats = stats;
 
 let current = null;     // PairPlayer on screen
+let previous = null;    // the PairPlayer answered last, kept loaded for undo
 let ahead = [];         // PairPlayers loaded and waiting, in queue order
 let history = [];       // [{ref, assignment, choice}] answers this tab can undo
 // Comparisons answered in this tab (and not undone). A queue reply that left the server
@@ -161,7 +162,10 @@ function schedulePoll() {
 /** Put the next loaded pair on screen; t0 is the keypress that asked for it. */
 function showNext(t0, kind = "answer") {
   if (current) {
-    current.dispose();
+    // Keep the pair just answered loaded (hidden): undo then shows it without a reload.
+    if (previous) previous.dispose();
+    previous = current;
+    previous.stop();
     current = null;
   }
   const next = ahead.shift();
@@ -277,7 +281,15 @@ function undo() {
   // Same clips, same sides. If the answer reached the server, the server hands the pair
   // back on DELETE (possibly under a new assignment id): the next answer goes there.
   const restored = { ...last.assignment, restoreOf: how === "queued" ? last.ref : last.assignment.restoreOf || null };
-  ahead.unshift(makePlayer(restored));
+  let player;
+  if (previous && previous.assignment.comparison_id === restored.comparison_id) {
+    player = previous;
+    player.assignment = restored;
+    previous = null;
+  } else {
+    player = makePlayer(restored);
+  }
+  ahead.unshift(player);
   showNext(performance.now(), "undo");
   notice(`Undone: ${CHOICE_TEXT[last.choice]}. Answer this pair again.`);
 }

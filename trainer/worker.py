@@ -30,6 +30,8 @@ import time
 import uuid
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, Callable
 
 import numpy as np
@@ -171,6 +173,7 @@ class ExperimentWorker:
         self._hb_thread: threading.Thread | None = None
         self._renderer: Any = None
         self._pairs_lock = threading.Lock()
+        self.timings: dict[tuple[int, str], float] = {}
 
     # ------------------------------------------------------------------ paths
     def policy_dir(self, r: int) -> Path:
@@ -283,6 +286,20 @@ class ExperimentWorker:
                 self.top_up()
             except Exception as exc:
                 log.warning("queue top-up failed: %s", exc)
+
+    @contextmanager
+    def timed(self, round_index: int, name: str) -> Iterator[None]:
+        """Record this block's wall time as the round's ``seconds_<name>`` metric (summed)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            key = (round_index, name)
+            self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+            try:
+                self.put_metrics(round_index, {f"seconds_{name}": self.timings[key]})
+            except Exception as exc:  # timing is best effort; never fail a stage over it
+                log.warning("could not record timing %s: %s", name, exc)
 
     def check_lease(self) -> None:
         if self.lost_lease.is_set():
@@ -425,28 +442,13 @@ class ExperimentWorker:
         return self._renderer
 
     def stage_publish(self, state: dict[str, Any]) -> None:
-        from trainer.envs import segment_steps
-        from trainer.ppo import load_bundle
-        from trainer.rollout import collect_segments
-
         cfg = self.config
         r = int(state["round"])
         seg_dir = self.segments_dir(r)
         if not seg_dir.exists():
             self.set_phase(f"round {r}: rolling out policy {r}")
-            bundle = load_bundle(self.policy_dir(r), self.env_id, seed=cfg.seed + r)
-            segs = collect_segments(
-                bundle.model,
-                self.env_id,
-                cfg.segments_per_round,
-                seed=int(np.random.default_rng([cfg.seed, r, 7]).integers(2**31 - 1)),
-                obs_normalizer=bundle.vecnorm,
-                deterministic=False,
-                seg_len=segment_steps(self.env_id, cfg.segment_seconds),
-                horizon=bundle.config.horizon,
-                meta={"round": r, "checkpoint": f"round_{r:03d}"},
-            )
-            bundle.close()
+            with self.timed(r, "rollout"):
+                segs = self._rollout(r)
 
             def build(tmp: Path) -> None:
                 tmp.mkdir(parents=True)
@@ -459,17 +461,42 @@ class ExperimentWorker:
         renderer = self._renderer_for()
         done = [0]
         self.set_phase(f"round {r}: rendering {len(files)} clips", lambda: done[0] / max(1, len(files)))
-        for i, seg in enumerate(segments):
-            out = self.data_dir / self.clip_rel(r, i)
-            if not out.exists():
-                out.parent.mkdir(parents=True, exist_ok=True)
-                renderer.render_segment(seg, out, fps=cfg.fps)
-            done[0] = i + 1
-            self.check_lease()
-        round_id = self.round_row(r, checkpoint=self.policy_dir(r))
-        clip_ids = self.insert_clips(r, round_id, files, segments)
-        self.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round)
+        with self.timed(r, "render"):
+            for i, seg in enumerate(segments):
+                out = self.data_dir / self.clip_rel(r, i)
+                if not out.exists():
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                    renderer.render_segment(seg, out, fps=cfg.fps)
+                done[0] = i + 1
+                self.check_lease()
+        with self.timed(r, "database"):
+            round_id = self.round_row(r, checkpoint=self.policy_dir(r))
+            clip_ids = self.insert_clips(r, round_id, files, segments)
+        with self.timed(r, "query_selection"):
+            self.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round)
         state.update(stage="wait", label_cursor=state.get("label_cursor", 0), wait_started=time.time())
+
+    def _rollout(self, r: int) -> list[Segment]:
+        from trainer.envs import segment_steps
+        from trainer.ppo import load_bundle
+        from trainer.rollout import collect_segments
+
+        cfg = self.config
+        bundle = load_bundle(self.policy_dir(r), self.env_id, seed=cfg.seed + r)
+        try:
+            return collect_segments(
+                bundle.model,
+                self.env_id,
+                cfg.segments_per_round,
+                seed=int(np.random.default_rng([cfg.seed, r, 7]).integers(2**31 - 1)),
+                obs_normalizer=bundle.vecnorm,
+                deterministic=False,
+                seg_len=segment_steps(self.env_id, cfg.segment_seconds),
+                horizon=bundle.config.horizon,
+                meta={"round": r, "checkpoint": f"round_{r:03d}"},
+            )
+        finally:
+            bundle.close()
 
     def insert_clips(self, r: int, round_id: int, files: list[Path], segments: list[Segment]) -> list[int]:
         keys = [f"r{r:03d}_{i:03d}" for i in range(len(files))]
@@ -582,6 +609,7 @@ class ExperimentWorker:
             lambda: min(1.0, n_new / max(1, cfg.labels_per_round)),
         )
         if n_new >= cfg.labels_per_round or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
+            self.put_metrics(r, {"seconds_wait": waited})
             state.update(stage="fit", fit_upto=top)
             return True
         return False
@@ -631,6 +659,7 @@ class ExperimentWorker:
                 raise RuntimeError("no usable labels to fit on; this should not happen after the wait stage")
             prev = RewardModel.load(self.reward_dir(r - 1)) if r > 0 and self.reward_dir(r - 1).exists() else None
             recent = [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
+            t0 = time.perf_counter()
             model, report = fit_reward(
                 prev,
                 segments,
@@ -652,9 +681,15 @@ class ExperimentWorker:
                 )
 
             atomic_dir(out, build)
+            fit_seconds = time.perf_counter() - t0
+            with self.db.read_session() as s:
+                newest = s.scalar(select(Label.created_at).where(Label.id == upto))
             self.put_metrics(
                 r,
                 {
+                    "seconds_fit": fit_seconds,
+                    # From the label that completed the round landing to a model trained on it.
+                    "label_to_model_s": (utcnow() - newest).total_seconds() if newest else None,
                     "reward_val_acc": report.val_acc,
                     "reward_val_loss": report.val_loss,
                     "reward_train_loss": report.train_loss,
@@ -684,6 +719,7 @@ class ExperimentWorker:
             )
             bc_path = self.policy_dir(0) / "bc_demos.npz"
             bc = Demos.load(bc_path) if bc_path.exists() and cfg.bc_coef > 0 else None
+            t0 = time.perf_counter()
             finetune(
                 bundle,
                 reward,
@@ -696,12 +732,14 @@ class ExperimentWorker:
                 bc_coef=cfg.bc_coef if bc is not None else 0.0,
                 bc_decay_timesteps=cfg.bc_decay_timesteps,
             )
+            self.put_metrics(r, {"seconds_ppo": time.perf_counter() - t0})
             self.check_lease()
             atomic_dir(out, lambda tmp: (bundle.save(tmp), None)[1])
             bundle.close()
         self.set_phase(f"round {r + 1}: evaluating the new policy")
         bundle = load_bundle(out, self.env_id, seed=cfg.seed + r + 1)
-        mean, std = evaluate_bundle(bundle, self.env_id, cfg.eval_episodes, seed=10_000 + r + 1)
+        with self.timed(r, "evaluate"):
+            mean, std = evaluate_bundle(bundle, self.env_id, cfg.eval_episodes, seed=10_000 + r + 1)
         steps_done = int(bundle.model.num_timesteps)
         bundle.close()
         self.put_metrics(r + 1, {"true_return_mean": mean, "true_return_std": std, "env_steps": float(steps_done)})

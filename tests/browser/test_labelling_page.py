@@ -106,6 +106,26 @@ def test_label_with_keyboard_undo_and_the_database_holds_what_was_shown(
     page.screenshot(path=str(artifacts / "labelling-page-narrow.png"), full_page=True)
     page.set_viewport_size({"width": 1280, "height": 800})
 
+    # Space pauses both clips together and plays them again; R replays from the start.
+    page.keyboard.press(" ")
+    page.wait_for_function("() => { const s = window.preflabSnapshot(); return s.left.paused && s.right.paused; }")
+    assert page.locator("#btn-toggle .btn-label").inner_text() == "Play"
+    paused = page.evaluate("() => window.preflabSnapshot()")
+    page.wait_for_timeout(300)
+    assert page.evaluate("() => window.preflabSnapshot()")["left"]["currentTime"] == paused["left"]["currentTime"]
+    page.keyboard.press(" ")
+    page.wait_for_function("() => { const s = window.preflabSnapshot(); return !s.left.paused && !s.right.paused; }")
+    page.wait_for_function("() => { const t = window.preflabSnapshot().left.currentTime; return t > 0.6 && t < 1.0; }")
+    page.keyboard.press("r")
+    page.wait_for_timeout(100)
+    replayed = page.evaluate("() => window.preflabSnapshot()")  # without the replay: >= 0.7 s
+    assert replayed["left"]["currentTime"] < 0.4 and replayed["right"]["currentTime"] < 0.4, replayed
+    # ? shows the key map; Esc closes it.
+    page.keyboard.press("?")
+    assert page.locator("#help").is_visible() and "Undo the last answer" in page.locator("#help").inner_text()
+    page.keyboard.press("Escape")
+    page.wait_for_selector("#help", state="hidden")
+
     shown: dict[int, dict] = {}  # comparison id -> snapshot when answered
     page.keyboard.press("ArrowRight")
     second = wait_new_pair(page, first["comparisonId"])

@@ -1,0 +1,108 @@
+"""How fast does a label reach the reward model, and where does the worker's time go?
+
+Runs the real server and the real worker (separate processes) on a fresh SQLite database
+with the product's default round settings and the bundled Hopper demos, while an oracle
+teacher labels over HTTP as fast as pairs appear. After ``--rounds`` PPO rounds it prints,
+per round, the seconds from the label that completed the round to the refitted reward
+model (``label_to_model_s``), and the share of worker wall time per stage.
+
+    .venv/bin/python benchmarks/bench_worker.py --rounds 2 [--set ppo_steps_per_round=50000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--set", action="append", default=[], help="experiment setting key=value")
+    parser.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
+    args = parser.parse_args()
+
+    import subprocess
+
+    from sqlalchemy import select
+
+    from app.auth import create_labeller
+    from app.db import Database
+    from app.models import Experiment, Metric
+    from app.settings import Settings
+    from tests.conftest import server_env, start_server
+    from trainer.teacher_client import TeacherClient
+
+    overrides = {}
+    for item in args.set:
+        k, _, v = item.partition("=")
+        overrides[k] = json.loads(v)
+    tmp = Path(tempfile.mkdtemp(prefix="preflab-bench-worker-"))
+    url = f"sqlite:///{tmp / 'preflab.db'}"
+    data = tmp / "data"
+    server = start_server(url, data, tmp / "uvicorn.log")
+    db = Database(Settings(), url=url)
+    with db.session() as s:
+        exp = Experiment(name="hopper", env_id="Hopper-v5", description="hop", config=dict(max_rounds=args.rounds, **overrides))
+        s.add(exp)
+        s.flush()
+        exp_id = exp.id
+        _, admin = create_labeller(s, "admin", role="admin")
+        _, teacher = create_labeller(s, "oracle")
+    started = time.perf_counter()
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "preflab", "worker", "--experiment", "hopper"],
+        env=server_env(url, data),
+        stdout=open(tmp / "worker.log", "wb"),
+        stderr=subprocess.STDOUT,
+    )
+    client = TeacherClient(server.url, exp_id, labeller_token=teacher, admin_token=admin, data_dir=data)
+    stop = threading.Event()
+    thread = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.2}, daemon=True)
+    thread.start()
+    try:
+        worker.wait()
+    finally:
+        stop.set()
+        thread.join(10)
+        server.stop()
+    wall = time.perf_counter() - started
+    if worker.returncode != 0:
+        print((tmp / "worker.log").read_text()[-3000:])
+        raise SystemExit(f"worker failed ({worker.returncode}); logs in {tmp}")
+    with db.read_session() as s:
+        rows = s.execute(select(Metric.round_index, Metric.name, Metric.value).where(Metric.experiment_id == exp_id)).all()
+    db.dispose()
+    per_round: dict[int, dict[str, float]] = {}
+    for r, name, value in rows:
+        per_round.setdefault(r if r is not None else -1, {})[name] = value
+    stages = ["rollout", "render", "database", "query_selection", "fit", "ppo", "evaluate"]
+    totals = {k: sum(m.get(f"seconds_{k}", 0.0) for m in per_round.values()) for k in stages}
+    busy = sum(totals.values())
+    waits = sum(m.get("seconds_wait", 0.0) for m in per_round.values())
+    print(f"worker wall time {wall:.0f} s for {args.rounds} rounds; {client.submitted.__len__()} labels")
+    print("round  label_to_model_s  fit_s   ppo_s  render_s  labels")
+    for r in sorted(k for k in per_round if k >= 0):
+        m = per_round[r]
+        print(
+            f"{r:>5}  {m.get('label_to_model_s', float('nan')):>16.1f}  {m.get('seconds_fit', float('nan')):>5.1f}  "
+            f"{m.get('seconds_ppo', float('nan')):>6.1f}  {m.get('seconds_render', float('nan')):>8.1f}  "
+            f"{m.get('labels_total', float('nan')):>6.0f}"
+        )
+    print("share of busy worker time (excluding waiting for labels, %.0f s):" % waits)
+    for k in stages:
+        print(f"  {k:<16} {totals[k]:8.1f} s  {100 * totals[k] / busy:5.1f} %")
+    if args.out:
+        args.out.write_text(json.dumps({"wall_s": wall, "per_round": per_round, "totals": totals, "wait_s": waits}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
