@@ -39,11 +39,12 @@ from __future__ import annotations
 import datetime as dt
 import random
 from collections.abc import Sequence
+from functools import cache
 
-from sqlalchemy import and_, exists, func, select
+from sqlalchemy import Integer, and_, bindparam, exists, func, select
 from sqlalchemy.orm import Session, aliased
 
-from app.models import Assignment, Comparison, Experiment, Label, utcnow
+from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
 
 MAX_QUEUE = 5
 # How many times to retry the claim when a PostgreSQL re-check finds a candidate taken.
@@ -51,38 +52,88 @@ _CLAIM_ATTEMPTS = 5
 
 _rng = random.SystemRandom()
 
+# Statements are built once with these named parameters and reused: building and
+# hashing a statement with correlated subqueries costs far more Python time than
+# SQLite needs to run it.
+LABELLER = bindparam("labeller_id", type_=Integer())
+EXPERIMENT = bindparam("experiment_id", type_=Integer())
+NOW = bindparam("now", type_=UTCDateTime())
 
-def _is_live(a: type[Assignment] | Assignment, now: dt.datetime):  # type: ignore[no-untyped-def]
+
+def _is_live(a, now=NOW):  # type: ignore[no-untyped-def]
     return and_(a.completed_at.is_(None), a.expires_at > now)
 
 
-def _others_live_leases(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
+def _others_live_leases():  # type: ignore[no-untyped-def]
     """Scalar subquery: live leases on the current comparison held by other labellers."""
     other = aliased(Assignment)
     return (
         select(func.count())
-        .where(other.comparison_id == Comparison.id, other.labeller_id != labeller_id, _is_live(other, now))
+        .where(other.comparison_id == Comparison.id, other.labeller_id != LABELLER, _is_live(other))
         .correlate(Comparison)
         .scalar_subquery()
     )
 
 
-def _labelled_by(labeller_id: int):  # type: ignore[no-untyped-def]
-    return exists().where(Label.comparison_id == Comparison.id, Label.labeller_id == labeller_id)
+def _labelled_by():  # type: ignore[no-untyped-def]
+    return exists().where(Label.comparison_id == Comparison.id, Label.labeller_id == LABELLER)
 
 
-def _leased_by(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
+def _leased_by():  # type: ignore[no-untyped-def]
     mine = aliased(Assignment)
-    return exists().where(mine.comparison_id == Comparison.id, mine.labeller_id == labeller_id, _is_live(mine, now))
+    return exists().where(mine.comparison_id == Comparison.id, mine.labeller_id == LABELLER, _is_live(mine))
 
 
-def available_condition(labeller_id: int, now: dt.datetime):  # type: ignore[no-untyped-def]
-    """SQL condition on ``Comparison``: it has a free slot that this labeller may take."""
+def available_condition():  # type: ignore[no-untyped-def]
+    """SQL condition on ``Comparison``: a free slot that labeller :labeller_id may take at :now."""
     return and_(
         Comparison.needs_labels == True,  # noqa: E712  (index column; `IS true` defeats the index)
-        ~_labelled_by(labeller_id),
-        ~_leased_by(labeller_id, now),
-        Comparison.labels_done + _others_live_leases(labeller_id, now) < Comparison.labels_wanted,
+        ~_labelled_by(),
+        ~_leased_by(),
+        Comparison.labels_done + _others_live_leases() < Comparison.labels_wanted,
+    )
+
+
+@cache
+def _free_slot_stmt():  # type: ignore[no-untyped-def]
+    return select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases()).where(
+        Comparison.id == bindparam("comparison_id")
+    )
+
+
+@cache
+def _own_open_stmt():  # type: ignore[no-untyped-def]
+    return (
+        select(Assignment)
+        .where(Assignment.labeller_id == LABELLER, Assignment.experiment_id == EXPERIMENT, _is_live(Assignment))
+        .order_by(Assignment.reopened_at.desc().nulls_last(), Assignment.created_at, Assignment.id)
+        .limit(bindparam("n", type_=Integer()))
+    )
+
+
+@cache
+def _candidates_stmt(lock: bool):  # type: ignore[no-untyped-def]
+    # has_row: the labeller holds an old row for the pair (a lease that expired unanswered).
+    old_row = aliased(Assignment)
+    has_row = exists().where(old_row.comparison_id == Comparison.id, old_row.labeller_id == LABELLER)
+    stmt = (
+        select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id, has_row.label("has_row"))
+        .where(Comparison.experiment_id == EXPERIMENT, available_condition())
+        .order_by(Comparison.priority.desc(), Comparison.id)
+        .limit(bindparam("want", type_=Integer()))
+    )
+    return stmt.with_for_update(of=Comparison, skip_locked=True) if lock else stmt
+
+
+@cache
+def _recheck_stmt():  # type: ignore[no-untyped-def]
+    return select(Comparison.id).where(Comparison.id.in_(bindparam("ids", expanding=True)), available_condition())
+
+
+@cache
+def _old_rows_stmt():  # type: ignore[no-untyped-def]
+    return select(Assignment).where(
+        Assignment.labeller_id == LABELLER, Assignment.comparison_id.in_(bindparam("ids", expanding=True))
     )
 
 
@@ -93,12 +144,9 @@ def has_free_slot(session: Session, comparison_id: int, labeller_id: int, now: d
     accepted only if it would not push the pair past ``labels_wanted``. Call with the
     comparison row locked (app/labelling.py does).
     """
-    row = session.execute(
-        select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases(labeller_id, now)).where(
-            Comparison.id == comparison_id
-        )
+    done, wanted, others = session.execute(
+        _free_slot_stmt(), {"comparison_id": comparison_id, "labeller_id": labeller_id, "now": now}
     ).one()
-    done, wanted, others = row
     return done + others < wanted
 
 
@@ -106,18 +154,8 @@ def own_open_assignments(
     session: Session, labeller_id: int, experiment_id: int, now: dt.datetime, limit: int = MAX_QUEUE
 ) -> list[Assignment]:
     """The labeller's live leases in this experiment: just-undone first, then oldest first."""
-    return list(
-        session.scalars(
-            select(Assignment)
-            .where(
-                Assignment.labeller_id == labeller_id,
-                Assignment.experiment_id == experiment_id,
-                _is_live(Assignment, now),
-            )
-            .order_by(Assignment.reopened_at.desc().nulls_last(), Assignment.created_at, Assignment.id)
-            .limit(limit)
-        )
-    )
+    params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now, "n": limit}
+    return list(session.scalars(_own_open_stmt(), params))
 
 
 def next_assignments(
@@ -163,40 +201,24 @@ def _claim(
 ) -> tuple[list[Assignment], bool]:
     """Claim up to ``want`` new pairs; the bool says no more candidates exist right now."""
     postgres = session.get_bind().dialect.name == "postgresql"
-    # has_row: the labeller holds an old row for the pair (a lease that expired unanswered).
-    old_row = aliased(Assignment)
-    has_row = exists().where(old_row.comparison_id == Comparison.id, old_row.labeller_id == labeller_id)
-    stmt = (
-        select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id, has_row.label("has_row"))
-        .where(Comparison.experiment_id == experiment_id, available_condition(labeller_id, now))
-        .order_by(Comparison.priority.desc(), Comparison.id)
-        .limit(want)
-    )
-    if postgres:
-        stmt = stmt.with_for_update(of=Comparison, skip_locked=True)
-    candidates = session.execute(stmt).all()
+    params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now}
+    candidates = session.execute(_candidates_stmt(postgres), {**params, "want": want}).all()
     if not candidates:
         return [], True
     if postgres:
         # The re-check described in the module docstring: a fresh statement, rows locked.
-        ids = [c.id for c in candidates]
-        still = set(
-            session.scalars(
-                select(Comparison.id).where(Comparison.id.in_(ids), available_condition(labeller_id, now))
-            )
-        )
+        still = set(session.scalars(_recheck_stmt(), {**params, "ids": [c.id for c in candidates]}))
         fresh = [c for c in candidates if c.id in still]
     else:
         fresh = list(candidates)
     expires = now + dt.timedelta(seconds=lease_seconds)
     # The row is unique per (comparison, labeller): an old one is renewed, keeping its sides.
     renew = [c.id for c in fresh if c.has_row]
-    old = {
-        a.comparison_id: a
-        for a in session.scalars(
-            select(Assignment).where(Assignment.labeller_id == labeller_id, Assignment.comparison_id.in_(renew))
-        )
-    } if renew else {}
+    old = (
+        {a.comparison_id: a for a in session.scalars(_old_rows_stmt(), {"labeller_id": labeller_id, "ids": renew})}
+        if renew
+        else {}
+    )
     claimed: list[Assignment] = []
     for c in fresh:
         a = old.get(c.id)
@@ -219,32 +241,29 @@ def _claim(
     return claimed, len(candidates) < want and len(fresh) == len(candidates)
 
 
-def queue_remaining(session: Session, labeller_id: int, experiment_id: int, now: dt.datetime | None = None):  # type: ignore[no-untyped-def]
-    """Scalar SQL expression: pairs this labeller could still be given (own live leases included).
+def queue_remaining():  # type: ignore[no-untyped-def]
+    """Scalar SQL expression: pairs labeller :labeller_id could still be given in :experiment_id at :now.
 
     = pairs still wanting labels − those this labeller labelled − those whose free slots
-    are all leased by others. Written as three counts so each one walks an index instead
-    of testing every open pair.
+    are all leased by others (own live leases stay counted: they are in the queue).
+    Written as three counts so each walks an index instead of testing every open pair.
     """
-    now = now or utcnow()
     open_pairs = (
         select(func.count())
         .select_from(Comparison)
-        .where(Comparison.experiment_id == experiment_id, Comparison.needs_labels == True)  # noqa: E712
+        .where(Comparison.experiment_id == EXPERIMENT, Comparison.needs_labels == True)  # noqa: E712
         .scalar_subquery()
     )
     labelled_open = (
         select(func.count())
         .select_from(Label)
         .join(Comparison, Comparison.id == Label.comparison_id)
-        .where(Label.labeller_id == labeller_id, Label.experiment_id == experiment_id, Comparison.needs_labels == True)  # noqa: E712
+        .where(Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, Comparison.needs_labels == True)  # noqa: E712
         .scalar_subquery()
     )
     leased = aliased(Assignment)
-    leased_by_others = (
-        select(leased.comparison_id)
-        .where(leased.experiment_id == experiment_id, leased.expires_at > now, leased.completed_at.is_(None))
-        .where(leased.labeller_id != labeller_id)
+    leased_by_others = select(leased.comparison_id).where(
+        leased.experiment_id == EXPERIMENT, _is_live(leased), leased.labeller_id != LABELLER
     )
     full_for_me = (
         select(func.count())
@@ -252,9 +271,9 @@ def queue_remaining(session: Session, labeller_id: int, experiment_id: int, now:
         .where(
             Comparison.id.in_(leased_by_others),
             Comparison.needs_labels == True,  # noqa: E712
-            ~_labelled_by(labeller_id),
-            ~_leased_by(labeller_id, now),
-            Comparison.labels_done + _others_live_leases(labeller_id, now) >= Comparison.labels_wanted,
+            ~_labelled_by(),
+            ~_leased_by(),
+            Comparison.labels_done + _others_live_leases() >= Comparison.labels_wanted,
         )
         .scalar_subquery()
     )

@@ -78,7 +78,7 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
     if expert is not None:
         refs.append(RefLine("expert (demonstrations)", expert, color="#009E73", dash="8 4"))
     if bc is not None:
-        refs.append(RefLine("BC policy (round 0 start)", bc, color="#D55E00", dash="3 3"))
+        refs.append(RefLine("BC policy (before PPO)", bc, color="#D55E00", dash="3 3"))
     charts = [
         Chart(
             "return",

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
@@ -30,6 +30,16 @@ from app.models import CHOICES, Assignment, Comparison, Label, utcnow
 
 # Choices that use up one of the comparison's labels_wanted slots.
 COUNTED_CHOICES: frozenset[str] = frozenset(c for c in CHOICES if c != "skip")
+
+
+# Built once (see app/assignment.py: statement building costs more than running it).
+_ASSIGNMENT_AND_LOCK = (
+    select(Assignment, Comparison)
+    .join(Comparison, Comparison.id == Assignment.comparison_id)
+    .where(Assignment.id == bindparam("assignment_id"), Assignment.labeller_id == bindparam("labeller_id"))
+    .with_for_update(of=Comparison)
+)
+_OWN_LABEL = select(Label).where(Label.comparison_id == bindparam("comparison_id"), Label.labeller_id == bindparam("labeller_id"))
 
 
 class LabelError(Exception):
@@ -92,18 +102,11 @@ def submit_label(
     _check_choice(choice)
     now = now or utcnow()
     # One query finds the assignment and locks its comparison row.
-    row = session.execute(
-        select(Assignment, Comparison)
-        .join(Comparison, Comparison.id == Assignment.comparison_id)
-        .where(Assignment.id == assignment_id, Assignment.labeller_id == labeller_id)
-        .with_for_update(of=Comparison)
-    ).one_or_none()
+    row = session.execute(_ASSIGNMENT_AND_LOCK, {"assignment_id": assignment_id, "labeller_id": labeller_id}).one_or_none()
     if row is None:  # unknown, or someone else's: the same answer, so ids say nothing
         raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
     assignment, comparison = row
-    existing = session.scalar(
-        select(Label).where(Label.comparison_id == comparison.id, Label.labeller_id == labeller_id)
-    )
+    existing = session.scalar(_OWN_LABEL, {"comparison_id": comparison.id, "labeller_id": labeller_id})
     if existing is not None:
         if existing.choice == choice:
             return existing, False

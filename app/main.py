@@ -29,9 +29,6 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):  # type: ignore[no-untyped-def]
-        import os, anyio.to_thread
-        n = int(os.environ.get("PREFLAB_TMP_THREADS", "40"))
-        anyio.to_thread.current_default_thread_limiter().total_tokens = n
         yield
         database.dispose()
 

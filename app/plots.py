@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from markupsafe import Markup, escape
 
@@ -61,7 +61,6 @@ class _Frame:
     right: float
     top: float
     bottom: float
-    extra: dict[str, float] = field(default_factory=dict)
 
     def px(self, x: float) -> float:
         span = self.x1 - self.x0 or 1.0
@@ -256,13 +255,15 @@ def line_chart(
     frame.y0, frame.y1 = y_range or (y_ticks[0], y_ticks[-1])
 
     x_lo, x_hi = min(xs), max(xs)
-    if x_hi == x_lo:
-        x_lo, x_hi = x_lo - 1, x_hi + 1
+    if x_hi == x_lo:  # one round so far: centre it, with no ticks for rounds that do not exist
+        x_lo, x_hi = x_lo - 0.5, x_hi + 0.5
     pad = (x_hi - x_lo) * 0.04
     frame.x0, frame.x1 = x_lo - pad, x_hi + pad
 
     _y_axis(parts, frame, y_ticks, y_label)
-    x_ticks = integer_ticks(x_lo, x_hi) if integer_x else nice_ticks(x_lo, x_hi, 6)
+    x_ticks: Sequence[float] = []
+    if series:  # with only reference lines there are no rounds to label
+        x_ticks = integer_ticks(x_lo, x_hi) if integer_x else nice_ticks(x_lo, x_hi, 6)
     parts.append(
         f'<line x1="{frame.left:.1f}" y1="{frame.bottom:.1f}" x2="{frame.right:.1f}" y2="{frame.bottom:.1f}" stroke="{MUTED}"/>'
     )
@@ -298,12 +299,20 @@ def line_chart(
         if len(points) > 1:
             path = " ".join(f"{frame.px(x):.1f},{frame.py(y):.1f}" for (x, y), _ in points)
             parts.append(f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="2.5" stroke-linejoin="round"/>')
+        if s.spread and len(points) == 1:  # a band needs two points: draw the lone point's ± as a bar
+            (x, y), d = points[0]
+            px, hi_y, lo_y = frame.px(x), frame.py(min(y + (d or 0), frame.y1)), frame.py(max(y - (d or 0), frame.y0))
+            parts.append(
+                f'<path class="error-bar" d="M{px - 5:.1f},{hi_y:.1f}H{px + 5:.1f}M{px:.1f},{hi_y:.1f}V{lo_y:.1f}'
+                f'M{px - 5:.1f},{lo_y:.1f}H{px + 5:.1f}" stroke="{color}" stroke-width="1.5" fill="none"/>'
+            )
+        radius = 3.5 if len(points) <= 30 else 2.2
         for (x, y), d in points:
             tip = f"{s.label} — {x_label.split(' (')[0]} {format_number(x)}: {format_number(y)}"
             if d is not None:
                 tip += f" ± {format_number(d)}"
             parts.append(
-                f'<circle class="point" cx="{frame.px(x):.1f}" cy="{frame.py(y):.1f}" r="3.5" fill="{color}" '
+                f'<circle class="point" cx="{frame.px(x):.1f}" cy="{frame.py(y):.1f}" r="{radius}" fill="{color}" '
                 f'stroke="#ffffff" stroke-width="1"><title>{escape(tip)}</title></circle>'
             )
         parts.append("</g>")
@@ -324,7 +333,13 @@ def bar_chart(
     empty_message: str = "No data yet",
 ) -> Markup:
     """Vertical bars, one per (category, value), values written above the bars."""
-    frame = _Frame(0, 1, 0, 1, left=64, right=width - 18, top=44, bottom=height - 56)
+    n = len(bars)
+    slot_estimate = (width - 82) / max(n, 1)
+    longest = max((len(label) for label, _ in bars), default=0)
+    # Names that do not fit under their bar are written at a slant (up to 18 characters).
+    slanted = longest * 6.6 > slot_estimate
+    bottom_room = 56 + (min(longest, 18) * 4.2 if slanted else 0)
+    frame = _Frame(0, 1, 0, 1, left=84 if slanted else 64, right=width - 18, top=44, bottom=height - bottom_room)
     parts = _open_svg(width, height, title, "bar", chart_id)
     if not bars:
         _empty(parts, frame, empty_message)
@@ -339,11 +354,11 @@ def bar_chart(
     parts.append(
         f'<line x1="{frame.left:.1f}" y1="{frame.bottom:.1f}" x2="{frame.right:.1f}" y2="{frame.bottom:.1f}" stroke="{MUTED}"/>'
     )
-    n = len(bars)
     slot = (frame.right - frame.left) / n
     bar_w = max(min(slot * 0.7, 60), 1.5)
-    label_every = max(1, math.ceil(n / 14))
-    max_chars = max(4, int(slot * label_every / 7))
+    # Slanted labels need ~14 px of width each; flat ones share the slot.
+    label_every = max(1, math.ceil(n / ((frame.right - frame.left) / 14))) if slanted else max(1, math.ceil(n / 14))
+    max_chars = 18 if slanted else max(4, int(slot * label_every / 7))
     show_values = n <= 24
     parts.append('<g class="bars">')
     for i, (label, value) in enumerate(bars):
@@ -355,7 +370,10 @@ def bar_chart(
         )
         if show_values:
             parts.append(_text(cx, y - 5, format_number(value), size=11, cls="bar-value"))
-        if i % label_every == 0:
+        if i % label_every == 0 and slanted:
+            parts.append(_text(cx + 3, frame.bottom + 12, _truncate(label, max_chars), size=11, anchor="end",
+                               color=MUTED, cls="tick-label", rotate=-40))
+        elif i % label_every == 0:
             parts.append(_text(cx, frame.bottom + 17, _truncate(label, max_chars), size=11, color=MUTED,
                                cls="tick-label"))
     parts.append("</g>")

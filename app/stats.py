@@ -30,7 +30,9 @@ class WorkerStatus:
     """The trainer worker as last reported in ``worker_state``.
 
     ``state`` is ``"never"`` (no worker has reported for this experiment), ``"alive"``
-    (heartbeat within ``STALE_AFTER_S``) or ``"stale"`` (older: check the worker's log).
+    (it holds the experiment's lock and beat within ``STALE_AFTER_S``), ``"stale"`` (it
+    holds the lock but has not beaten for longer: hung, killed or cut off from the
+    database; check its log) or ``"stopped"`` (it released the lock on a clean exit).
     ``progress`` is the worker's fraction (0..1) of its current phase, if it reports one.
     """
 
@@ -56,6 +58,8 @@ def worker_status(session: Session, experiment_id: int, now: dt.datetime | None 
     age = (now - row.heartbeat_at).total_seconds() if row.heartbeat_at else None
     if age is None:
         state = "never"
+    elif row.worker_id is None:  # the worker released its lock: a clean stop, not a failure
+        state = "stopped"
     else:
         state = "stale" if age > STALE_AFTER_S else "alive"
     return WorkerStatus(

@@ -7,7 +7,9 @@ shows ours without encoding, to split the cost.
 
     MUJOCO_GL=egl taskset -c 0 .venv/bin/python benchmarks/bench_render.py --clips 10
 
-``taskset -c 0`` pins to one core (the target is >= 100 frames/s on one core).
+``taskset -c 0`` pins to one core (the target is >= 100 frames/s on one core). Besides
+wall-clock frames/s it prints frames per CPU-second (this process, its llvmpipe threads
+and the ffmpeg children), which stays meaningful on a machine shared with other jobs.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -67,6 +70,12 @@ def encode(frames, path: Path, width: int, height: int, fps: int, preset: str) -
     w.close()
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and its finished children (ffmpeg encoders)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def bench_gymnasium(env_id: str, segs: list[Segment], out: Path, width: int, height: int, fps: int, preset: str):
     t0 = time.perf_counter()
     env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
@@ -75,7 +84,7 @@ def bench_gymnasium(env_id: str, segs: list[Segment], out: Path, width: int, hei
     setup = time.perf_counter() - t0
     base = env.unwrapped
     n_frames = 0
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     for i, seg in enumerate(segs):
         idx = np.minimum(np.round(np.arange(int(round(seg.n_steps * base.dt * fps))) / (fps * base.dt)).astype(int), seg.n_steps - 1)
 
@@ -86,9 +95,9 @@ def bench_gymnasium(env_id: str, segs: list[Segment], out: Path, width: int, hei
 
         encode(frames(), out / f"gym_{env_id}_{i}.mp4", width, height, fps, preset)
         n_frames += len(idx)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     env.close()
-    return setup, n_frames, dt
+    return setup, n_frames, dt, cpu
 
 
 def bench_ours(env_id: str, segs: list[Segment], out: Path, width: int, height: int, fps: int, preset: str, encode_: bool):
@@ -96,16 +105,16 @@ def bench_ours(env_id: str, segs: list[Segment], out: Path, width: int, height: 
     renderer = Renderer(env_id, width=width, height=height, preset=preset)
     setup = time.perf_counter() - t0
     n_frames = 0
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     for i, seg in enumerate(segs):
         if encode_:
             renderer.render_segment(seg, out / f"ours_{env_id}_{i}.mp4", fps=fps)
             n_frames += len(renderer.frame_indices(seg.n_steps, fps))
         else:
             n_frames += len(renderer.render_frames(seg, fps=fps))
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     renderer.close()
-    return setup, n_frames, dt
+    return setup, n_frames, dt, cpu
 
 
 def main() -> None:
@@ -123,7 +132,7 @@ def main() -> None:
     print(f"# {platform.node()}, python {platform.python_version()}, cores usable: {affinity}, "
           f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'default')}")  # fmt: skip
     print(f"# {args.clips} clips x {args.seconds} s per env, {args.width}x{args.height}, {args.fps} fps, x264 {args.preset}")
-    print(f"{'env':<12} {'renderer':<26} {'setup s':>8} {'frames':>7} {'frames/s':>9} {'ms/clip':>8} {'speed-up':>9}")
+    print(f"{'env':<12} {'renderer':<26} {'setup s':>8} {'frames':>7} {'frames/s':>9} {'frames/cpu-s':>13} {'ms/clip':>8} {'speed-up':>9}")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         for env_id in args.envs:
@@ -134,9 +143,9 @@ def main() -> None:
                 ("trainer.render, no encode", bench_ours(env_id, segs, out, args.width, args.height, args.fps, args.preset, False)),
             ]
             base_fps = rows[0][1][1] / rows[0][1][2]
-            for name, (setup, n, dt) in rows:
+            for name, (setup, n, dt, cpu) in rows:
                 fps = n / dt
-                print(f"{env_id:<12} {name:<26} {setup:8.2f} {n:7d} {fps:9.1f} {1000 * dt / len(segs):8.0f} {fps / base_fps:8.1f}x")
+                print(f"{env_id:<12} {name:<26} {setup:8.2f} {n:7d} {fps:9.1f} {n / cpu:13.1f} {1000 * dt / len(segs):8.0f} {fps / base_fps:8.1f}x")
             sizes = [p.stat().st_size for p in out.glob(f"ours_{env_id}_*.mp4")]
             print(f"{env_id:<12} mean clip size (ours): {np.mean(sizes) / 1024:.0f} KiB")
 

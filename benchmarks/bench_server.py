@@ -128,6 +128,24 @@ async def labeller(base: str, token: str, exp_id: int, stop_at: float, record_af
                 stats["errors"].append(("submit", r.status_code, r.text[:200]))
 
 
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system) of a process and its children (uvicorn workers), from /proc."""
+    total = 0.0
+    tick = os.sysconf("SC_CLK_TCK")
+    pids = [pid] + [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    for p in pids:
+        fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def client_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def pct(values: list[float], q: float) -> float:
     if not values:
         return float("nan")
@@ -162,7 +180,9 @@ def main() -> None:
     print(f"seeded {args.pairs} pairs, {args.labellers} labellers in {time.perf_counter() - t:.1f} s ({tmp})")
     proc, base = start_server(url, tmp / "data", tmp / "uvicorn.log", args.workers)
     try:
+        server_cpu0, client_cpu0 = cpu_seconds(proc.pid), client_cpu()
         stats = asyncio.run(run_load(base, tokens, exp_id, args.duration, args.warmup))
+        server_cpu, used_client = cpu_seconds(proc.pid) - server_cpu0, client_cpu() - client_cpu0
     finally:
         proc.terminate()
         proc.wait(10)
@@ -193,6 +213,9 @@ def main() -> None:
         "stored_equals_submitted": stored == stats["created"],
         "labels_done_consistent": counted == non_skip,
         "pairs_answered_twice": doubled,
+        "server_cpu_s": round(server_cpu, 2),
+        "loadgen_cpu_s": round(used_client, 2),
+        "load_average_1m_at_end": round(os.getloadavg()[0], 2),
         "errors": len(stats["errors"]),
         "empty_queue_answers": stats["empty"],
     }

@@ -52,7 +52,7 @@ const stats = {
   lastSwitchMs: null,
   undoMs: [],           // undo -> the undone pair playing again
   initialMs: null,      // page navigation start -> first pair playing
-  driftCorrections: 0,
+  driftCorrections: 0,  // seeks that pulled the right clip back in step with the left
   answers: 0,
   undos: 0,
   state: "loading",     // loading | playing | empty | error | offline
@@ -69,7 +69,7 @@ let history = [];       // [{ref, assignment, choice}] answers this tab can undo
 // Comparisons answered in this tab (and not undone). A queue reply that left the server
 // before an answer landed still lists that pair as open; it must not come back.
 const answered = new Set();
-let pendingSwitch = null; // {t0} while waiting for the next pair to play
+let pendingSwitch = null; // {t0, kind} while waiting for the next pair to play
 let pollTimer = 0;
 let refilling = null;
 let refillAgain = false;
@@ -88,7 +88,12 @@ function onPage(comparisonId) {
 }
 
 function makePlayer(assignment) {
-  return new PairPlayer(assignment, el.stage, { onBothPlaying, onError: onClipError, onSlow: onClipSlow });
+  return new PairPlayer(assignment, el.stage, {
+    onBothPlaying,
+    onError: onClipError,
+    onSlow: onClipSlow,
+    onDrift: () => (stats.driftCorrections += 1),
+  });
 }
 
 /** Ask the server for the head of the queue and start loading what is not loaded yet. */
@@ -226,11 +231,16 @@ function onBothPlaying(player) {
   stats.current = player.snapshot();
 }
 
+const reportedErrors = new WeakSet();
+
 function onClipError(player) {
   if (player !== current) return;
-  const sides = Object.entries(player.errors).map(([side, why]) => `the ${side} clip (${why})`);
-  showStageMessage(`Could not load ${sides.join(" and ")}. Press S or “Skip” to move on; the operator can see skipped pairs.`, null, true);
-  stats.errors.push({ assignmentId: player.assignment.assignment_id, errors: { ...player.errors } });
+  if (!reportedErrors.has(player)) {
+    reportedErrors.add(player);
+    stats.errors.push({ assignmentId: player.assignment.assignment_id, errors: { ...player.errors } });
+  }
+  const sides = Object.keys(player.errors).map((side) => `the ${side} clip`);
+  showStageMessage(`Could not load ${sides.join(" and ")}. Press S or “Skip” to move on (skips are kept and the operator sees them).`, null, true);
   stats.state = "clip-error";
 }
 
@@ -462,10 +472,7 @@ window.addEventListener("beforeunload", (e) => {
 });
 // Keep the snapshot the test reads fresh (cheap: a few numbers, four times a second).
 setInterval(() => {
-  if (current) {
-    stats.current = current.snapshot();
-    stats.driftCorrections = current.driftCorrections;
-  }
+  if (current) stats.current = current.snapshot();
 }, 250);
 // Keep the retry countdown honest.
 setInterval(() => {

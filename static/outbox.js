@@ -144,11 +144,6 @@ export class Outbox {
     this._pump();
   }
 
-  unblock() {
-    this.blocked = null;
-    this.flushNow();
-  }
-
   _changed() {
     this._save();
     this.onChange(this.state());
@@ -201,8 +196,10 @@ export class Outbox {
 
   _classify(err) {
     if (err instanceof ApiError) {
-      if (err.status === 401 || err.status === 403) {
-        return { blocked: true, message: err.status === 401 ? "You are signed out." : `The server refused the request: ${err.detail}` };
+      if (err.status === 401) return { blocked: true, message: "You are signed out." };
+      if (err.status === 403) {
+        // Usually a newer sign-in (another tab) replaced this page's CSRF token.
+        return { blocked: true, message: "This page's session changed (signed in again elsewhere?): reload the page." };
       }
       if (err.retryable) return { retry: true, message: err.message };
       return { refused: true, status: err.status, message: err.detail };

@@ -22,7 +22,7 @@ export class PairPlayer {
   /**
    * @param {object} assignment the server's Assignment (left/right clip with url)
    * @param {HTMLElement} stage where the pair's element goes
-   * @param {{onBothPlaying?: Function, onError?: Function, onSlow?: Function}} hooks
+   * @param {{onBothPlaying?: Function, onError?: Function, onSlow?: Function, onDrift?: Function}} hooks
    */
   constructor(assignment, stage, hooks = {}) {
     this.assignment = assignment;
@@ -224,6 +224,7 @@ export class PairPlayer {
       b.currentTime = t;
       this._lastCorrection = now;
       this.driftCorrections += 1;
+      if (this.hooks.onDrift) this.hooks.onDrift(this);
     }
   }
 

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
@@ -220,10 +221,10 @@ class BCRegularizedPPO(PPO):
 
     def train(self) -> None:
         if self.in_value_warmup():
-            self._train_value_head()
+            self._train_value_head()  # the actor stays exactly as BC left it
         else:
             super().train()
-        self._bc_regularise()
+            self._bc_regularise()
 
     def _current_lr(self) -> float:
         return float(self.lr_schedule(self._current_progress_remaining))
@@ -307,6 +308,15 @@ class PolicyBundle:
         self.vecnorm.close()
 
 
+class _DropStepInfo(gym.Wrapper):
+    """Empties the per-step info dict: SB3 deep-copies every info on every step, and the
+    MuJoCo envs' reward-term entries cost ~10 % of PPO's CPU time that way."""
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return obs, reward, terminated, truncated, {}
+
+
 def make_vec_env(
     env_id: str,
     *,
@@ -318,7 +328,7 @@ def make_vec_env(
     """``n_envs`` fixed-horizon training envs (Monitor records true episodes) + reward wrapper."""
 
     def factory(rank: int) -> Callable[[], Any]:
-        return lambda: Monitor(training_env(env_id, horizon=horizon))
+        return lambda: Monitor(_DropStepInfo(training_env(env_id, horizon=horizon)))
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)

@@ -50,6 +50,8 @@ METRIC_FIELDS = [
     "wall_time_s",
 ]
 STATE_FILE = "state.json"
+# Every evaluation uses the same episode seeds, so rounds differ only by the policy.
+EVAL_SEED = 10_000
 
 
 @dataclass
@@ -87,6 +89,7 @@ class RunConfig:
     """Critic-only steps at the start of later rounds (the reward was refitted)."""
     n_envs: int = 8
     ppo_n_steps: int = 0
+    ppo_lr: float = 3e-4
     """Steps per env per PPO update (0: 2048 / n_envs)."""
 
     def check(self) -> None:
@@ -108,6 +111,8 @@ def load_demos(config: RunConfig) -> tuple[Demos, Demos, float | None]:
     path = Path(config.demos) if config.demos else bundled_demos_path(config.env_id)
     demos = Demos.load(path)
     expert = demos.meta.get("expert_return")
+    if isinstance(expert, dict):  # trainer.demos.collect_demos stores {"mean", "std"}
+        expert = expert.get("mean")
     if expert is None and not np.isnan(demos.rewards).any():
         expert = float(np.mean(demos.episode_returns()))
     bc_demos = demos
@@ -361,7 +366,9 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         state = self._check_resume()
         (self.out / "config.json").write_text(json.dumps(self._config_dict(), indent=2))
-        ppo_config = PPOConfig(n_envs=cfg.n_envs, n_steps=cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs))
+        ppo_config = PPOConfig(
+            n_envs=cfg.n_envs, n_steps=cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs), learning_rate=cfg.ppo_lr
+        )
         uses_demos = cfg.method != "pref_only"
         uses_prefs = cfg.method in ("bc_pref", "pref_only")
         bc_demos: Demos | None = None
@@ -391,7 +398,7 @@ class Run:
             else:
                 bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=ppo_config)
                 bundle.save(self.ckpt_dir / "round_000")
-            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=10_000)
+            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
             row = {
                 "round": 0,
                 "method": cfg.method,
@@ -522,7 +529,7 @@ class Run:
             )
             if reward_model is not None:
                 reward_model.save(ckpt / "reward_model")
-            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=10_000 + r)
+            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
             expert = state.get("expert_return")
             row.update(
                 env_steps=int(bundle.model.num_timesteps),

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import hmac
 from collections.abc import Iterator
+from functools import lru_cache
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
+from starlette.concurrency import run_in_threadpool
+from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.orm import Session
 
-from app.auth import find_labeller_by_token
+from app.auth import hash_token
 from app.db import Database
 from app.models import Labeller
 from app.settings import Settings
@@ -74,7 +77,45 @@ def _check_csrf(request: Request) -> None:
         )
 
 
-def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
+_BY_HASH = select(Labeller.id, Labeller.name, Labeller.role, Labeller.active, Labeller.token_hash).where(
+    Labeller.token_hash == bindparam("digest")
+)
+
+
+@lru_cache
+def _by_hash_sql(engine: Engine) -> tuple[str, bool]:
+    compiled = _BY_HASH.compile(dialect=engine.dialect)
+    return compiled.string, compiled.positional
+
+
+def _lookup(db: Database, token: str) -> Labeller | None:
+    """The active labeller holding ``token`` (the rule of app.auth.find_labeller_by_token).
+
+    This runs on every request, so it is one precompiled SELECT on a pooled DBAPI
+    connection: no ORM session, no transaction (a single SELECT is atomic on its own).
+    The result is a detached Labeller without ``created_at``.
+    """
+    if len(token) > 200:
+        return None
+    digest = hash_token(token)
+    sql, positional = _by_hash_sql(db.read_engine)
+    raw = db.read_engine.raw_connection()
+    try:
+        cur = raw.cursor()
+        cur.execute(sql, (digest,) if positional else {"digest": digest})
+        row = cur.fetchone()
+        cur.close()
+    finally:
+        raw.close()  # back to the pool (which rolls back anything left open)
+    if row is None:
+        return None
+    id_, name, role, active, token_hash = row
+    if not active or not hmac.compare_digest(token_hash, digest):
+        return None
+    return Labeller(id=id_, name=name, role=role, active=bool(active), token_hash=token_hash)
+
+
+async def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
     token, via_cookie = _token_from_request(request)
     if not token:
         raise HTTPException(
@@ -82,12 +123,12 @@ def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
             "Missing credentials: send 'Authorization: Bearer <token>' or sign in at /login.",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    with db.read_session() as session:
-        labeller = find_labeller_by_token(session, token)
-        if labeller is not None:
-            # Detach with its loaded attributes: the read session's closing rollback would
-            # otherwise expire them, and routes read them after the session is gone.
-            session.expunge(labeller)
+    if db.is_sqlite:
+        # A read of one indexed row from a local file that WAL never blocks: cheaper done
+        # here than the thread hop a sync dependency costs on every request.
+        labeller = _lookup(db, token)
+    else:
+        labeller = await run_in_threadpool(_lookup, db, token)
     if labeller is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,

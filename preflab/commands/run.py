@@ -65,6 +65,7 @@ def register(app: typer.Typer) -> None:
         ppo_n_steps: Annotated[
             int, typer.Option("--ppo-n-steps", min=0, help="Steps per env per PPO update (0: 2048 / --n-envs).")
         ] = 0,
+        ppo_lr: Annotated[float, typer.Option("--ppo-lr", min=0.0, help="PPO learning rate.")] = 3e-4,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -102,6 +103,7 @@ def register(app: typer.Typer) -> None:
                 value_warmup_timesteps=value_warmup,
                 n_envs=n_envs,
                 ppo_n_steps=ppo_n_steps,
+                ppo_lr=ppo_lr,
             )
             config.check()
         except ValueError as exc:

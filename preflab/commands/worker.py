@@ -93,6 +93,8 @@ def _supervise_all(max_seconds: float | None) -> None:
                 child = children.get(name)
                 if child is None or child.poll() is not None:
                     if child is not None:
+                        if child.returncode == 0:
+                            continue
                         typer.echo(f"worker for {name!r} exited with {child.returncode}; restarting", err=True)
                     children[name] = subprocess.Popen(
                         [sys.executable, "-m", "preflab", "worker", "--experiment", name]
@@ -113,38 +115,32 @@ def _supervise_all(max_seconds: float | None) -> None:
 
 def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Experiment name or id (default: all).")) -> None:
     """Show each experiment's worker phase, heartbeat, round, queue and latest metrics."""
-    from sqlalchemy import func, select
+    from sqlalchemy import select
 
-    from app.models import Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
+    from app.models import Experiment, Metric
+    from app.stats import counts, current_round, worker_status
 
     with database() as db, db.read_session() as s:
         exps = [find_experiment(s, experiment)] if experiment else s.scalars(select(Experiment).order_by(Experiment.id)).all()
         if not exps:
             typer.echo("No experiments yet: `preflab experiment create --name ... --env Hopper-v5`.")
         for e in exps:
-            ws = s.get(WorkerState, e.id)
-            now = utcnow()
-            if ws is None or ws.heartbeat_at is None:
-                worker_line = "no worker has run yet (start one: preflab worker --experiment " + e.name + ")"
+            ws = worker_status(s, e.id)
+            if ws.state == "never":
+                worker_line = f"no worker has run yet (start one: preflab worker --experiment {e.name})"
             else:
-                age = (now - ws.heartbeat_at).total_seconds()
-                alive = ws.worker_id is not None and ws.lease_until is not None and ws.lease_until > now
                 prog = f" {ws.progress:.0%}" if ws.progress is not None else ""
-                state = "running" if alive else "stopped"
-                stale = "  STALE" if alive and age > 60 else ""
-                worker_line = f"{state}: {ws.phase}{prog} (heartbeat {age:.0f} s ago){stale}"
-            rounds = s.scalar(select(func.max(Round.index)).where(Round.experiment_id == e.id))
-            clips = s.scalar(select(func.count()).select_from(Clip).where(Clip.experiment_id == e.id))
-            pairs = s.scalar(select(func.count()).select_from(Comparison).where(Comparison.experiment_id == e.id))
-            open_ = s.scalar(
-                select(func.count())
-                .select_from(Comparison)
-                .where(Comparison.experiment_id == e.id, Comparison.labels_done < Comparison.labels_wanted)
-            )
-            labels = s.scalar(select(func.count()).select_from(Label).where(Label.experiment_id == e.id))
+                hint = "  (no heartbeat for over a minute: the worker died or hangs; restart it)" if ws.state == "stale" else ""
+                worker_line = f"{ws.state}: {ws.phase}{prog} (heartbeat {ws.heartbeat_age_s:.0f} s ago){hint}"
+            latest_round = current_round(s, e.id)
+            rounds = latest_round.index if latest_round is not None else None
+            c = counts(s, e.id)
             typer.echo(f"{e.name} ({e.env_id}, {e.status})")
             typer.echo(f"  worker: {worker_line}")
-            typer.echo(f"  round {rounds if rounds is not None else '-'}: {clips} clips, {pairs} pairs ({open_} open), {labels} labels")
+            typer.echo(
+                f"  round {rounds if rounds is not None else '-'}: {c.clips} clips, {c.comparisons} pairs "
+                f"({c.open_pairs} open), {c.labels} labels"
+            )
             latest: dict[str, tuple[int | None, float]] = {}
             for m in s.scalars(select(Metric).where(Metric.experiment_id == e.id).order_by(Metric.id)):
                 latest[m.name] = (m.round_index, m.value)

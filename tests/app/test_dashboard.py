@@ -151,11 +151,15 @@ def seed(url: str, *, heartbeat_age_s: float = 5.0) -> Seeded:
         db.dispose()
 
 
-def set_heartbeat_age(url: str, experiment_id: int, seconds: float) -> None:
+def set_worker(url: str, experiment_id: int, *, heartbeat_age_s: float, released: bool = False) -> None:
+    """Age the heartbeat; ``released`` clears the lock as a cleanly stopping worker does."""
     db = _db(url)
     try:
         with db.session() as s:
-            s.get(WorkerState, experiment_id).heartbeat_at = utcnow() - dt.timedelta(seconds=seconds)
+            row = s.get(WorkerState, experiment_id)
+            row.heartbeat_at = utcnow() - dt.timedelta(seconds=heartbeat_age_s)
+            if released:
+                row.worker_id, row.lease_until, row.phase = None, None, "stopped (PPO round 2)"
     finally:
         db.dispose()
 
@@ -218,10 +222,15 @@ def test_status_api_reports_worker_round_and_counts(live_server):
         # labels: r1p1 (a skip frees its slot), r2p1 (one answer), r1p2 and r2p2 (none).
         assert body["counts"] == {"clips": 20, "comparisons": 10, "labels": 14, "open_pairs": 4, "labellers": 2}
 
-        set_heartbeat_age(live_server.database_url, s.experiment_id, 125)
+        # Killed or hung: it still holds the lock but stopped beating.
+        set_worker(live_server.database_url, s.experiment_id, heartbeat_age_s=125)
         worker = admin.get(path).json()["worker"]
         assert worker["state"] == "stale" and worker["stale"] is True
         assert 125 <= worker["heartbeat_age_s"] < 180
+        # A clean stop releases the lock: old heartbeat, but nothing is wrong.
+        set_worker(live_server.database_url, s.experiment_id, heartbeat_age_s=125, released=True)
+        worker = admin.get(path).json()["worker"]
+        assert worker["state"] == "stopped" and worker["stale"] is False and worker["worker_id"] is None
 
 
 def test_metrics_api_returns_what_the_worker_stored(live_server):
@@ -274,7 +283,7 @@ def test_dashboard_shows_plots_agreement_worker_and_clip(live_server):
     assert len(points(plots["return"])) == 3  # rounds 0, 1, 2
     ref_lines = [e for e in plots["return"].iter(f"{SVG_NS}line") if e.get("class") == "ref-line"]
     assert sorted(e.find(f"{SVG_NS}title").text for e in ref_lines) == [
-        "BC policy (round 0 start): 815", "expert (demonstrations): 3,210"
+        "BC policy (before PPO): 815", "expert (demonstrations): 3,210"
     ]
     assert len([e for e in plots["return"].iter(f"{SVG_NS}polygon") if e.get("class") == "band"]) == 1
     # Round 1 was written twice: one point per round, the later value.
@@ -298,13 +307,20 @@ def test_dashboard_shows_plots_agreement_worker_and_clip(live_server):
     assert 'id="experiment-env">Hopper-v5<' in html
 
 
-def test_dashboard_warns_when_the_heartbeat_is_stale(sqlite_live_server):
-    s = seed(sqlite_live_server.database_url, heartbeat_age_s=600)
-    with signed_in(sqlite_live_server, s.admin_token) as browser:
-        html = browser.get(f"/experiments/{s.experiment_id}/dashboard", params={"refresh": 0}).text
-    assert 'data-state="stale"' in html and 'id="worker-stale"' in html
-    assert "10 min ago" in html
-    assert 'http-equiv="refresh"' not in html
+def test_dashboard_warns_when_the_heartbeat_is_stale_not_when_stopped(sqlite_live_server):
+    server = sqlite_live_server
+    s = seed(server.database_url, heartbeat_age_s=600)
+    page = f"/experiments/{s.experiment_id}/dashboard"
+    with signed_in(server, s.admin_token) as browser:
+        html = browser.get(page, params={"refresh": 0}).text
+        assert 'data-state="stale"' in html and 'id="worker-stale"' in html
+        assert "10 min ago" in html
+        assert 'http-equiv="refresh"' not in html
+
+        set_worker(server.database_url, s.experiment_id, heartbeat_age_s=600, released=True)
+        html = browser.get(page).text
+        assert 'data-state="stopped"' in html and 'id="worker-stopped"' in html and 'id="worker-stale"' not in html
+        assert "stopped (PPO round 2)" in html
 
 
 def test_dashboard_and_index_are_for_admins_only(sqlite_live_server):
@@ -411,7 +427,9 @@ def test_dashboard_in_chromium_screenshot(sqlite_live_server):
     with sync_playwright() as p:
         browser = p.chromium.launch(
             executable_path=str(chromium),
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+            # Headless Chromium blocks even muted autoplay, which desktop browsers allow.
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--autoplay-policy=no-user-gesture-required"],
             headless=True,
         )
         try:

@@ -34,8 +34,9 @@ N_CLIPS = 8
 SEGMENT_STEPS = 188  # 1.5 s of Hopper-v5 (dt = 0.008 s)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="session", autouse=True)
 def chromium_path() -> Path:
+    """Autouse, so a missing browser skips before any clip is rendered or server started."""
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} not found: install Debian's Chromium with `apt-get install -y chromium` (the .ci/run script does)")
     return CHROMIUM

@@ -9,8 +9,10 @@ a broken clip and a dropped connection. Screenshots land in test-artifacts/.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 
+import httpx
 import pytest
 
 from app.db import Database
@@ -182,8 +184,6 @@ def test_label_with_keyboard_undo_and_the_database_holds_what_was_shown(
 
 
 def test_empty_queue_says_so_then_picks_up_new_pairs(sqlite_live_server, clip_files, page, artifacts):
-    import httpx
-
     server = sqlite_live_server
     s = seed(server, clip_files, [], name="empty-test")
     page.goto(f"{server.url}/t/{s.token}")
@@ -194,10 +194,7 @@ def test_empty_queue_says_so_then_picks_up_new_pairs(sqlite_live_server, clip_fi
     page.screenshot(path=str(artifacts / "labelling-empty-queue.png"))
 
     # The trainer adds a pair; the open page finds it on its next poll, no reload.
-    body = {"comparisons": [{"clip_a_id": s.clip_ids[0], "clip_b_id": s.clip_ids[1]}]}
     with httpx.Client(base_url=server.url + "/api/v1", headers=s.admin, timeout=10) as api:
-        import shutil
-
         for i in (0, 1):
             shutil.copy(clip_files[i], server.data_dir / f"clips/empty-test-{i}.mp4")
         clips = [{"key": f"late-{i}", "video_path": f"clips/empty-test-{i}.mp4", "n_steps": 188, "fps": 30.0} for i in (0, 1)]

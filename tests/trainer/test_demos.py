@@ -344,7 +344,7 @@ def test_cli_demos_collect_info_and_import(tmp_path: Path, tiny_expert: Path) ->
     assert Demos.load(tmp_path / "i.npz").meta["command"].startswith("preflab")
 
 
-def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path) -> None:
+def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path, tiny_expert: Path) -> None:
     res = runner.invoke(app, ["demos", "info", str(tmp_path / "missing.npz")])
     assert res.exit_code == 2 and "does not exist" in flat(res.output)
     res = runner.invoke(app, ["demos", "import", "--format", "minari", str(tmp_path), "--out", str(tmp_path / "o.npz")])
@@ -357,6 +357,9 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "unknown gymnasium env id" in flat(res.output)
     res = runner.invoke(app, ["expert", "train", "--env", "Hopper-v5", "--out", str(tmp_path / "e"), "--resume"])
     assert res.exit_code == 2 and "no checkpoint to resume" in flat(res.output)
+    used = tiny_expert.parent / "ckpt"
+    res = runner.invoke(app, ["expert", "train", "--env", "Hopper-v5", "--out", str(tmp_path / "e"), "--checkpoints", str(used)])
+    assert res.exit_code == 2 and "already holds checkpoints; add --resume" in flat(res.output)
     res = runner.invoke(app, ["expert", "eval", "--expert", str(tmp_path)])
     assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
 

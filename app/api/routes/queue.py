@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import cache
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session
 
 from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
 from app.api.routes.experiments import get_experiment
 from app.api.schemas import AssignmentPublic, ClipView, NextPublic, Progress, QueuePublic
-from app.assignment import MAX_QUEUE, next_assignments, queue_remaining
+from app.assignment import EXPERIMENT, LABELLER, MAX_QUEUE, next_assignments, queue_remaining
 from app.labelling import COUNTED_CHOICES
-from app.models import Assignment, Clip, Label, utcnow
+from app.models import Assignment, Clip, Label, UTCDateTime, utcnow
 
 router = APIRouter(prefix="/experiments", tags=["labelling"])
 
@@ -23,15 +24,15 @@ def media_url(video_path: str) -> str:
     return "/media/" + quote(video_path)
 
 
+_CLIPS = select(Clip.id, Clip.video_path, Clip.n_steps, Clip.fps).where(Clip.id.in_(bindparam("ids", expanding=True)))
+
+
 def assignment_views(session: Session, assignments: Sequence[Assignment]) -> list[AssignmentPublic]:
     """Assignments as the page needs them, with both clips (one query for all clips)."""
     if not assignments:
         return []
     ids = {a.left_clip_id for a in assignments} | {a.right_clip_id for a in assignments}
-    clips = {
-        row.id: row
-        for row in session.execute(select(Clip.id, Clip.video_path, Clip.n_steps, Clip.fps).where(Clip.id.in_(ids)))
-    }
+    clips = {row.id: row for row in session.execute(_CLIPS, {"ids": sorted(ids)})}
 
     def view(clip_id: int) -> ClipView:
         c = clips[clip_id]
@@ -50,20 +51,24 @@ def assignment_views(session: Session, assignments: Sequence[Assignment]) -> lis
     ]
 
 
+@cache
+def _progress_stmt():  # type: ignore[no-untyped-def]
+    mine = (
+        select(func.count())
+        .select_from(Label)
+        .where(Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, Label.choice.in_(sorted(COUNTED_CHOICES)))
+    )
+    today = mine.where(Label.created_at >= bindparam("midnight", type_=UTCDateTime()))
+    return select(today.scalar_subquery(), mine.scalar_subquery(), queue_remaining())
+
+
 def progress_of(session: Session, labeller_id: int, experiment_id: int, *, active: bool = True) -> Progress:
     """Today's and all-time answers (skips not counted) and what is left, in one query."""
     now = utcnow()
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
-    mine = (
-        select(func.count())
-        .select_from(Label)
-        .where(Label.labeller_id == labeller_id, Label.experiment_id == experiment_id, Label.choice.in_(COUNTED_CHOICES))
-    )
-    today = mine.where(Label.created_at >= midnight)
-    row = session.execute(
-        select(today.scalar_subquery(), mine.scalar_subquery(), queue_remaining(session, labeller_id, experiment_id, now))
-    ).one()
-    return Progress(labelled_today=row[0], labelled_total=row[1], queue_remaining=max(0, row[2]) if active else 0)
+    params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now, "midnight": midnight}
+    today, total, remaining = session.execute(_progress_stmt(), params).one()
+    return Progress(labelled_today=today, labelled_total=total, queue_remaining=max(0, remaining) if active else 0)
 
 
 def _queue(db: DatabaseDep, labeller_id: int, experiment_id: int, n: int, lease_seconds: int) -> tuple[list[AssignmentPublic], Progress]:

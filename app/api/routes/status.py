@@ -20,7 +20,10 @@ router = APIRouter(prefix="/experiments", tags=["status"])
 
 
 class WorkerPublic(BaseModel):
-    state: str = Field(description="never (no worker has reported), alive, or stale (heartbeat older than 60 s).")
+    state: str = Field(
+        description="never (no worker has reported), alive, stale (holds the lock, heartbeat older than 60 s: "
+        "hung or killed) or stopped (exited cleanly)."
+    )
     stale: bool
     phase: str | None = Field(description='What the worker is doing, e.g. "PPO round 3".')
     progress: float | None = Field(description="Fraction (0..1) of the current phase done, if reported.")
