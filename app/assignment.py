@@ -39,12 +39,25 @@ from __future__ import annotations
 import datetime as dt
 import random
 from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import cache
 
-from sqlalchemy import Integer, and_, bindparam, exists, func, select
+from sqlalchemy import Integer, and_, bindparam, exists, func, insert, select, update
 from sqlalchemy.orm import Session, aliased
 
 from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
+
+@dataclass(frozen=True, slots=True)
+class Lease:
+    """An open assignment as the queue hands it out (a row of ``assignment``, not an ORM object)."""
+
+    id: int
+    comparison_id: int
+    experiment_id: int
+    left_clip_id: int
+    right_clip_id: int
+    expires_at: dt.datetime
+
 
 MAX_QUEUE = 5
 # How many times to retry the claim when a PostgreSQL re-check finds a candidate taken.
@@ -101,14 +114,27 @@ def _free_slot_stmt():  # type: ignore[no-untyped-def]
     )
 
 
+_T = Assignment.__table__
+_LEASE_COLUMNS = (_T.c.id, _T.c.comparison_id, _T.c.experiment_id, _T.c.left_clip_id, _T.c.right_clip_id, _T.c.expires_at)
+
+
 @cache
 def _own_open_stmt():  # type: ignore[no-untyped-def]
     return (
-        select(Assignment)
-        .where(Assignment.labeller_id == LABELLER, Assignment.experiment_id == EXPERIMENT, _is_live(Assignment))
-        .order_by(Assignment.reopened_at.desc().nulls_last(), Assignment.created_at, Assignment.id)
+        select(*_LEASE_COLUMNS)
+        .where(_T.c.labeller_id == LABELLER, _T.c.experiment_id == EXPERIMENT, _is_live(_T.c))
+        .order_by(_T.c.reopened_at.desc().nulls_last(), _T.c.created_at, _T.c.id)
         .limit(bindparam("n", type_=Integer()))
     )
+
+
+_INSERT_LEASE = insert(_T).returning(_T.c.id)
+_RENEW_LEASE = (
+    update(_T)
+    .where(_T.c.labeller_id == LABELLER, _T.c.comparison_id == bindparam("comparison_id"))
+    .values(created_at=NOW, expires_at=bindparam("expires_at"), completed_at=None, reopened_at=None)
+    .returning(*_LEASE_COLUMNS)
+)
 
 
 @cache
@@ -130,13 +156,6 @@ def _recheck_stmt():  # type: ignore[no-untyped-def]
     return select(Comparison.id).where(Comparison.id.in_(bindparam("ids", expanding=True)), available_condition())
 
 
-@cache
-def _old_rows_stmt():  # type: ignore[no-untyped-def]
-    return select(Assignment).where(
-        Assignment.labeller_id == LABELLER, Assignment.comparison_id.in_(bindparam("ids", expanding=True))
-    )
-
-
 def has_free_slot(session: Session, comparison_id: int, labeller_id: int, now: dt.datetime) -> bool:
     """Whether ``labeller_id`` could take a slot on this comparison now, ignoring their own lease.
 
@@ -152,10 +171,10 @@ def has_free_slot(session: Session, comparison_id: int, labeller_id: int, now: d
 
 def own_open_assignments(
     session: Session, labeller_id: int, experiment_id: int, now: dt.datetime, limit: int = MAX_QUEUE
-) -> list[Assignment]:
+) -> list[Lease]:
     """The labeller's live leases in this experiment: just-undone first, then oldest first."""
     params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now, "n": limit}
-    return list(session.scalars(_own_open_stmt(), params))
+    return [Lease(*row) for row in session.execute(_own_open_stmt(), params)]
 
 
 def next_assignments(
@@ -167,7 +186,7 @@ def next_assignments(
     lease_seconds: int,
     now: dt.datetime | None = None,
     rng: random.Random | None = None,
-) -> list[Assignment]:
+) -> list[Lease]:
     """Up to ``n`` open assignments for this labeller, by the rule in the module docstring.
 
     Writes the new leases (the caller commits). Returns an empty list when nothing is
@@ -198,7 +217,7 @@ def _claim(
     lease_seconds: int,
     now: dt.datetime,
     rng: random.Random,
-) -> tuple[list[Assignment], bool]:
+) -> tuple[list[Lease], bool]:
     """Claim up to ``want`` new pairs; the bool says no more candidates exist right now."""
     postgres = session.get_bind().dialect.name == "postgresql"
     params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now}
@@ -212,32 +231,28 @@ def _claim(
     else:
         fresh = list(candidates)
     expires = now + dt.timedelta(seconds=lease_seconds)
-    # The row is unique per (comparison, labeller): an old one is renewed, keeping its sides.
-    renew = [c.id for c in fresh if c.has_row]
-    old = (
-        {a.comparison_id: a for a in session.scalars(_old_rows_stmt(), {"labeller_id": labeller_id, "ids": renew})}
-        if renew
-        else {}
-    )
-    claimed: list[Assignment] = []
+    claimed: list[Lease] = []
     for c in fresh:
-        a = old.get(c.id)
-        if a is not None:
-            a.created_at, a.expires_at, a.completed_at, a.reopened_at = now, expires, None, None
-        else:
-            left, right = (c.clip_a_id, c.clip_b_id) if rng.random() < 0.5 else (c.clip_b_id, c.clip_a_id)
-            a = Assignment(
-                experiment_id=experiment_id,
-                comparison_id=c.id,
-                labeller_id=labeller_id,
-                left_clip_id=left,
-                right_clip_id=right,
-                created_at=now,
-                expires_at=expires,
-            )
-            session.add(a)
-        claimed.append(a)
-    session.flush()
+        if c.has_row:
+            # The row is unique per (comparison, labeller): an old one (a lease that expired
+            # unanswered) is renewed, keeping its sides.
+            row = session.execute(
+                _RENEW_LEASE, {"labeller_id": labeller_id, "comparison_id": c.id, "now": now, "expires_at": expires}
+            ).one()
+            claimed.append(Lease(*row))
+            continue
+        left, right = (c.clip_a_id, c.clip_b_id) if rng.random() < 0.5 else (c.clip_b_id, c.clip_a_id)
+        values = dict(
+            experiment_id=experiment_id,
+            comparison_id=c.id,
+            labeller_id=labeller_id,
+            left_clip_id=left,
+            right_clip_id=right,
+            created_at=now,
+            expires_at=expires,
+        )
+        lease_id = session.execute(_INSERT_LEASE, values).scalar_one()
+        claimed.append(Lease(lease_id, c.id, experiment_id, left, right, expires))
     return claimed, len(candidates) < want and len(fresh) == len(candidates)
 
 
@@ -282,6 +297,7 @@ def queue_remaining():  # type: ignore[no-untyped-def]
 
 __all__: Sequence[str] = (
     "MAX_QUEUE",
+    "Lease",
     "available_condition",
     "has_free_slot",
     "next_assignments",

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import bindparam, select
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
@@ -33,11 +33,27 @@ COUNTED_CHOICES: frozenset[str] = frozenset(c for c in CHOICES if c != "skip")
 
 
 # Built once (see app/assignment.py: statement building costs more than running it).
+_A, _C, _L = Assignment.__table__, Comparison.__table__, Label.__table__
 _ASSIGNMENT_AND_LOCK = (
-    select(Assignment, Comparison)
-    .join(Comparison, Comparison.id == Assignment.comparison_id)
-    .where(Assignment.id == bindparam("assignment_id"), Assignment.labeller_id == bindparam("labeller_id"))
-    .with_for_update(of=Comparison)
+    select(_A.c.comparison_id, _A.c.left_clip_id, _A.c.right_clip_id, _A.c.expires_at, _A.c.completed_at, _C.c.experiment_id)
+    .join(_C, _C.c.id == _A.c.comparison_id)
+    .where(_A.c.id == bindparam("assignment_id"), _A.c.labeller_id == bindparam("labeller_id"))
+    .with_for_update(of=_C)
+)
+_INSERT_LABEL = insert(_L).returning(_L.c.id)
+_END_LEASE = (
+    update(_A)
+    .where(_A.c.id == bindparam("assignment_id"))
+    .values(completed_at=bindparam("now"), expires_at=bindparam("expires_at"))
+)
+# SET expressions read the old row, so both use labels_done before the change.
+_COUNT = (
+    update(_C)
+    .where(_C.c.id == bindparam("comparison_id"))
+    .values(
+        labels_done=_C.c.labels_done + bindparam("delta"),
+        needs_labels=(_C.c.labels_done + bindparam("delta")) < _C.c.labels_wanted,
+    )
 )
 _OWN_LABEL = select(Label).where(Label.comparison_id == bindparam("comparison_id"), Label.labeller_id == bindparam("labeller_id"))
 
@@ -101,12 +117,13 @@ def submit_label(
     """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat."""
     _check_choice(choice)
     now = now or utcnow()
-    # One query finds the assignment and locks its comparison row.
+    # One query finds the assignment and locks its comparison row. This is the hot path
+    # (every answer), so it reads columns and writes with prebuilt Core statements
+    # instead of loading objects into the unit of work.
     row = session.execute(_ASSIGNMENT_AND_LOCK, {"assignment_id": assignment_id, "labeller_id": labeller_id}).one_or_none()
     if row is None:  # unknown, or someone else's: the same answer, so ids say nothing
         raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
-    assignment, comparison = row
-    existing = session.scalar(_OWN_LABEL, {"comparison_id": comparison.id, "labeller_id": labeller_id})
+    existing = session.scalar(_OWN_LABEL, {"comparison_id": row.comparison_id, "labeller_id": labeller_id})
     if existing is not None:
         if existing.choice == choice:
             return existing, False
@@ -114,30 +131,28 @@ def submit_label(
             f"you already answered this pair with {existing.choice!r} (label {existing.id}); "
             f"change it with PUT /api/v1/labels/{existing.id} or undo it with DELETE /api/v1/labels/{existing.id}"
         )
-    expired = assignment.completed_at is None and assignment.expires_at <= now
-    if expired and choice in COUNTED_CHOICES and not has_free_slot(session, comparison.id, labeller_id, now):
+    expired = row.completed_at is None and row.expires_at <= now
+    if expired and choice in COUNTED_CHOICES and not has_free_slot(session, row.comparison_id, labeller_id, now):
         raise Gone(
-            f"assignment {assignment_id} expired at {assignment.expires_at.isoformat()} and the pair "
+            f"assignment {assignment_id} expired at {row.expires_at.isoformat()} and the pair "
             "went to other labellers meanwhile; ask /next for a new pair"
         )
-    label = Label(
-        experiment_id=comparison.experiment_id,
-        comparison_id=comparison.id,
+    values = dict(
+        experiment_id=row.experiment_id,
+        comparison_id=row.comparison_id,
         labeller_id=labeller_id,
-        left_clip_id=assignment.left_clip_id,
-        right_clip_id=assignment.right_clip_id,
+        left_clip_id=row.left_clip_id,
+        right_clip_id=row.right_clip_id,
         choice=choice,
         response_ms=response_ms,
         created_at=now,
         updated_at=now,
     )
-    session.add(label)
-    assignment.completed_at = now
-    assignment.expires_at = min(assignment.expires_at, now)
+    label_id = session.execute(_INSERT_LABEL, values).scalar_one()
+    session.execute(_END_LEASE, {"assignment_id": assignment_id, "now": now, "expires_at": min(row.expires_at, now)})
     if choice in COUNTED_CHOICES:
-        _count(comparison, +1)
-    session.flush()
-    return label, True
+        session.execute(_COUNT, {"comparison_id": row.comparison_id, "delta": 1})
+    return Label(id=label_id, **values), True
 
 
 def change_label(

@@ -88,7 +88,7 @@ def bench_gymnasium(env_id: str, segs: list[Segment], out: Path, width: int, hei
     for i, seg in enumerate(segs):
         idx = np.minimum(np.round(np.arange(int(round(seg.n_steps * base.dt * fps))) / (fps * base.dt)).astype(int), seg.n_steps - 1)
 
-        def frames():
+        def frames(seg: Segment = seg, idx: np.ndarray = idx):
             for k in idx:
                 base.set_state(seg.qpos[k], seg.qvel[k])
                 yield env.render()

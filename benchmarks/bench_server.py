@@ -128,6 +128,18 @@ async def labeller(base: str, token: str, exp_id: int, stop_at: float, record_af
                 stats["errors"].append(("submit", r.status_code, r.text[:200]))
 
 
+def calibrate() -> float:
+    """Milliseconds for a fixed pure-Python loop: how fast (and how shared) this CPU is right now."""
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        best = min(best, time.perf_counter() - t)
+    return best * 1000
+
+
 def cpu_seconds(pid: int) -> float:
     """CPU time (user + system) of a process and its children (uvicorn workers), from /proc."""
     total = 0.0
@@ -173,6 +185,7 @@ def main() -> None:
     p.add_argument("--json", type=Path, help="Also write the results here.")
     args = p.parse_args()
 
+    calib_before = calibrate()
     tmp = Path(tempfile.mkdtemp(prefix="preflab-bench-"))
     url = f"sqlite:///{tmp / 'preflab.db'}"
     t = time.perf_counter()
@@ -216,6 +229,10 @@ def main() -> None:
         "server_cpu_s": round(server_cpu, 2),
         "loadgen_cpu_s": round(used_client, 2),
         "load_average_1m_at_end": round(os.getloadavg()[0], 2),
+        "server_cpu_ms_per_label": round(1000 * server_cpu / max(1, stats["created"]), 2),
+        "loadgen_cpu_ms_per_label": round(1000 * used_client / max(1, stats["created"]), 2),
+        "python_1M_loop_ms_before": round(calib_before, 1),
+        "python_1M_loop_ms_after": round(calibrate(), 1),
         "errors": len(stats["errors"]),
         "empty_queue_answers": stats["empty"],
     }

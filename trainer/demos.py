@@ -182,6 +182,9 @@ def _save_checkpoint(model: "PPO", ckpt_dir: Path, state: dict[str, Any], keep: 
     tmp = ckpt_dir / f"tmp_expert_{steps}_steps.zip"
     model.save(str(tmp))
     tmp.replace(ckpt_dir / f"expert_{steps}_steps.zip")
+    # Per-checkpoint state (wall time so far, settings) so resuming from any checkpoint
+    # is exact; train_state.json is the newest one, for people reading the directory.
+    _write_json(ckpt_dir / f"expert_state_{steps}_steps.json", dict(state, timesteps=steps))
     _write_json(ckpt_dir / TRAIN_STATE_FILE, dict(state, timesteps=steps))
     # Prune old checkpoints; a Humanoid run writes hundreds otherwise.
     olds = sorted(
@@ -190,6 +193,7 @@ def _save_checkpoint(model: "PPO", ckpt_dir: Path, state: dict[str, Any], keep: 
     for old_steps, p in olds[: max(0, len(olds) - (keep - 1))]:
         p.unlink(missing_ok=True)
         (ckpt_dir / f"expert_vecnormalize_{old_steps}_steps.pkl").unlink(missing_ok=True)
+        (ckpt_dir / f"expert_state_{old_steps}_steps.json").unlink(missing_ok=True)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -238,11 +242,14 @@ def train_expert(
     command = command if command is not None else shlex.join(sys.argv)
 
     prior_wall = 0.0
+    prior_commands: list[str] = []
     latest = latest_checkpoint(ckpt_dir) if resume else None
     if resume and latest is None:
         raise FileNotFoundError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
     if latest is not None:
-        state_path = ckpt_dir / TRAIN_STATE_FILE
+        state_path = ckpt_dir / f"expert_state_{latest[2]}_steps.json"
+        if not state_path.is_file():  # checkpoints written before per-checkpoint state
+            state_path = ckpt_dir / TRAIN_STATE_FILE
         state = json.loads(state_path.read_text()) if state_path.is_file() else {}
         if state.get("env_id", env_id) != env_id:
             raise ValueError(f"checkpoints in {ckpt_dir} are for {state['env_id']!r}, not {env_id!r}")
@@ -250,6 +257,7 @@ def train_expert(
         n_envs = int(state.get("n_envs", n_envs))
         params = state.get("hyperparams") or default_hyperparams(env_id)
         prior_wall = float(state.get("wall_time_s", 0.0))
+        prior_commands = list(state.get("commands") or [state["command"]] if "command" in state else [])
         model_path, stats_path, done_steps = latest
         venv = VecNormalize.load(str(stats_path), _make_vec_env(env_id, seed + done_steps, n_envs))
         venv.training, venv.norm_reward = True, True
@@ -270,6 +278,7 @@ def train_expert(
         "hyperparams": params,
         "total_timesteps": total_timesteps,
         "command": command,
+        "commands": [*prior_commands, command],  # every invocation that trained this run
     }
     remaining = total_timesteps - int(model.num_timesteps)
     t0 = time.monotonic()
@@ -338,6 +347,7 @@ def train_expert(
         },
         "wall_time_s": round(train_wall, 1),
         "command": command,
+        "commands": state["commands"],
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "versions": _versions(),
     }

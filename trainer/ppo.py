@@ -52,8 +52,8 @@ class PPOConfig:
     """Steps per env per rollout: n_envs × n_steps = 2048 transitions per update."""
     batch_size: int = 256
     n_epochs: int = 10
-    learning_rate: float = 1e-4
-    """Small: the policy starts from BC and should move away from it gradually."""
+    learning_rate: float = 3e-4
+    """SB3's default; target_kl and the value warm-up keep early updates near BC."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2

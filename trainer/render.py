@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -203,7 +203,7 @@ class Renderer:
         if segment.qvel.ndim != 2 or segment.qvel.shape[1] != nv or len(segment.qvel) != len(segment.qpos):
             raise RenderError(f"segment qvel has shape {segment.qvel.shape}; {self.env_id} needs ({len(segment.qpos)}, {nv})")
 
-    def iter_frames(self, qpos: np.ndarray, qvel: np.ndarray | None, indices: Iterable[int]) -> Iterable[np.ndarray]:
+    def iter_frames(self, qpos: np.ndarray, qvel: np.ndarray | None, indices: Iterable[int]) -> Iterator[np.ndarray]:
         """Yield one (H, W, 3) uint8 frame per index; the array is reused, copy to keep it."""
         import mujoco
 
@@ -348,7 +348,7 @@ def thumbnail(segment: Segment, out_path: str | Path, *, width: int = 320, heigh
     return out_path
 
 
-__all__: Sequence[str] = (
+__all__ = [
     "CameraSpec",
     "Renderer",
     "RenderError",
@@ -356,4 +356,4 @@ __all__: Sequence[str] = (
     "render_frames",
     "render_segment",
     "thumbnail",
-)
+]

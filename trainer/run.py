@@ -328,229 +328,274 @@ class Run:
                 w.writeheader()
             w.writerows(rows)
 
-    def _load_labelled(self) -> tuple[list[Segment], dict[str, int], list[tuple[int, int, float]], list[bool], int]:
-        """Labelled segments and usable preferences saved by finished rounds."""
-        segments: list[Segment] = []
-        index: dict[str, int] = {}
-        prefs: list[tuple[int, int, float]] = []
-        val: list[bool] = []
-        n_labels = 0
+    def _load_labelled(self) -> "LabelledData":
+        """Labelled segments and preferences saved by finished rounds."""
+        data = LabelledData()
         path = self.out / "labels.csv"
-        if not path.exists():
-            return segments, index, prefs, val, n_labels
-        with path.open() as f:
-            for row in csv.DictReader(f):
-                n_labels += 1
-                for name in (row["left"], row["right"]):
-                    if name not in index:
-                        index[name] = len(segments)
-                        segments.append(Segment.load(self.segments_dir / name))
-                target = preference_target(row["choice"], index[row["left"]], index[row["right"]])
-                if target is not None:
-                    prefs.append(target)
-                    val.append(row["is_val"] == "1")
-        return segments, index, prefs, val, n_labels
+        if path.exists():
+            with path.open() as f:
+                for row in csv.DictReader(f):
+                    data.add_row(row, self.segments_dir)
+        return data
 
     # -- the run
     def run(self) -> Path:
         """Run (or resume) every round; returns the path of metrics.csv."""
         import torch
 
-        from trainer.bc import BCConfig, clone
-        from trainer.ppo import PPOConfig, load_bundle, new_bundle
-        from trainer.reward_model import RewardModel, return_correlation
-        from trainer.teachers import make_teacher
-
         torch.set_num_threads(1)
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         state = self._check_resume()
         (self.out / "config.json").write_text(json.dumps(self._config_dict(), indent=2))
-        ppo_config = PPOConfig(
-            n_envs=cfg.n_envs, n_steps=cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs), learning_rate=cfg.ppo_lr
-        )
-        uses_demos = cfg.method != "pref_only"
-        uses_prefs = cfg.method in ("bc_pref", "pref_only")
-        bc_demos: Demos | None = None
-        expert: float | None = None
-        if uses_demos:
-            _, bc_demos, expert = load_demos(cfg)
-        teacher = make_teacher(cfg.teacher, **cfg.teacher_params) if uses_prefs else None
-        schedule = labels_schedule(cfg.labels, cfg.rounds) if uses_prefs else [0] * cfg.rounds
-        steps_per_round = max(1, cfg.steps // cfg.rounds)
-        started = time.perf_counter()
+        bundle, reward_model, bc_demos, state = self._start(state)
+        if cfg.method != "bc_only":
+            data = self._load_labelled()
+            for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
+                bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)
+        bundle.close()
+        return self.out / "metrics.csv"
 
-        if state is None:
-            wall0 = 0.0
-            if uses_demos:
-                assert bc_demos is not None
-                self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
-                bundle, bc_report = clone(
-                    bc_demos,
-                    cfg.env_id,
-                    self.ckpt_dir / "round_000",
-                    seed=cfg.seed,
-                    config=BCConfig(n_updates=cfg.bc_updates),
-                    ppo_config=ppo_config,
-                )
-                bc_demos.save(self.out / "bc_demos.npz")
-                self.log(f"BC done: train loss {bc_report.train_loss:.4g} in {bc_report.seconds:.1f}s")
-            else:
-                bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=ppo_config)
-                bundle.save(self.ckpt_dir / "round_000")
-            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
-            row = {
-                "round": 0,
-                "method": cfg.method,
-                "env_steps": 0,
-                "labels": 0,
-                "usable_labels": 0,
-                "true_return_mean": mean,
-                "true_return_std": std,
-                "normalized_return": mean / expert if expert else "",
-                "wall_time_s": time.perf_counter() - started,
-            }
-            self._append_metrics(row)
-            self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
-            state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert}
-            self._write_state(state)
-            reward_model = None
-        else:
-            wall0 = float(state["wall_time_s"])
+    def _ppo_config(self) -> Any:
+        from trainer.ppo import PPOConfig
+
+        cfg = self.config
+        n_steps = cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs)
+        return PPOConfig(n_envs=cfg.n_envs, n_steps=n_steps, learning_rate=cfg.ppo_lr)
+
+    def _start(self, state: dict[str, Any] | None) -> tuple[Any, Any, Demos | None, dict[str, Any]]:
+        """Round 0 (BC or a random policy, evaluated) or the state of the last finished round."""
+        from trainer.bc import BCConfig, clone
+        from trainer.ppo import load_bundle, new_bundle
+        from trainer.reward_model import RewardModel
+
+        cfg = self.config
+        self._clock = time.perf_counter()
+        if state is not None:
             done = int(state["completed_round"])
             self.log(f"resuming {self.out} after round {done}")
             self._drop_rows_after(done)
-            bundle = load_bundle(self.ckpt_dir / f"round_{done:03d}", cfg.env_id, seed=cfg.seed + done, config=ppo_config)
-            rm_dir = self.ckpt_dir / f"round_{done:03d}" / "reward_model"
+            self._clock -= float(state["wall_time_s"])
+            ckpt = self.ckpt_dir / f"round_{done:03d}"
+            bundle = load_bundle(ckpt, cfg.env_id, seed=cfg.seed + done, config=self._ppo_config())
+            rm_dir = ckpt / "reward_model"
             reward_model = RewardModel.load(rm_dir) if (rm_dir / "reward_model.json").exists() else None
-            if (self.out / "bc_demos.npz").exists():
-                bc_demos = Demos.load(self.out / "bc_demos.npz")
-            started = time.perf_counter() - wall0
+            demos_path = self.out / "bc_demos.npz"
+            return bundle, reward_model, Demos.load(demos_path) if demos_path.exists() else None, state
 
-        if cfg.method == "bc_only":
-            bundle.close()
-            return self.out / "metrics.csv"
-
-        segments, seg_index, prefs, val_mask, n_labels = self._load_labelled()
-        for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
-            rng = np.random.default_rng([cfg.seed, r])
-            row: dict[str, Any] = {"round": r, "method": cfg.method}
-            if uses_prefs:
-                assert teacher is not None
-                n_pairs = schedule[r - 1]
-                round_segs = make_round_segments(
-                    bundle,
-                    cfg.env_id,
-                    segments_per_round(cfg, n_pairs),
-                    seed=int(rng.integers(2**31 - 1)),
-                    round_index=r,
-                    checkpoint=f"round_{r - 1:03d}",
-                )
-                strategy = cfg.query_strategy if reward_model is not None else "uniform"
-                pairs = choose_pairs(
-                    reward_model, round_segs, n_pairs, rng=rng, strategy=strategy, candidates_factor=cfg.candidates_factor
-                )
-                # B-Pref's margin: the expected return of one segment under the current policy.
-                teacher.set_margin(float(np.mean([s.true_return for s in round_segs])))
-                choices = label_pairs(teacher, round_segs, pairs, rng)
-                label_rows = []
-                for (i, j), choice in zip(pairs, choices):
-                    names = []
-                    for k in (i, j):
-                        name = f"r{r:03d}_{k:03d}.npz"
-                        if name not in seg_index:
-                            round_segs[k].save(self.segments_dir / name)
-                            seg_index[name] = len(segments)
-                            segments.append(round_segs[k])
-                        names.append(name)
-                    is_val = bool(rng.random() < cfg.val_fraction)
-                    target = preference_target(choice, seg_index[names[0]], seg_index[names[1]])
-                    if target is not None:
-                        prefs.append(target)
-                        val_mask.append(is_val)
-                    label_rows.append(
-                        {
-                            "round": r,
-                            "left": names[0],
-                            "right": names[1],
-                            "choice": choice,
-                            "target": "" if target is None else target[2],
-                            "is_val": int(is_val),
-                            "left_true_return": round_segs[i].true_return,
-                            "right_true_return": round_segs[j].true_return,
-                        }
-                    )
-                n_labels += len(choices)
-                counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
-                if not prefs:
-                    raise RuntimeError(
-                        f"round {r}: no usable label yet ({counts}); the teacher skipped everything — "
-                        "check its thresholds"
-                    )
-                reward_model, fit = fit_reward(
-                    reward_model,
-                    segments,
-                    prefs,
-                    rng=rng,
-                    val_mask=val_mask if any(val_mask) and not all(val_mask) else None,
-                    recent_segments=round_segs,
-                    ensemble_size=cfg.ensemble_size,
-                    epochs=cfg.reward_epochs,
-                    log_path=self.out / "reward_fit.csv",
-                    round_index=r,
-                    seed=cfg.seed,
-                )
-                row.update(
-                    labels=n_labels,
-                    usable_labels=len(prefs),
-                    reward_val_acc=fit.val_acc,
-                    reward_val_loss=fit.val_loss,
-                    train_loss=fit.train_loss,
-                    return_corr=return_correlation(reward_model, round_segs),
-                    segment_true_return_mean=float(np.mean([s.true_return for s in round_segs])),
-                )
-                self.log(
-                    f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, "
-                    f"corr {row['return_corr']:.2f}"
-                )
-            warm = cfg.value_warmup_timesteps if r == 1 else cfg.value_rewarmup_timesteps
-            ckpt = self.ckpt_dir / f"round_{r:03d}"
-            bundle = ppo_round(
-                bundle,
-                reward_model if uses_prefs else None,
+        bc_demos: Demos | None = None
+        expert: float | None = None
+        if cfg.method == "pref_only":
+            bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=self._ppo_config())
+            bundle.save(self.ckpt_dir / "round_000")
+        else:
+            _, bc_demos, expert = load_demos(cfg)
+            self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
+            bundle, report = clone(
+                bc_demos,
                 cfg.env_id,
-                steps_per_round,
-                seed=cfg.seed + r,
-                value_warmup_timesteps=warm,
-                bc_demos=bc_demos if cfg.method == "bc_pref" else None,
-                bc_coef=cfg.bc_coef,
-                bc_decay_timesteps=int(cfg.bc_decay_fraction * cfg.steps),
-                out_dir=ckpt,
+                self.ckpt_dir / "round_000",
+                seed=cfg.seed,
+                config=BCConfig(n_updates=cfg.bc_updates),
+                ppo_config=self._ppo_config(),
             )
-            if reward_model is not None:
-                reward_model.save(ckpt / "reward_model")
-            mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
-            expert = state.get("expert_return")
-            row.update(
-                env_steps=int(bundle.model.num_timesteps),
-                labels=n_labels,
-                usable_labels=len(prefs),
-                true_return_mean=mean,
-                true_return_std=std,
-                normalized_return=mean / expert if expert else "",
-                wall_time_s=time.perf_counter() - started,
+            bc_demos.save(self.out / "bc_demos.npz")
+            self.log(f"BC done: train loss {report.train_loss:.4g} in {report.seconds:.1f}s")
+        mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
+        row = {
+            "round": 0,
+            "method": cfg.method,
+            "env_steps": 0,
+            "labels": 0,
+            "usable_labels": 0,
+            "true_return_mean": mean,
+            "true_return_std": std,
+            "normalized_return": mean / expert if expert else "",
+            "wall_time_s": time.perf_counter() - self._clock,
+        }
+        self._append_metrics(row)
+        self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
+        state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert}
+        self._write_state(state)
+        return bundle, None, bc_demos, state
+
+    def _label_and_fit(
+        self, r: int, bundle: Any, reward_model: Any, data: "LabelledData", rng: np.random.Generator
+    ) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+        """Segments of the current policy → pairs → teacher labels → reward refit."""
+        from trainer.reward_model import return_correlation
+        from trainer.teachers import make_teacher
+
+        cfg = self.config
+        n_pairs = labels_schedule(cfg.labels, cfg.rounds)[r - 1]
+        round_segs = make_round_segments(
+            bundle,
+            cfg.env_id,
+            segments_per_round(cfg, n_pairs),
+            seed=int(rng.integers(2**31 - 1)),
+            round_index=r,
+            checkpoint=f"round_{r - 1:03d}",
+        )
+        strategy = cfg.query_strategy if reward_model is not None else "uniform"
+        pairs = choose_pairs(
+            reward_model, round_segs, n_pairs, rng=rng, strategy=strategy, candidates_factor=cfg.candidates_factor
+        )
+        teacher = make_teacher(cfg.teacher, **cfg.teacher_params)
+        # B-Pref's margin: the expected return of one segment under the current policy.
+        teacher.set_margin(float(np.mean([s.true_return for s in round_segs])))
+        choices = label_pairs(teacher, round_segs, pairs, rng)
+        label_rows = data.add_round(r, round_segs, pairs, choices, rng, cfg.val_fraction, self.segments_dir)
+        counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
+        if not data.prefs:
+            raise RuntimeError(
+                f"round {r}: no usable label yet ({counts}); the teacher skipped everything — check its thresholds"
             )
-            self._append_metrics(row)
-            if uses_prefs:
-                self._append_labels(label_rows)
-            state.update(completed_round=r, wall_time_s=row["wall_time_s"])
-            self._write_state(state)
-            self.log(
-                f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} "
-                f"({row['wall_time_s']:.0f}s)"
+        val = data.val_mask if any(data.val_mask) and not all(data.val_mask) else None
+        reward_model, fit = fit_reward(
+            reward_model,
+            data.segments,
+            data.prefs,
+            rng=rng,
+            val_mask=val,
+            recent_segments=round_segs,
+            ensemble_size=cfg.ensemble_size,
+            epochs=cfg.reward_epochs,
+            log_path=self.out / "reward_fit.csv",
+            round_index=r,
+            seed=cfg.seed,
+        )
+        row = {
+            "reward_val_acc": fit.val_acc,
+            "reward_val_loss": fit.val_loss,
+            "train_loss": fit.train_loss,
+            "return_corr": return_correlation(reward_model, round_segs),
+            "segment_true_return_mean": float(np.mean([s.true_return for s in round_segs])),
+        }
+        self.log(
+            f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, corr {row['return_corr']:.2f}"
+        )
+        return reward_model, row, label_rows
+
+    def _round(
+        self,
+        r: int,
+        bundle: Any,
+        reward_model: Any,
+        bc_demos: Demos | None,
+        data: "LabelledData",
+        state: dict[str, Any],
+    ) -> tuple[Any, Any]:
+        """One round: (labels and reward refit) → PPO → evaluation → metrics and checkpoint."""
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, r])
+        row: dict[str, Any] = {"round": r, "method": cfg.method}
+        label_rows: list[dict[str, Any]] = []
+        uses_prefs = cfg.method in ("bc_pref", "pref_only")
+        if uses_prefs:
+            reward_model, fit_row, label_rows = self._label_and_fit(r, bundle, reward_model, data, rng)
+            row.update(fit_row)
+        ckpt = self.ckpt_dir / f"round_{r:03d}"
+        bundle = ppo_round(
+            bundle,
+            reward_model if uses_prefs else None,
+            cfg.env_id,
+            max(1, cfg.steps // cfg.rounds),
+            seed=cfg.seed + r,
+            value_warmup_timesteps=cfg.value_warmup_timesteps if r == 1 else cfg.value_rewarmup_timesteps,
+            bc_demos=bc_demos if cfg.method == "bc_pref" else None,
+            bc_coef=cfg.bc_coef,
+            bc_decay_timesteps=int(cfg.bc_decay_fraction * cfg.steps),
+            out_dir=ckpt,
+        )
+        if reward_model is not None:
+            reward_model.save(ckpt / "reward_model")
+        mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
+        expert = state.get("expert_return")
+        row.update(
+            env_steps=int(bundle.model.num_timesteps),
+            labels=data.n_labels,
+            usable_labels=len(data.prefs),
+            true_return_mean=mean,
+            true_return_std=std,
+            normalized_return=mean / expert if expert else "",
+            wall_time_s=time.perf_counter() - self._clock,
+        )
+        # Labels, metrics, then the state: a crash before the state is written reruns the round.
+        if label_rows:
+            self._append_labels(label_rows)
+        self._append_metrics(row)
+        state.update(completed_round=r, wall_time_s=row["wall_time_s"])
+        self._write_state(state)
+        self.log(f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} ({row['wall_time_s']:.0f}s)")
+        return bundle, reward_model
+
+
+@dataclass
+class LabelledData:
+    """Every labelled segment and usable preference so far (what the reward model fits)."""
+
+    segments: list[Segment] = field(default_factory=list)
+    index: dict[str, int] = field(default_factory=dict)  # segment file name → position
+    prefs: list[tuple[int, int, float]] = field(default_factory=list)
+    val_mask: list[bool] = field(default_factory=list)
+    n_labels: int = 0
+
+    def _add_label(self, left: str, right: str, choice: str, is_val: bool) -> float | None:
+        self.n_labels += 1
+        target = preference_target(choice, self.index[left], self.index[right])
+        if target is None:
+            return None
+        self.prefs.append(target)
+        self.val_mask.append(is_val)
+        return target[2]
+
+    def add_row(self, row: dict[str, str], segments_dir: Path) -> None:
+        """Re-add one saved ``labels.csv`` row (on resume)."""
+        for name in (row["left"], row["right"]):
+            if name not in self.index:
+                self.index[name] = len(self.segments)
+                self.segments.append(Segment.load(segments_dir / name))
+        self._add_label(row["left"], row["right"], row["choice"], row["is_val"] == "1")
+
+    def add_round(
+        self,
+        r: int,
+        round_segs: Sequence[Segment],
+        pairs: Sequence[tuple[int, int]],
+        choices: Sequence[str],
+        rng: np.random.Generator,
+        val_fraction: float,
+        segments_dir: Path,
+    ) -> list[dict[str, Any]]:
+        """Add a round's labels (saving their segments); returns the ``labels.csv`` rows.
+
+        Whether a label is held out for validation is drawn here, once, and kept.
+        """
+        rows = []
+        for (i, j), choice in zip(pairs, choices):
+            names = []
+            for k in (i, j):
+                name = f"r{r:03d}_{k:03d}.npz"
+                if name not in self.index:
+                    round_segs[k].save(segments_dir / name)
+                    self.index[name] = len(self.segments)
+                    self.segments.append(round_segs[k])
+                names.append(name)
+            is_val = bool(rng.random() < val_fraction)
+            target = self._add_label(names[0], names[1], choice, is_val)
+            rows.append(
+                {
+                    "round": r,
+                    "left": names[0],
+                    "right": names[1],
+                    "choice": choice,
+                    "target": "" if target is None else target,
+                    "is_val": int(is_val),
+                    "left_true_return": round_segs[i].true_return,
+                    "right_true_return": round_segs[j].true_return,
+                }
             )
-        bundle.close()
-        return self.out / "metrics.csv"
+        return rows
 
 
 def run(config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> Path:

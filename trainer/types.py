@@ -66,6 +66,18 @@ class Demos:
     def episode_returns(self) -> np.ndarray:
         return np.array([float(np.sum(self.rewards[s])) for s in self.episodes()])
 
+    def expert_return(self) -> float | None:
+        """The demonstrator's mean episode return: from the provenance (a number, or the
+        ``{"mean", "std"}`` that ``demos collect`` records), else from the rewards."""
+        value = self.meta.get("expert_return")
+        if isinstance(value, dict):
+            value = value.get("mean")
+        if value is not None:
+            return float(value)
+        if len(self.rewards) and not np.isnan(self.rewards).any():
+            return float(np.mean(self.episode_returns()))
+        return None
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

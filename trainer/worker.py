@@ -426,10 +426,7 @@ class ExperimentWorker:
         bundle = load_bundle(out, self.env_id, seed=cfg.seed)
         mean, std = evaluate_bundle(bundle, self.env_id, cfg.eval_episodes, seed=10_000)
         bundle.close()
-        expert = demos.meta.get("expert_return")
-        if expert is None and not np.isnan(demos.rewards).any():
-            expert = float(np.mean(demos.episode_returns()))
-        self.put_metrics(None, {"bc_return": mean, "expert_return": expert})
+        self.put_metrics(None, {"bc_return": mean, "expert_return": demos.expert_return()})
         self.put_metrics(0, {"true_return_mean": mean, "true_return_std": std, "env_steps": 0})
         self.round_row(0, checkpoint=out)
         state.update(stage="publish", round=0)

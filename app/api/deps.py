@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hmac
 from collections.abc import Iterator
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Annotated
 
@@ -88,12 +89,24 @@ def _by_hash_sql(engine: Engine) -> tuple[str, bool]:
     return compiled.string, compiled.positional
 
 
-def _lookup(db: Database, token: str) -> Labeller | None:
+@dataclass(frozen=True, slots=True)
+class Caller:
+    """Who is asking: the active labeller a request's token belongs to (not an ORM row)."""
+
+    id: int
+    name: str
+    role: str
+
+    @property
+    def is_admin(self) -> bool:
+        return self.role == "admin"
+
+
+def _lookup(db: Database, token: str) -> Caller | None:
     """The active labeller holding ``token`` (the rule of app.auth.find_labeller_by_token).
 
     This runs on every request, so it is one precompiled SELECT on a pooled DBAPI
     connection: no ORM session, no transaction (a single SELECT is atomic on its own).
-    The result is a detached Labeller without ``created_at``.
     """
     if len(token) > 200:
         return None
@@ -112,10 +125,10 @@ def _lookup(db: Database, token: str) -> Labeller | None:
     id_, name, role, active, token_hash = row
     if not active or not hmac.compare_digest(token_hash, digest):
         return None
-    return Labeller(id=id_, name=name, role=role, active=bool(active), token_hash=token_hash)
+    return Caller(id=id_, name=name, role=role)
 
 
-async def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
+async def get_current_labeller(request: Request, db: DatabaseDep) -> Caller:
     token, via_cookie = _token_from_request(request)
     if not token:
         raise HTTPException(
@@ -140,13 +153,13 @@ async def get_current_labeller(request: Request, db: DatabaseDep) -> Labeller:
     return labeller
 
 
-CurrentLabeller = Annotated[Labeller, Depends(get_current_labeller)]
+CurrentLabeller = Annotated[Caller, Depends(get_current_labeller)]
 
 
-async def get_admin(labeller: CurrentLabeller) -> Labeller:
+async def get_admin(labeller: CurrentLabeller) -> Caller:
     if labeller.role != "admin":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "This route needs an admin token.")
     return labeller
 
 
-AdminUser = Annotated[Labeller, Depends(get_admin)]
+AdminUser = Annotated[Caller, Depends(get_admin)]

@@ -75,7 +75,7 @@ def train(
             command=shlex.join(["preflab", *sys.argv[1:]]),
         )
     except KeyboardInterrupt:
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
 

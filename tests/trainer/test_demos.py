@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 import re
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -112,6 +116,29 @@ def test_training_resumes_from_the_latest_checkpoint(tmp_path: Path) -> None:
         train_expert("Hopper-v5", tmp_path / "c", 512, checkpoint_dir=tmp_path / "empty", resume=True, log=lambda s: None)
     with pytest.raises(ValueError, match="for 'Hopper-v5', not 'Walker2d-v5'"):
         train_expert("Walker2d-v5", tmp_path / "d", 2048, checkpoint_dir=ckpt, resume=True, log=lambda s: None)
+
+
+def test_sigterm_leaves_a_checkpoint_to_resume_from(tmp_path: Path) -> None:
+    """A killed training run (``kill``, a container stop) must not lose its progress."""
+    ckpt = tmp_path / "ckpt"
+    code = (
+        "from trainer.demos import train_expert\n"
+        f"train_expert('Hopper-v5', {str(tmp_path / 'out')!r}, 10_000_000, seed=0, checkpoint_dir={str(ckpt)!r},"
+        f" checkpoint_every=10_000_000, hyperparams={TINY_PPO!r}, log=lambda s: print(s, flush=True))\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=Path(__file__).resolve().parents[2])  # fmt: skip
+    assert proc.stdout is not None
+    first = proc.stdout.readline()
+    assert "training PPO on Hopper-v5" in first, first
+    time.sleep(2.0)  # let it take some steps
+    proc.send_signal(signal.SIGTERM)
+    out = first + proc.stdout.read()
+    assert proc.wait(timeout=60) != 0
+    assert "checkpoint saved, continue with --resume" in out, out
+    found = latest_checkpoint(ckpt)
+    assert found is not None and found[2] > 0
+    assert json.loads((ckpt / "train_state.json").read_text())["timesteps"] == found[2]
 
 
 def test_collected_demos_are_raw_observations_and_true_rewards(tmp_path: Path, tiny_expert: Path) -> None:

@@ -6,14 +6,14 @@ from fastapi import APIRouter, HTTPException, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.api.deps import AdminUser, CurrentLabeller, ReadSessionDep, SessionDep
+from app.api.deps import AdminUser, Caller, CurrentLabeller, ReadSessionDep, SessionDep
 from app.api.schemas import ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
-from app.models import Experiment, Labeller
+from app.models import Experiment
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 
-def get_experiment(session: Session, experiment_id: int, labeller: Labeller | None = None) -> Experiment:
+def get_experiment(session: Session, experiment_id: int, labeller: Caller | None = None) -> Experiment:
     """The experiment, or 404; labellers (not admins) only see active ones."""
     experiment = session.get(Experiment, experiment_id)
     hidden = labeller is not None and labeller.role != "admin" and experiment is not None and experiment.status != "active"

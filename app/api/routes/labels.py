@@ -6,6 +6,7 @@ The rules live in app/labelling.py; this module maps them to HTTP.
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
+from starlette.concurrency import run_in_threadpool
 from sqlalchemy import select
 
 from app.api.deps import CurrentLabeller, DatabaseDep, ReadSessionDep, SettingsDep
@@ -29,12 +30,17 @@ def _http(error: LabelError) -> HTTPException:
                409: {"description": "You answered this pair differently; use PUT."},
                410: {"description": "The lease expired and the pair went to others."}},
 )
-def create_label(body: LabelCreate, labeller: CurrentLabeller, db: DatabaseDep, response: Response) -> LabelPublic:
+async def create_label(body: LabelCreate, labeller: CurrentLabeller, db: DatabaseDep, response: Response) -> LabelPublic:
     """Answer an assignment; repeating the same answer is a no-op (200)."""
-    try:
+
+    def work() -> tuple[LabelPublic, bool]:
         with db.session() as session:
             label, created = submit_label(session, labeller.id, body.assignment_id, body.choice, body.response_ms)
-            out = LabelPublic.model_validate(label)
+            return LabelPublic.model_validate(label), created
+
+    try:
+        # Async route, database work in the pool: one thread hop (see routes/queue.py).
+        out, created = await run_in_threadpool(work)
     except LabelError as exc:
         raise _http(exc) from exc
     if not created:

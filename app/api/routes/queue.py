@@ -7,7 +7,9 @@ from functools import cache
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query
+from starlette.concurrency import run_in_threadpool
 from sqlalchemy import bindparam, func, select
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
@@ -62,7 +64,7 @@ def _progress_stmt():  # type: ignore[no-untyped-def]
     return select(today.scalar_subquery(), mine.scalar_subquery(), queue_remaining())
 
 
-def progress_of(session: Session, labeller_id: int, experiment_id: int, *, active: bool = True) -> Progress:
+def progress_of(session: Session | Connection, labeller_id: int, experiment_id: int, *, active: bool = True) -> Progress:
     """Today's and all-time answers (skips not counted) and what is left, in one query."""
     now = utcnow()
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
@@ -80,13 +82,17 @@ def _queue(db: DatabaseDep, labeller_id: int, experiment_id: int, n: int, lease_
         active = experiment.status == "active"
         items = next_assignments(session, labeller_id, experiment, n, lease_seconds=lease_seconds)
         views = assignment_views(session, items)
-    with db.read_session() as session:
-        progress = progress_of(session, labeller_id, experiment_id, active=active)
+    # A plain connection, not a session: one SELECT needs no ORM unit of work.
+    with db.read_engine.connect() as conn:
+        progress = progress_of(conn, labeller_id, experiment_id, active=active)
     return views, progress
 
 
+# The labelling routes are async and hand their database work to the thread pool
+# themselves: one thread hop per request (a sync route costs a second one, for
+# validating the response in the pool).
 @router.get("/{experiment_id}/queue")
-def read_queue(
+async def read_queue(
     experiment_id: int,
     labeller: CurrentLabeller,
     db: DatabaseDep,
@@ -94,23 +100,27 @@ def read_queue(
     n: int = Query(2, ge=1, le=MAX_QUEUE, description="How many pairs: the first to show, the rest to prefetch."),
 ) -> QueuePublic:
     """Up to n open pairs for you (your open ones first); empty when nothing is left."""
-    views, progress = _queue(db, labeller.id, experiment_id, n, settings.lease_seconds)
+    views, progress = await run_in_threadpool(_queue, db, labeller.id, experiment_id, n, settings.lease_seconds)
     return QueuePublic(assignments=views, progress=progress)
 
 
 @router.get("/{experiment_id}/next")
-def read_next(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> NextPublic:
+async def read_next(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> NextPublic:
     """The pair to label now (null when nothing is left), with your progress."""
-    views, progress = _queue(db, labeller.id, experiment_id, 1, settings.lease_seconds)
+    views, progress = await run_in_threadpool(_queue, db, labeller.id, experiment_id, 1, settings.lease_seconds)
     return NextPublic(assignment=views[0] if views else None, progress=progress)
 
 
 @router.get("/{experiment_id}/progress")
-def read_progress(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep) -> Progress:
+async def read_progress(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep) -> Progress:
     """Your answers today and in total, and how many pairs are left for you."""
-    with db.read_session() as session:
-        experiment = get_experiment(session, experiment_id)
-        return progress_of(session, labeller.id, experiment_id, active=experiment.status == "active")
+
+    def work() -> Progress:
+        with db.read_session() as session:
+            experiment = get_experiment(session, experiment_id)
+            return progress_of(session, labeller.id, experiment_id, active=experiment.status == "active")
+
+    return await run_in_threadpool(work)
 
 
 __all__ = ["assignment_views", "media_url", "progress_of", "router"]
