@@ -7,11 +7,16 @@ trained on a zero-mean learned reward learns to die or to survive from the episo
 alone. Preference training therefore uses a fixed horizon with termination off
 (``training_env``), and evaluation uses the true env with its own termination
 (``evaluation_env``). See docs/trainer.md.
+
+With termination off, the steps the true env would have ended the episode on (a fallen
+Hopper) pay ``fallen_reward`` (0) instead of the env's reward: the true env never pays
+for what happens after a fall, and without this a fallen Hopper sliding forward earns
+more forward-velocity reward than a slow hopper does, so synthetic teachers (which judge
+by this reward) would prefer it. In a measured run that is exactly what PPO learned.
 """
 
 from __future__ import annotations
 
-import inspect
 from functools import lru_cache
 from typing import Any
 
@@ -25,29 +30,23 @@ SEGMENT_SECONDS = 1.5
 
 
 class IgnoreTermination(gym.Wrapper):
-    """Turns ``terminated`` into ``False`` for envs whose constructor has no switch for it.
+    """Keeps an episode running where the env would terminate (the time limit still ends it).
 
-    The physics simply continues; the time limit (``TimeLimit``) still truncates.
+    Each such step is marked ``info["env_terminated"]`` and, unless ``fallen_reward`` is
+    None, pays ``fallen_reward`` instead of the env's reward.
     """
+
+    def __init__(self, env: gym.Env, fallen_reward: float | None = 0.0) -> None:
+        super().__init__(env)
+        self.fallen_reward = fallen_reward
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated:
             info["env_terminated"] = True
+            if self.fallen_reward is not None:
+                reward = self.fallen_reward
         return obs, reward, False, truncated, info
-
-
-def _accepts_termination_kwarg(env_id: str) -> bool:
-    spec = gym.spec(env_id)
-    entry = spec.entry_point
-    if isinstance(entry, str):
-        module_name, _, attr = entry.partition(":")
-        module = __import__(module_name, fromlist=[attr])
-        entry = getattr(module, attr)
-    try:
-        return "terminate_when_unhealthy" in inspect.signature(entry).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def make_env(
@@ -57,14 +56,16 @@ def make_env(
     max_episode_steps: int | None = None,
     seed: int | None = None,
     render_mode: str | None = None,
+    fallen_reward: float | None = 0.0,
     **env_kwargs: Any,
 ) -> gym.Env:
     """Build ``env_id`` with termination on or off and an optional horizon.
 
-    :param terminate_when_unhealthy: False keeps the episode running after the agent
-        falls (the true reward still drops: v5 envs pay the healthy bonus only while
-        healthy). For envs without that constructor flag an ``IgnoreTermination``
-        wrapper does the same.
+    :param terminate_when_unhealthy: False keeps the episode running where the env
+        would end it (``IgnoreTermination``); works for every env, whether or not its
+        constructor has such a flag.
+    :param fallen_reward: with termination off, the reward of a step the env would have
+        terminated on (None: the env's own reward).
     :param max_episode_steps: the time limit; ``None`` keeps the env's registered one.
     :param seed: when given, the env is reset once with it so later ``reset()`` calls
         continue a seeded stream (and the action space is seeded too).
@@ -75,15 +76,10 @@ def make_env(
         raise ValueError(
             f"unknown environment {env_id!r}: use a Gymnasium MuJoCo id such as 'Hopper-v5' or 'Humanoid-v5'"
         ) from exc
-    kwargs = dict(env_kwargs)
-    wrap_termination = False
-    if _accepts_termination_kwarg(env_id):
-        kwargs["terminate_when_unhealthy"] = terminate_when_unhealthy
-    elif not terminate_when_unhealthy:
-        wrap_termination = True
-    env = gym.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode, **kwargs)
-    if wrap_termination:
-        env = IgnoreTermination(env)
+    # The env keeps its own termination rule; the wrapper only decides what follows it.
+    env = gym.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode, **env_kwargs)
+    if not terminate_when_unhealthy:
+        env = IgnoreTermination(env, fallen_reward=fallen_reward)
     if seed is not None:
         env.reset(seed=int(seed))
         env.action_space.seed(int(seed))

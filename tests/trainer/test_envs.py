@@ -27,11 +27,31 @@ def test_true_hopper_ends_early_but_training_hopper_runs_the_whole_horizon():
     fixed_steps, infos = _run_random(make_env("Hopper-v5", terminate_when_unhealthy=False, max_episode_steps=300))
     assert true_steps < 188  # a random Hopper falls before one segment is over
     assert fixed_steps == 300
-    # After the fall the healthy bonus stops: the true reward still says "fallen".
-    assert infos[-1]["reward_survive"] == 0.0
+    assert infos[-1]["env_terminated"] and infos[-1]["reward_survive"] == 0.0  # it fell and kept going
 
 
-def test_env_without_termination_flag_is_wrapped():
+def test_a_fallen_hopper_earns_nothing_while_termination_is_off():
+    """Sliding forward on the ground must not pay: the true env would have ended there."""
+    env = make_env("Hopper-v5", terminate_when_unhealthy=False, max_episode_steps=200)
+    raw = make_env("Hopper-v5", terminate_when_unhealthy=False, max_episode_steps=200, fallen_reward=None)
+    for e in (env, raw):
+        e.reset(seed=1)
+    rewards, raw_rewards, fallen = [], [], []
+    for _ in range(200):
+        action = np.array([1.0, -1.0, 1.0], dtype=np.float32)
+        _, r, _, _, info = env.step(action)
+        _, r_raw, _, _, _ = raw.step(action)
+        rewards.append(r)
+        raw_rewards.append(r_raw)
+        fallen.append(bool(info.get("env_terminated")))
+    fallen = np.array(fallen)
+    assert fallen.any() and (~fallen).any()
+    assert np.all(np.array(rewards)[fallen] == 0.0)
+    np.testing.assert_allclose(np.array(rewards)[~fallen], np.array(raw_rewards)[~fallen])
+    assert np.any(np.array(raw_rewards)[fallen] != 0.0)  # the env itself would have paid
+
+
+def test_any_env_can_run_without_termination():
     env = make_env("InvertedPendulum-v5", terminate_when_unhealthy=False, max_episode_steps=100)
     assert isinstance(env, IgnoreTermination)
     steps, infos = _run_random(env)

@@ -7,15 +7,14 @@ from functools import cache
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query
-from starlette.concurrency import run_in_threadpool
-from sqlalchemy import bindparam, func, select
-from sqlalchemy import Connection
+from sqlalchemy import Connection, bindparam, func, select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
 from app.api.routes.experiments import get_experiment
 from app.api.schemas import AssignmentPublic, ClipView, NextPublic, Progress, QueuePublic
-from app.assignment import EXPERIMENT, LABELLER, MAX_QUEUE, next_assignments, queue_remaining
+from app.assignment import EXPERIMENT, LABELLER, MAX_QUEUE, Lease, next_assignments, queue_remaining
 from app.labelling import COUNTED_CHOICES
 from app.models import Assignment, Clip, Label, UTCDateTime, utcnow
 
@@ -29,7 +28,7 @@ def media_url(video_path: str) -> str:
 _CLIPS = select(Clip.id, Clip.video_path, Clip.n_steps, Clip.fps).where(Clip.id.in_(bindparam("ids", expanding=True)))
 
 
-def assignment_views(session: Session, assignments: Sequence[Assignment]) -> list[AssignmentPublic]:
+def assignment_views(session: Session, assignments: Sequence[Lease | Assignment]) -> list[AssignmentPublic]:
     """Assignments as the page needs them, with both clips (one query for all clips)."""
     if not assignments:
         return []
