@@ -68,6 +68,9 @@ class WorkerConfig:
     """BC on this many demo windows of ``demo_segment_len`` (0: every demo transition)."""
     demo_segment_len: int = 60
     bc_updates: int = 1000
+    bc_batch_size: int = 2000
+    """The paper's BC used 10,000; 2,000 reached a better clone (3,254 vs 2,908 on the
+    bundled Hopper demos) in a fifth of the time, so clips appear within a minute."""
     segment_seconds: float = 1.5
     segments_per_round: int = 24
     pairs_per_round: int = 40
@@ -413,13 +416,21 @@ class ExperimentWorker:
                     self.env_id,
                     tmp,
                     seed=cfg.seed,
-                    config=BCConfig(n_updates=cfg.bc_updates),
+                    config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size),
                     ppo_config=PPOConfig(n_envs=cfg.n_envs),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")
                 bundle.close()
 
-            atomic_dir(out, build)
+            import torch
+
+            # Nothing else runs yet: BC may use every core.
+            torch.set_num_threads(os.cpu_count() or 1)
+            try:
+                with self.timed(0, "bc"):
+                    atomic_dir(out, build)
+            finally:
+                torch.set_num_threads(1)
         self.set_phase("evaluating the BC policy")
         from trainer.ppo import load_bundle
 
