@@ -51,6 +51,9 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     from app.api.main import BodySizeLimitMiddleware
 
     application.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    from app.errors import install_error_handlers
+
+    install_error_handlers(application)  # 422 for out-of-range ids, 503 when the database is down
     application.include_router(api_router)
     application.include_router(pages_router)
     application.include_router(media_router)

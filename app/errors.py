@@ -1,0 +1,72 @@
+"""Error handlers for failures that are not the caller's bug: out-of-range numbers, a database that is down.
+
+Without them these reach the client as a bare ``500 Internal Server Error`` and a
+traceback in the log, which tells neither side what to do. With them:
+
+- a number too large for a 64-bit column (``/experiments/99999999999999999999``) is a
+  **422** naming the problem (SQLite's driver raises ``OverflowError`` while binding it);
+- a database that cannot be reached or dropped the connection (PostgreSQL restarting,
+  a connection killed by an operator, SQLite's lock held past the busy timeout) is a
+  **503** with ``Retry-After``: the request changed nothing (its transaction rolled
+  back) and repeating it is safe. The pool's ``pre_ping`` replaces dead connections,
+  so the next request after the database is back succeeds.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as PoolTimeoutError
+
+log = logging.getLogger("preflab.errors")
+
+RETRY_AFTER_S = 2
+
+
+def _unavailable(reason: str) -> JSONResponse:
+    return JSONResponse(
+        {"detail": f"The database is unavailable right now ({reason}); nothing was changed. Retry in a few seconds."},
+        status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
+def _is_connection_problem(exc: DBAPIError) -> bool:
+    if exc.connection_invalidated or isinstance(exc, OperationalError):
+        return True
+    # psycopg reports a backend killed mid-query (pg_terminate_backend, a restart) as
+    # AdminShutdown, an OperationalError subclass on the DBAPI side.
+    orig = getattr(exc, "orig", None)
+    return orig is not None and type(orig).__name__ in {"AdminShutdown", "OperationalError", "InterfaceError"}
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers on ``app`` (called by ``create_app``)."""
+
+    @app.exception_handler(OverflowError)
+    async def _overflow(_request: Request, exc: OverflowError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": f"A number in the request is out of range ({exc}); ids and counts fit in 64 bits."},
+            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        )
+
+    @app.exception_handler(DBAPIError)
+    async def _dbapi(_request: Request, exc: DBAPIError) -> JSONResponse:
+        if not _is_connection_problem(exc):
+            raise exc
+        log.warning("database unavailable: %s", str(exc).splitlines()[0])
+        return _unavailable("connection failed or was lost")
+
+    @app.exception_handler(PoolTimeoutError)
+    async def _pool_timeout(_request: Request, exc: PoolTimeoutError) -> JSONResponse:
+        log.warning("database pool exhausted: %s", exc)
+        return _unavailable("no free connection")
+
+    @app.exception_handler(TimeoutError)
+    async def _lock_timeout(_request: Request, exc: TimeoutError) -> JSONResponse:
+        # app.db.Database.session raises this when the in-process SQLite write lock is
+        # not free within the busy timeout.
+        log.warning("database busy: %s", exc)
+        return _unavailable("busy")
