@@ -3,8 +3,9 @@
 Without them these reach the client as a bare ``500 Internal Server Error`` and a
 traceback in the log, which tells neither side what to do. With them:
 
-- a number too large for a 64-bit column (``/experiments/99999999999999999999``) is a
-  **422** naming the problem (SQLite's driver raises ``OverflowError`` while binding it);
+- a number too large for an id column (``/experiments/99999999999999999999``) is a
+  **422** naming the problem (SQLite's driver raises ``OverflowError`` while binding it,
+  PostgreSQL ``NumericValueOutOfRange`` past 32 bits);
 - a database that cannot be reached or dropped the connection (PostgreSQL restarting,
   a connection killed by an operator, SQLite's lock held past the busy timeout) is a
   **503** with ``Retry-After``: the request changed nothing (its transaction rolled
@@ -33,6 +34,16 @@ def _unavailable(reason: str) -> JSONResponse:
     )
 
 
+def _out_of_range(reason: str) -> JSONResponse:
+    # The shape of FastAPI's own 422 (a list of {loc, msg, type}), as the schema promises.
+    error = {
+        "loc": ["request"],
+        "msg": f"A number in the request is out of range ({reason}); ids are positive and fit in 32 bits.",
+        "type": "int_out_of_range",
+    }
+    return JSONResponse({"detail": [error]}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+
 def _is_connection_problem(exc: DBAPIError) -> bool:
     if exc.connection_invalidated or isinstance(exc, OperationalError):
         return True
@@ -47,13 +58,12 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(OverflowError)
     async def _overflow(_request: Request, exc: OverflowError) -> JSONResponse:
-        return JSONResponse(
-            {"detail": f"A number in the request is out of range ({exc}); ids and counts fit in 64 bits."},
-            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
-        )
+        return _out_of_range(str(exc))
 
     @app.exception_handler(DBAPIError)
     async def _dbapi(_request: Request, exc: DBAPIError) -> JSONResponse:
+        if type(getattr(exc, "orig", None)).__name__ == "NumericValueOutOfRange":
+            return _out_of_range("too large for the database column")
         if not _is_connection_problem(exc):
             raise exc
         log.warning("database unavailable: %s", str(exc).splitlines()[0])

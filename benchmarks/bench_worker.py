@@ -89,11 +89,12 @@ def main() -> None:
     busy = sum(totals.values())
     waits = sum(m.get("seconds_wait", 0.0) for m in per_round.values())
     print(f"worker wall time {wall:.0f} s for {args.rounds} rounds; {client.submitted.__len__()} labels")
-    print("round  label_to_model_s  fit_s   ppo_s  render_s  labels")
+    print("round  label→model min/mean/max s   fit_s   ppo_s  render_s  labels")
     for r in sorted(k for k in per_round if k >= 0):
         m = per_round[r]
         print(
-            f"{r:>5}  {m.get('label_to_model_s', float('nan')):>16.1f}  {m.get('seconds_fit', float('nan')):>5.1f}  "
+            f"{r:>5}  {m.get('label_to_model_min_s', float('nan')):>8.1f} / {m.get('label_to_model_mean_s', float('nan')):>5.1f} / "
+            f"{m.get('label_to_model_max_s', float('nan')):>5.1f}   {m.get('seconds_fit', float('nan')):>5.1f}  "
             f"{m.get('seconds_ppo', float('nan')):>6.1f}  {m.get('seconds_render', float('nan')):>8.1f}  "
             f"{m.get('labels_total', float('nan')):>6.0f}"
         )

@@ -690,14 +690,24 @@ class ExperimentWorker:
 
             atomic_dir(out, build)
             fit_seconds = time.perf_counter() - t0
+            cursor = int(state.get("label_cursor", 0))
             with self.db.read_session() as s:
-                newest = s.scalar(select(Label.created_at).where(Label.id == upto))
+                landed = s.scalars(
+                    select(Label.created_at).where(
+                        Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto
+                    )
+                ).all()
+            now = utcnow()
+            # From each label landing to a reward model trained on it (labels that land
+            # while PPO runs wait for the round to end: that is most of this number).
+            waits = [(now - t).total_seconds() for t in landed]
             self.put_metrics(
                 r,
                 {
                     "seconds_fit": fit_seconds,
-                    # From the label that completed the round landing to a model trained on it.
-                    "label_to_model_s": (utcnow() - newest).total_seconds() if newest else None,
+                    "label_to_model_mean_s": float(np.mean(waits)) if waits else None,
+                    "label_to_model_max_s": float(np.max(waits)) if waits else None,
+                    "label_to_model_min_s": float(np.min(waits)) if waits else None,
                     "reward_val_acc": report.val_acc,
                     "reward_val_loss": report.val_loss,
                     "reward_train_loss": report.train_loss,

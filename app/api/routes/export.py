@@ -14,6 +14,12 @@ from app.export import FORMATS, MEDIA_TYPES, ExportFilter, Format, iter_export
 
 router = APIRouter(prefix="/labels", tags=["export"])
 
+# The export streams, so an error while binding a filter would cut the response off
+# half-way: numbers are bounded here, to what the id columns (32-bit INTEGER on
+# PostgreSQL) and LIMIT/OFFSET (64-bit) hold, and refused with a 422 before streaming.
+MAX_ID = 2**31 - 1
+MAX_INT64 = 2**63 - 1
+
 
 def _stream(db: Database, fmt: Format, filt: ExportFilter) -> Iterator[str]:
     # Its own read-only session, opened when streaming starts and closed when it ends:
@@ -31,12 +37,12 @@ def export_labels(
     _admin: AdminUser,
     db: DatabaseDep,
     format: Format = Query("jsonl", description=f"One of {', '.join(FORMATS)}."),
-    experiment_id: int | None = None,
-    labeller_id: int | None = None,
-    since_id: int | None = Query(None, description="Only labels with id > since_id."),
+    experiment_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID),
+    labeller_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID),
+    since_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID, description="Only labels with id > since_id."),
     since: dt.datetime | None = Query(None, description="Only labels created or changed at/after this time (ISO 8601)."),
-    offset: int = Query(0, ge=0),
-    limit: int | None = Query(None, ge=1),
+    offset: int = Query(0, ge=0, le=MAX_INT64),
+    limit: int | None = Query(None, ge=1, le=MAX_INT64),
 ) -> StreamingResponse:
     """Export labels, oldest first, as a stream (rows carry schema_version)."""
     if since is not None and since.tzinfo is None:
