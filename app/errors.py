@@ -69,6 +69,25 @@ def install_error_handlers(app: FastAPI) -> None:
         log.warning("database unavailable: %s", str(exc).splitlines()[0])
         return _unavailable("connection failed or was lost")
 
+    # The token lookup (app.api.deps._lookup) runs on a raw pooled DBAPI connection for
+    # speed, so its errors arrive unwrapped by SQLAlchemy: the drivers' own classes.
+    import sqlite3
+
+    raw_errors: list[type[Exception]] = [sqlite3.OperationalError]
+    try:
+        import psycopg
+
+        raw_errors.append(psycopg.OperationalError)
+    except ImportError:  # SQLite-only install
+        pass
+
+    async def _raw_dbapi(_request: Request, exc: Exception) -> JSONResponse:
+        log.warning("database unavailable: %s", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return _unavailable("connection failed or was lost")
+
+    for cls in raw_errors:
+        app.add_exception_handler(cls, _raw_dbapi)
+
     @app.exception_handler(PoolTimeoutError)
     async def _pool_timeout(_request: Request, exc: PoolTimeoutError) -> JSONResponse:
         log.warning("database pool exhausted: %s", exc)

@@ -43,7 +43,11 @@ def get_read_session(db: Annotated[Database, Depends(get_database)]) -> Iterator
 
 DatabaseDep = Annotated[Database, Depends(get_database)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
-SessionDep = Annotated[Session, Depends(get_session)]
+# scope="function": commit when the route returns, BEFORE the response is sent. FastAPI's
+# default ("request") runs a yield-dependency's exit after the response went out, so a
+# client could get 201 for a write whose commit then failed or never happened (server
+# killed), and a rotated token kept working for the next request.
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 
 
