@@ -4,7 +4,7 @@ Runs the real server and the real worker (separate processes) on a fresh SQLite 
 with the product's default round settings and the bundled Hopper demos, while an oracle
 teacher labels over HTTP as fast as pairs appear. After ``--rounds`` PPO rounds it prints,
 per round, the seconds from the label that completed the round to the refitted reward
-model (``label_to_model_s``), and the share of worker wall time per stage.
+model (mean, p90 and max over every label the round used), and the share of worker wall time per stage.
 
     .venv/bin/python benchmarks/bench_worker.py --rounds 2 [--set ppo_steps_per_round=50000]
 """
@@ -84,18 +84,19 @@ def main() -> None:
     per_round: dict[int, dict[str, float]] = {}
     for r, name, value in rows:
         per_round.setdefault(r if r is not None else -1, {})[name] = value
-    stages = ["rollout", "render", "database", "query_selection", "fit", "ppo", "evaluate"]
+    stages = ["bc", "rollout", "render", "database", "query_selection", "fit", "refit", "ppo", "evaluate"]
     totals = {k: sum(m.get(f"seconds_{k}", 0.0) for m in per_round.values()) for k in stages}
     busy = sum(totals.values())
     waits = sum(m.get("seconds_wait", 0.0) for m in per_round.values())
     print(f"worker wall time {wall:.0f} s for {args.rounds} rounds; {client.submitted.__len__()} labels")
-    print("round  label→model min/mean/max s   fit_s   ppo_s  render_s  labels")
+    print("round  label→model mean/p90/max s   fit_s   ppo_s  refits  render_s  labels")
     for r in sorted(k for k in per_round if k >= 0):
         m = per_round[r]
         print(
-            f"{r:>5}  {m.get('label_to_model_min_s', float('nan')):>8.1f} / {m.get('label_to_model_mean_s', float('nan')):>5.1f} / "
+            f"{r:>5}  {m.get('label_to_model_mean_s', float('nan')):>8.1f} / {m.get('label_to_model_p90_s', float('nan')):>5.1f} / "
             f"{m.get('label_to_model_max_s', float('nan')):>5.1f}   {m.get('seconds_fit', float('nan')):>5.1f}  "
-            f"{m.get('seconds_ppo', float('nan')):>6.1f}  {m.get('seconds_render', float('nan')):>8.1f}  "
+            f"{m.get('seconds_ppo', float('nan')):>6.1f}  {m.get('refits_during_ppo', 0):>6.0f}  "
+            f"{m.get('seconds_render', float('nan')):>8.1f}  "
             f"{m.get('labels_total', float('nan')):>6.0f}"
         )
     print("share of busy worker time (excluding waiting for labels, %.0f s):" % waits)

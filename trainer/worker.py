@@ -91,6 +91,10 @@ class WorkerConfig:
     val_every: int = 5
     """Every n-th label (by id) is held out for reward-model validation."""
     ppo_steps_per_round: int = 50_000
+    ppo_chunk_steps: int = 10_240
+    """PPO runs in chunks of this many steps; between chunks the reward is refitted if
+    ``refit_min_labels`` new labels arrived (0: one chunk, no refits during PPO)."""
+    refit_min_labels: int = 10
     n_envs: int = 4
     value_warmup_timesteps: int = 20_000
     value_rewarmup_timesteps: int = 2048
@@ -177,6 +181,8 @@ class ExperimentWorker:
         self._renderer: Any = None
         self._pairs_lock = threading.Lock()
         self.timings: dict[tuple[int, str], float] = {}
+        self.latencies: dict[int, list[float]] = {}
+        self.refits: dict[int, int] = {}
 
     # ------------------------------------------------------------------ paths
     def policy_dir(self, r: int) -> Path:
@@ -690,24 +696,11 @@ class ExperimentWorker:
 
             atomic_dir(out, build)
             fit_seconds = time.perf_counter() - t0
-            cursor = int(state.get("label_cursor", 0))
-            with self.db.read_session() as s:
-                landed = s.scalars(
-                    select(Label.created_at).where(
-                        Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto
-                    )
-                ).all()
-            now = utcnow()
-            # From each label landing to a reward model trained on it (labels that land
-            # while PPO runs wait for the round to end: that is most of this number).
-            waits = [(now - t).total_seconds() for t in landed]
+            self._record_latency(r, int(state.get("label_cursor", 0)), upto)
             self.put_metrics(
                 r,
                 {
                     "seconds_fit": fit_seconds,
-                    "label_to_model_mean_s": float(np.mean(waits)) if waits else None,
-                    "label_to_model_max_s": float(np.max(waits)) if waits else None,
-                    "label_to_model_min_s": float(np.min(waits)) if waits else None,
                     "reward_val_acc": report.val_acc,
                     "reward_val_loss": report.val_loss,
                     "reward_train_loss": report.train_loss,
@@ -717,6 +710,72 @@ class ExperimentWorker:
                 },
             )
         state.update(stage="ppo", label_cursor=upto)
+
+    def _refit_during_ppo(self, r: int, reward: Any, cursor: int) -> int:
+        """Between PPO chunks: if enough labels landed, refit the reward PPO is using.
+
+        Labellers see their answers matter within a chunk instead of a whole round. The
+        refit is not checkpointed: a restarted round retrains from the stage's reward
+        model, and the next fit uses every label anyway. Returns the new label cursor.
+        """
+        cfg = self.config
+        n_new, top = self.usable_labels_after(cursor)
+        if cfg.refit_min_labels <= 0 or n_new < cfg.refit_min_labels:
+            return cursor
+        from trainer.reward_model import return_correlation
+        from trainer.run import fit_reward
+
+        phase = self._phase
+        self.set_phase(f"PPO round {r + 1}: refitting the reward on {n_new} new labels")
+        t0 = time.perf_counter()
+        segments, prefs, val, n_labels = self.load_preferences(top)
+        recent = [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
+        fit_reward(
+            reward,
+            segments,
+            prefs,
+            rng=np.random.default_rng([cfg.seed, r, top]),
+            val_mask=val if any(val) and not all(val) else None,
+            recent_segments=recent,
+            ensemble_size=cfg.ensemble_size,
+            epochs=cfg.reward_epochs,
+            round_index=r,
+            seed=cfg.seed,
+        )
+        self._record_latency(r, cursor, top)
+        self.refits[r] = self.refits.get(r, 0) + 1
+        self.put_metrics(
+            r,
+            {
+                "refits_during_ppo": float(self.refits[r]),
+                "seconds_refit": time.perf_counter() - t0,
+                "return_corr_latest": return_correlation(reward, recent),
+                "labels_total": float(n_labels),
+            },
+        )
+        self._phase = phase
+        return top
+
+    def _record_latency(self, r: int, cursor: int, upto: int) -> None:
+        """Seconds from each label in (cursor, upto] landing to a reward model trained on it."""
+        with self.db.read_session() as s:
+            landed = s.scalars(
+                select(Label.created_at).where(
+                    Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto
+                )
+            ).all()
+        now = utcnow()
+        waits = self.latencies.setdefault(r, [])
+        waits.extend((now - t).total_seconds() for t in landed)
+        if waits:
+            self.put_metrics(
+                r,
+                {
+                    "label_to_model_mean_s": float(np.mean(waits)),
+                    "label_to_model_p90_s": float(np.percentile(waits, 90)),
+                    "label_to_model_max_s": float(np.max(waits)),
+                },
+            )
 
     def stage_ppo(self, state: dict[str, Any]) -> None:
         from trainer.ppo import finetune, load_bundle
@@ -737,20 +796,37 @@ class ExperimentWorker:
             )
             bc_path = self.policy_dir(0) / "bc_demos.npz"
             bc = Demos.load(bc_path) if bc_path.exists() and cfg.bc_coef > 0 else None
+            per_update = bundle.config.n_steps * bundle.config.n_envs
+            chunk = max(per_update, (cfg.ppo_chunk_steps // per_update) * per_update) if cfg.ppo_chunk_steps else steps
+            cursor = int(state.get("label_cursor", 0))
             t0 = time.perf_counter()
-            finetune(
-                bundle,
-                reward,
-                self.env_id,
-                steps,
-                seed=cfg.seed + r + 1,
-                value_warmup_timesteps=cfg.value_warmup_timesteps if r == 0 else cfg.value_rewarmup_timesteps,
-                bc_obs=None if bc is None else bc.obs,
-                bc_actions=None if bc is None else bc.actions,
-                bc_coef=cfg.bc_coef if bc is not None else 0.0,
-                bc_decay_timesteps=cfg.bc_decay_timesteps,
-            )
-            self.put_metrics(r, {"seconds_ppo": time.perf_counter() - t0})
+            ppo_seconds = 0.0
+            first = True
+            while bundle.model.num_timesteps - start < steps:
+                n = min(chunk, steps - (bundle.model.num_timesteps - start))
+                t_chunk = time.perf_counter()
+                finetune(
+                    bundle,
+                    reward,
+                    self.env_id,
+                    n,
+                    seed=cfg.seed + r + 1,
+                    # The critic warms up once per round, not once per chunk.
+                    value_warmup_timesteps=(
+                        (cfg.value_warmup_timesteps if r == 0 else cfg.value_rewarmup_timesteps) if first else 0
+                    ),
+                    bc_obs=None if bc is None else bc.obs,
+                    bc_actions=None if bc is None else bc.actions,
+                    bc_coef=cfg.bc_coef if bc is not None else 0.0,
+                    bc_decay_timesteps=cfg.bc_decay_timesteps,
+                )
+                ppo_seconds += time.perf_counter() - t_chunk
+                first = False
+                self.check_lease()
+                if bundle.model.num_timesteps - start < steps:
+                    cursor = self._refit_during_ppo(r, reward, cursor)
+            state["label_cursor"] = cursor
+            self.put_metrics(r, {"seconds_ppo": ppo_seconds, "seconds_ppo_round": time.perf_counter() - t0})
             self.check_lease()
             atomic_dir(out, lambda tmp: (bundle.save(tmp), None)[1])
             bundle.close()

@@ -41,6 +41,7 @@ TINY = {
     "bc_decay_timesteps": 512,
     "eval_episodes": 1,
     "reward_epochs": 5,
+    "val_every": 2,  # with a handful of labels, still some held out for validation
     "poll_seconds": 0.5,
     "width": 160,
     "height": 120,
@@ -133,7 +134,10 @@ def _assert_no_duplicates(db: Database, exp_id: int) -> None:
 def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_demos):
     data_dir = tmp_path / "data"
     server = start_server(db_url, data_dir, tmp_path / "uvicorn.log")
-    exp_id, admin, teacher_token = _setup(db_url, data_dir, tiny_demos, max_rounds=2)
+    # PPO in two chunks, refitting between them if a label landed meanwhile.
+    exp_id, admin, teacher_token = _setup(
+        db_url, data_dir, tiny_demos, max_rounds=2, ppo_steps_per_round=1024, ppo_chunk_steps=512, refit_min_labels=1
+    )
     log = tmp_path / "worker.log"
     worker = _start_worker(db_url, data_dir, log)
     client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
