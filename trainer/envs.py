@@ -8,11 +8,12 @@ alone. Preference training therefore uses a fixed horizon with termination off
 (``training_env``), and evaluation uses the true env with its own termination
 (``evaluation_env``). See docs/trainer.md.
 
-With termination off, the steps the true env would have ended the episode on (a fallen
-Hopper) pay ``fallen_reward`` (0) instead of the env's reward: the true env never pays
-for what happens after a fall, and without this a fallen Hopper sliding forward earns
-more forward-velocity reward than a slow hopper does, so synthetic teachers (which judge
-by this reward) would prefer it. In a measured run that is exactly what PPO learned.
+With termination off, every step from the one the true env would have ended the episode
+on (a fallen Hopper) to the end of the episode pays ``fallen_reward`` (0) instead of the
+env's reward: the true env never pays for what happens after its end. Without this, a
+fallen Hopper sliding forward earns more forward-velocity reward than a slow hopper,
+and synthetic teachers (which judge by this reward) prefer it; in a measured run that
+is exactly what PPO learned. The episode return is then the true env's return.
 """
 
 from __future__ import annotations
@@ -32,17 +33,27 @@ SEGMENT_SECONDS = 1.5
 class IgnoreTermination(gym.Wrapper):
     """Keeps an episode running where the env would terminate (the time limit still ends it).
 
-    Each such step is marked ``info["env_terminated"]`` and, unless ``fallen_reward`` is
-    None, pays ``fallen_reward`` instead of the env's reward.
+    From the first step the env would have terminated on until the next reset, every step
+    is marked ``info["env_terminated"]`` and, unless ``fallen_reward`` is None, pays
+    ``fallen_reward`` instead of the env's reward: the episode is "absorbed", as in the
+    true env, where nothing after the end is paid. (Zeroing only the unhealthy steps is
+    not enough: a policy that tips over the limits once and recovers keeps its reward
+    here but ends its true episode there, and PPO found such policies.)
     """
 
     def __init__(self, env: gym.Env, fallen_reward: float | None = 0.0) -> None:
         super().__init__(env)
         self.fallen_reward = fallen_reward
+        self._ended = False
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self._ended = False
+        return self.env.reset(**kwargs)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if terminated:
+        self._ended = self._ended or bool(terminated)
+        if self._ended:
             info["env_terminated"] = True
             if self.fallen_reward is not None:
                 reward = self.fallen_reward

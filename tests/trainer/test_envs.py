@@ -31,24 +31,32 @@ def test_true_hopper_ends_early_but_training_hopper_runs_the_whole_horizon():
 
 
 def test_a_fallen_hopper_earns_nothing_while_termination_is_off():
-    """Sliding forward on the ground must not pay: the true env would have ended there."""
+    """After the step the true env would have ended on, nothing pays, up to the horizon."""
     env = make_env("Hopper-v5", terminate_when_unhealthy=False, max_episode_steps=200)
     raw = make_env("Hopper-v5", terminate_when_unhealthy=False, max_episode_steps=200, fallen_reward=None)
-    for e in (env, raw):
+    true = make_env("Hopper-v5", terminate_when_unhealthy=True, max_episode_steps=200)
+    for e in (env, raw, true):
         e.reset(seed=1)
-    rewards, raw_rewards, fallen = [], [], []
+    action = np.array([1.0, -1.0, 1.0], dtype=np.float32)
+    rewards, raw_rewards, ended = [], [], []
     for _ in range(200):
-        action = np.array([1.0, -1.0, 1.0], dtype=np.float32)
         _, r, _, _, info = env.step(action)
-        _, r_raw, _, _, _ = raw.step(action)
         rewards.append(r)
-        raw_rewards.append(r_raw)
-        fallen.append(bool(info.get("env_terminated")))
-    fallen = np.array(fallen)
-    assert fallen.any() and (~fallen).any()
-    assert np.all(np.array(rewards)[fallen] == 0.0)
-    np.testing.assert_allclose(np.array(rewards)[~fallen], np.array(raw_rewards)[~fallen])
-    assert np.any(np.array(raw_rewards)[fallen] != 0.0)  # the env itself would have paid
+        raw_rewards.append(raw.step(action)[1])
+        ended.append(bool(info.get("env_terminated")))
+    true_return, done = 0.0, False
+    while not done:
+        _, r, terminated, truncated, _ = true.step(action)
+        true_return += r
+        done = terminated or truncated
+    first = ended.index(True)
+    assert all(ended[first:]) and not any(ended[:first])  # absorbed until the episode ends
+    assert np.all(np.array(rewards[first:]) == 0.0)
+    assert np.any(np.array(raw_rewards[first:]) != 0.0)  # the env itself would have paid
+    # The no-termination return is the true env's return, minus the last (falling) step.
+    assert sum(rewards) == pytest.approx(true_return - raw_rewards[first], rel=1e-6)
+    env.reset(seed=2)
+    assert "env_terminated" not in env.step(np.zeros(3, dtype=np.float32))[4]  # reset clears it
 
 
 def test_any_env_can_run_without_termination():
