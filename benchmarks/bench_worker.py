@@ -28,6 +28,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--set", action="append", default=[], help="experiment setting key=value")
     parser.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
+    parser.add_argument(
+        "--think-seconds", type=float, default=2.0, help="the teacher's pause per answer (2 s: a fast person)"
+    )
     args = parser.parse_args()
 
     import subprocess
@@ -64,7 +67,9 @@ def main() -> None:
         stdout=open(tmp / "worker.log", "wb"),
         stderr=subprocess.STDOUT,
     )
-    client = TeacherClient(server.url, exp_id, labeller_token=teacher, admin_token=admin, data_dir=data)
+    client = TeacherClient(
+        server.url, exp_id, labeller_token=teacher, admin_token=admin, data_dir=data, think_seconds=args.think_seconds
+    )
     stop = threading.Event()
     thread = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.2}, daemon=True)
     thread.start()
@@ -88,7 +93,10 @@ def main() -> None:
     totals = {k: sum(m.get(f"seconds_{k}", 0.0) for m in per_round.values()) for k in stages}
     busy = sum(totals.values())
     waits = sum(m.get("seconds_wait", 0.0) for m in per_round.values())
-    print(f"worker wall time {wall:.0f} s for {args.rounds} rounds; {client.submitted.__len__()} labels")
+    print(
+        f"worker wall time {wall:.0f} s for {args.rounds} rounds; {len(client.submitted)} labels "
+        f"(teacher pause {args.think_seconds} s per answer)"
+    )
     print("round  label→model mean/p90/max s   fit_s   ppo_s  refits  render_s  labels")
     for r in sorted(k for k in per_round if k >= 0):
         m = per_round[r]

@@ -95,6 +95,8 @@ class WorkerConfig:
     """PPO runs in chunks of this many steps; between chunks the reward is refitted if
     ``refit_min_labels`` new labels arrived (0: one chunk, no refits during PPO)."""
     refit_min_labels: int = 10
+    refit_epochs: int = 8
+    """A refit during PPO continues from the current weights, so it needs few epochs."""
     n_envs: int = 4
     value_warmup_timesteps: int = 20_000
     value_rewarmup_timesteps: int = 2048
@@ -738,7 +740,7 @@ class ExperimentWorker:
             val_mask=val if any(val) and not all(val) else None,
             recent_segments=recent,
             ensemble_size=cfg.ensemble_size,
-            epochs=cfg.reward_epochs,
+            epochs=cfg.refit_epochs,
             round_index=r,
             seed=cfg.seed,
         )
