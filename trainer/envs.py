@@ -25,8 +25,11 @@ import gymnasium as gym
 import numpy as np
 
 # The horizon of preference training: every episode runs exactly this long, so that
-# episode length carries no task information. 1000 is the v5 envs' own time limit.
-TRAINING_HORIZON = 1000
+# episode length carries no task information. Shorter than the true env's 1000 steps
+# because after a fall the rest of a no-termination episode is dead time (it pays
+# nothing and teaches nothing): in a pilot (true reward, BC start, 200 k steps) 400
+# reached a true return of 676 where 1000 reached 175. Two 1.5 s Hopper segments fit.
+TRAINING_HORIZON = 400
 SEGMENT_SECONDS = 1.5
 
 

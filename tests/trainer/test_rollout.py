@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from trainer.envs import evaluation_env, training_env
+from trainer.envs import TRAINING_HORIZON, evaluation_env, training_env
 from trainer.rollout import collect_segments, evaluate
 
 
@@ -13,10 +13,11 @@ def test_segments_have_the_clip_length_and_their_metadata(scripted_policy):
     meta = segs[0].meta
     assert meta["round"] == 2 and meta["checkpoint"] == "round_001" and meta["seed"] == 5
     assert {"episode", "start_step", "episode_seed"} <= set(meta)
-    # 1000-step episodes give five 188-step segments each: the sixth comes from episode 1.
-    assert [s.meta["episode"] for s in segs] == [0, 0, 0, 0, 0, 1, 1]
-    starts = [s.meta["start_step"] for s in segs[:5]]
-    assert np.all(np.diff(starts) == 188)
+    # A training episode (400 steps) holds two consecutive 188-step segments.
+    assert TRAINING_HORIZON == 400
+    assert [s.meta["episode"] for s in segs] == [0, 0, 1, 1, 2, 2, 3]
+    assert segs[1].meta["start_step"] - segs[0].meta["start_step"] == 188
+    assert all(0 <= s.meta["start_step"] <= 400 - 2 * 188 for s in segs[::2])
 
 
 def test_segment_state_is_before_each_step_and_rewards_are_the_envs(scripted_policy):
