@@ -139,7 +139,9 @@ def _not_found() -> Response:
     return Response("No such clip.", status_code=404, media_type="text/plain")
 
 
-@router.api_route("/media/{path:path}", methods=["GET", "HEAD"])
+# HEAD shares the handler; only GET is listed in the OpenAPI schema (one operation id).
+@router.head("/media/{path:path}", include_in_schema=False)
+@router.get("/media/{path:path}")
 def media(path: str, request: Request, _labeller: CurrentLabeller, settings: SettingsDep) -> Response:
     """A clip (or poster image) from the data dir; supports Range, If-Range, ETag and HEAD."""
     target = resolve_media_path(settings.data_dir, path)
