@@ -277,9 +277,10 @@ class ExperimentWorker:
             )
 
     def set_phase(self, phase: str, progress: Callable[[], float | None] | None = None) -> None:
+        if phase != self._phase:
+            log.info("[%s] %s", self.name, phase)
         self._phase = phase
         self._progress = progress or (lambda: None)
-        log.info("[%s] %s", self.name, phase)
         self._beat_safely()
 
     def _beat_safely(self) -> None:
@@ -559,6 +560,7 @@ class ExperimentWorker:
             stale = select(Comparison.id).where(
                 Comparison.experiment_id == self.experiment_id,
                 Comparison.round_id != round_id,
+                Comparison.is_gold == False,  # noqa: E712  (gold pairs stay until labelled)
                 Comparison.labels_done == 0,
                 ~exists().where(Assignment.comparison_id == Comparison.id),
                 ~exists().where(Label.comparison_id == Comparison.id),
