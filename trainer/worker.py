@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -903,7 +903,3 @@ class ExperimentWorker:
     def stop(self) -> None:
         self.stop_event.set()
 
-
-def default_worker_config(**overrides: Any) -> dict[str, Any]:
-    """The full settings dict an experiment starts with (what `experiment create` stores)."""
-    return asdict(WorkerConfig(**overrides))
