@@ -474,7 +474,7 @@ class ExperimentWorker:
 
             atomic_dir(seg_dir, build)
         files = sorted(seg_dir.glob("*.npz"))
-        segments = [Segment.load(p) for p in files]
+        segments = self.round_segments(r)
         renderer = self._renderer_for()
         done = [0]
         self.set_phase(f"round {r}: rendering {len(files)} clips", lambda: done[0] / max(1, len(files)))
@@ -662,9 +662,38 @@ class ExperimentWorker:
                 val.append(cfg.val_every > 0 and label_id % cfg.val_every == 0)
         return segments, prefs, val, len(rows)
 
+    def round_segments(self, r: int) -> list[Segment]:
+        """Round r's segments, in clip-key order."""
+        return [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
+
+    def fit_on_labels(
+        self, r: int, model: Any, upto: int, *, epochs: int, rng_key: int
+    ) -> tuple[Any, Any, list[Segment], int, int]:
+        """Fit (or refit) the reward on every usable label with id ≤ upto, renormalised on
+        round r's segments. Returns (model, report, round segments, n labels, n prefs)."""
+        from trainer.run import fit_reward
+
+        cfg = self.config
+        segments, prefs, val, n_labels = self.load_preferences(upto)
+        if not prefs:
+            raise RuntimeError("no usable labels to fit on; this should not happen after the wait stage")
+        recent = self.round_segments(r)
+        model, report = fit_reward(
+            model,
+            segments,
+            prefs,
+            rng=np.random.default_rng([cfg.seed, r, rng_key]),
+            val_mask=val if any(val) and not all(val) else None,
+            recent_segments=recent,
+            ensemble_size=cfg.ensemble_size,
+            epochs=epochs,
+            round_index=r,
+            seed=cfg.seed,
+        )
+        return model, report, recent, n_labels, len(prefs)
+
     def stage_fit(self, state: dict[str, Any]) -> None:
         from trainer.reward_model import RewardModel, return_correlation
-        from trainer.run import fit_reward
 
         cfg = self.config
         r = int(state["round"])
@@ -672,30 +701,17 @@ class ExperimentWorker:
         out = self.reward_dir(r)
         if not out.exists():
             self.set_phase(f"round {r}: fitting the reward model")
-            segments, prefs, val, n_labels = self.load_preferences(upto)
-            if not prefs:
-                raise RuntimeError("no usable labels to fit on; this should not happen after the wait stage")
             prev = RewardModel.load(self.reward_dir(r - 1)) if r > 0 and self.reward_dir(r - 1).exists() else None
-            recent = [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
             t0 = time.perf_counter()
-            model, report = fit_reward(
-                prev,
-                segments,
-                prefs,
-                rng=np.random.default_rng([cfg.seed, r, 11]),
-                val_mask=val if any(val) and not all(val) else None,
-                recent_segments=recent,
-                ensemble_size=cfg.ensemble_size,
-                epochs=cfg.reward_epochs,
-                round_index=r,
-                seed=cfg.seed,
+            model, report, recent, n_labels, n_prefs = self.fit_on_labels(
+                r, prev, upto, epochs=cfg.reward_epochs, rng_key=11
             )
 
             def build(tmp: Path) -> None:
                 model.save(tmp)
                 atomic_write_json(
                     tmp / "fit.json",
-                    {"labels_upto": upto, "n_labels": n_labels, "n_prefs": len(prefs), "val_acc": report.val_acc},
+                    {"labels_upto": upto, "n_labels": n_labels, "n_prefs": n_prefs, "val_acc": report.val_acc},
                 )
 
             atomic_dir(out, build)
@@ -710,7 +726,7 @@ class ExperimentWorker:
                     "reward_train_loss": report.train_loss,
                     "return_corr": return_correlation(model, recent),
                     "labels_total": float(n_labels),
-                    "usable_labels": float(len(prefs)),
+                    "usable_labels": float(n_prefs),
                 },
             )
         state.update(stage="ppo", label_cursor=upto)
@@ -727,25 +743,11 @@ class ExperimentWorker:
         if cfg.refit_min_labels <= 0 or n_new < cfg.refit_min_labels:
             return cursor
         from trainer.reward_model import return_correlation
-        from trainer.run import fit_reward
 
         phase = self._phase
         self.set_phase(f"PPO round {r + 1}: refitting the reward on {n_new} new labels")
         t0 = time.perf_counter()
-        segments, prefs, val, n_labels = self.load_preferences(top)
-        recent = [Segment.load(p) for p in sorted(self.segments_dir(r).glob("*.npz"))]
-        fit_reward(
-            reward,
-            segments,
-            prefs,
-            rng=np.random.default_rng([cfg.seed, r, top]),
-            val_mask=val if any(val) and not all(val) else None,
-            recent_segments=recent,
-            ensemble_size=cfg.ensemble_size,
-            epochs=cfg.refit_epochs,
-            round_index=r,
-            seed=cfg.seed,
-        )
+        _, _, recent, n_labels, _ = self.fit_on_labels(r, reward, top, epochs=cfg.refit_epochs, rng_key=top)
         self._record_latency(r, cursor, top)
         self.refits[r] = self.refits.get(r, 0) + 1
         self.put_metrics(
