@@ -199,5 +199,20 @@ def episode_returns(
             e.close()
 
 
+def random_policy_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> tuple[float, float]:
+    """Mean and std of the true return of uniformly random actions (the 0 of normalised
+    returns), on the same evaluation env and episode seeds as ``evaluate``."""
+    env = evaluation_env(env_id)
+    low, high = env.action_space.low, env.action_space.high
+    env.close()
+    rng = np.random.default_rng(seed)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return rng.uniform(low, high, size=(len(obs), len(low)))
+
+    returns = episode_returns(act, env_id, n_episodes, seed)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
 def segment_returns(segments: Sequence[Segment]) -> np.ndarray:
     return np.array([s.true_return for s in segments])

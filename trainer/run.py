@@ -68,8 +68,10 @@ class RunConfig:
     rounds: int = 10
     seed: int = 0
     method: str = "bc_pref"
+    demo_episodes: int = 0
+    """Whole demo episodes kept, drawn by ``seed`` (0: all); applied before the windows."""
     n_demo_segments: int = 5
-    """Demo windows BC trains on (0: all demo transitions)."""
+    """Demo windows BC trains on (0: every transition of the kept episodes)."""
     demo_segment_len: int = 60
     segments_per_round: int = 0
     """Segments rolled out per round (0: enough for 10× candidate pairs)."""
@@ -99,6 +101,8 @@ class RunConfig:
             raise ValueError("--rounds must be at least 1")
         if self.method in ("bc_pref", "pref_only") and self.labels < self.rounds:
             raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
+        if self.demo_episodes < 0 or self.n_demo_segments < 0:
+            raise ValueError("--demo-episodes and --n-demo-segments must be 0 or more")
         if self.query_strategy not in ("disagreement", "uniform"):
             raise ValueError("--query must be 'disagreement' or 'uniform'")
 
@@ -116,8 +120,13 @@ def load_demos(config: RunConfig) -> tuple[Demos, Demos, float | None]:
     if expert is None and not np.isnan(demos.rewards).any():
         expert = float(np.mean(demos.episode_returns()))
     bc_demos = demos
+    if config.demo_episodes > 0:
+        if config.demo_episodes > demos.n_episodes:
+            raise ValueError(f"--demo-episodes {config.demo_episodes}: {path} holds only {demos.n_episodes} episodes")
+        rng = np.random.default_rng([config.seed, 7])
+        bc_demos = demos.take_episodes(np.sort(rng.choice(demos.n_episodes, config.demo_episodes, replace=False)))
     if config.n_demo_segments > 0:
-        bc_demos = slice_demos(demos, config.n_demo_segments, config.demo_segment_len, seed=config.seed)
+        bc_demos = slice_demos(bc_demos, config.n_demo_segments, config.demo_segment_len, seed=config.seed)
     return demos, bc_demos, (float(expert) if expert is not None else None)
 
 
@@ -233,6 +242,24 @@ def ppo_round(
         bc_decay_timesteps=bc_decay_timesteps,
         out_dir=out_dir,
     )
+
+
+def normalized_return(mean: float, expert: float | None, random: float | None) -> float | str:
+    """(R − R_random) / (R_expert − R_random): 0 is a random policy, 1 the demonstrator.
+    Empty when the expert's return is unknown."""
+    if expert is None:
+        return ""
+    base = random or 0.0
+    return (mean - base) / (expert - base) if expert != base else ""
+
+
+def reference_returns(config: RunConfig) -> tuple[float | None, float]:
+    """The expert's return (1.0) and a random policy's (0.0) for ``config``'s env."""
+    from trainer.rollout import random_policy_return
+
+    _, _, expert = load_demos(config)
+    rand, _ = random_policy_return(config.env_id, config.eval_episodes, seed=EVAL_SEED)
+    return expert, rand
 
 
 def evaluate_bundle(bundle: Any, env_id: str, n_episodes: int, seed: int) -> tuple[float, float]:
@@ -384,12 +411,12 @@ class Run:
             return bundle, reward_model, Demos.load(demos_path) if demos_path.exists() else None, state
 
         bc_demos: Demos | None = None
-        expert: float | None = None
+        expert, rand = reference_returns(cfg)
         if cfg.method == "pref_only":
             bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=self._ppo_config())
             bundle.save(self.ckpt_dir / "round_000")
         else:
-            _, bc_demos, expert = load_demos(cfg)
+            _, bc_demos, _ = load_demos(cfg)
             self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
             bundle, report = clone(
                 bc_demos,
@@ -410,12 +437,12 @@ class Run:
             "usable_labels": 0,
             "true_return_mean": mean,
             "true_return_std": std,
-            "normalized_return": mean / expert if expert else "",
+            "normalized_return": normalized_return(mean, expert, rand),
             "wall_time_s": time.perf_counter() - self._clock,
         }
         self._append_metrics(row)
         self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
-        state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert}
+        state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert, "random_return": rand}
         self._write_state(state)
         return bundle, None, bc_demos, state
 
@@ -517,7 +544,7 @@ class Run:
             usable_labels=len(data.prefs),
             true_return_mean=mean,
             true_return_std=std,
-            normalized_return=mean / expert if expert else "",
+            normalized_return=normalized_return(mean, expert, state.get("random_return")),
             wall_time_s=time.perf_counter() - self._clock,
         )
         # Labels, metrics, then the state: a crash before the state is written reruns the round.

@@ -66,6 +66,23 @@ class Demos:
     def episode_returns(self) -> np.ndarray:
         return np.array([float(np.sum(self.rewards[s])) for s in self.episodes()])
 
+    def take_episodes(self, indices: "list[int] | np.ndarray") -> "Demos":
+        """A new ``Demos`` holding only the episodes at ``indices`` (in that order)."""
+        spans = self.episodes()
+        bad = [i for i in indices if not 0 <= int(i) < len(spans)]
+        if bad or len(indices) == 0:
+            raise ValueError(f"episode indices {list(indices)} are not in 0..{len(spans) - 1}")
+        idx = np.concatenate([np.arange(spans[int(i)].start, spans[int(i)].stop) for i in indices])
+        lengths = [spans[int(i)].stop - spans[int(i)].start for i in indices]
+        return Demos(
+            obs=self.obs[idx],
+            actions=self.actions[idx],
+            rewards=self.rewards[idx],
+            terminals=self.terminals[idx],
+            episode_ends=np.cumsum(lengths).astype(np.int64),
+            meta=dict(self.meta, episodes_taken=[int(i) for i in indices]),
+        )
+
     def expert_return(self) -> float | None:
         """The demonstrator's mean episode return: from the provenance (a number, or the
         ``{"mean", "std"}`` that ``demos collect`` records), else from the rewards."""

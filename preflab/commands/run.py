@@ -43,8 +43,11 @@ def register(app: typer.Typer) -> None:
         method: Annotated[
             str, typer.Option("--method", help="bc_pref | pref_only | bc_only | true_reward.")
         ] = "bc_pref",
+        demo_episodes: Annotated[
+            int, typer.Option("--demo-episodes", min=0, help="Whole demo episodes kept, drawn by seed (0: all).")
+        ] = 0,
         n_demo_segments: Annotated[
-            int, typer.Option("--n-demo-segments", min=0, help="Demo windows BC trains on (0: all demos).")
+            int, typer.Option("--n-demo-segments", min=0, help="Demo windows BC trains on (0: every kept transition).")
         ] = 5,
         demo_segment_len: Annotated[int, typer.Option("--demo-segment-len", min=1, help="Steps per demo window.")] = 60,
         query: Annotated[str, typer.Option("--query", help="Pair choice: disagreement | uniform.")] = "disagreement",
@@ -91,6 +94,7 @@ def register(app: typer.Typer) -> None:
                 rounds=rounds,
                 seed=seed,
                 method=method,
+                demo_episodes=demo_episodes,
                 n_demo_segments=n_demo_segments,
                 demo_segment_len=demo_segment_len,
                 segments_per_round=segments_per_round,

@@ -1,0 +1,139 @@
+"""``preflab bench``: the paper's comparison as a resumable grid (``trainer.bench``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+bench_app = typer.Typer(help="Benchmarks: the paper's comparison grid and its report.", no_args_is_help=True)
+
+DEFAULT_OUT = Path("benchmarks/results/paper")
+QUICK_OUT = Path("benchmarks/out/paper-quick")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")
+
+
+def _split(value: Optional[str], cast: Any = str) -> tuple[Any, ...] | None:
+    if value is None:
+        return None
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    try:
+        return tuple(cast(v) for v in items)
+    except ValueError:
+        raise typer.BadParameter(f"{value!r} is not a comma-separated list of numbers") from None
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    from dataclasses import fields
+
+    from trainer.run import RunConfig
+
+    types = {f.name: f.type for f in fields(RunConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in types:
+            known = ", ".join(sorted(types))
+            raise typer.BadParameter(f"{item!r}: expected KEY=VALUE with KEY one of {known}", param_hint="--set")
+        kind = str(types[key])
+        try:
+            if "int" in kind and "float" not in kind:
+                out[key] = int(raw)
+            elif "float" in kind:
+                out[key] = float(raw)
+            else:
+                out[key] = raw
+        except ValueError:
+            raise typer.BadParameter(f"{item!r}: {raw!r} is not a valid {kind}", param_hint="--set") from None
+    return out
+
+
+@bench_app.command("paper")
+def paper(
+    out: Annotated[Optional[Path], typer.Option("--out", help="Results directory (resumes if it exists).")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="A small grid that finishes in a few minutes.")] = False,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Cells run side by side (one core each).")] = 1,
+    methods: Annotated[
+        Optional[str], typer.Option("--methods", help="Comma-separated: bc_only,bc_pref,pref_only,imitation,true_reward.")
+    ] = None,
+    regimes: Annotated[Optional[str], typer.Option("--regimes", help="Demo regimes: few,some.")] = None,
+    teachers: Annotated[Optional[str], typer.Option("--teachers", help="Synthetic teachers: oracle,mistake.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="Comma-separated seeds, e.g. 0,1,2.")] = None,
+    labels: Annotated[Optional[int], typer.Option("--labels", min=1, help="Headline label budget.")] = None,
+    sweep: Annotated[
+        Optional[str], typer.Option("--sweep", help="Other label budgets for the sweep methods ('' for none).")
+    ] = None,
+    steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="PPO env steps per run.")] = None,
+    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds per run.")] = None,
+    eval_episodes: Annotated[Optional[int], typer.Option("--eval-episodes", min=1, help="Evaluation episodes.")] = None,
+    set_: Annotated[
+        list[str], typer.Option("--set", help="A `preflab run` setting for every cell, KEY=VALUE (repeatable).")
+    ] = [],
+    doc: Annotated[
+        Optional[Path], typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="List the cells that would run, run nothing.")] = False,
+) -> None:
+    """Run (or resume) the paper's comparison grid, then write the report."""
+    from dataclasses import replace
+
+    from trainer.bench import GridSpec, quick_spec, run_grid, write_report
+
+    spec = quick_spec() if quick else GridSpec()
+    changes: dict[str, Any] = {}
+    for name, value in (
+        ("methods", _split(methods)),
+        ("regimes", _split(regimes)),
+        ("teachers", _split(teachers)),
+        ("seeds", _split(seeds, int)),
+        ("sweep", _split(sweep, int)),
+        ("labels", labels),
+        ("steps", steps),
+        ("rounds", rounds),
+        ("eval_episodes", eval_episodes),
+    ):
+        if value is not None:
+            changes[name] = value
+    if set_:
+        changes["overrides"] = {**spec.overrides, **_parse_set(set_)}
+    spec = replace(spec, **changes)
+    try:
+        spec.check()
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    root = out if out is not None else (QUICK_OUT if quick else DEFAULT_OUT)
+    try:
+        results = run_grid(spec, root, jobs=jobs, log=typer.echo, dry_run=dry_run)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--out") from None
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
+    if dry_run:
+        return
+    report = doc if doc is not None else (root / "results.md" if quick else Path("docs/results.md"))
+    path = write_report(root, report)
+    failed = [r for r in results if r.status == "failed"]
+    typer.echo(f"report: {path}")
+    typer.echo(f"tables: {root / 'summary.csv'}, {root / 'rounds.csv'}")
+    if failed:
+        typer.secho(f"{len(failed)} cell(s) failed; see their run.log; rerun to retry them", fg="red", err=True)
+        raise typer.Exit(1)
+
+
+@bench_app.command("report")
+def report(
+    out: Annotated[Path, typer.Option("--out", help="Results directory of `preflab bench paper`.")] = DEFAULT_OUT,
+    doc: Annotated[Path, typer.Option("--doc", help="Markdown file to write (plots go beside it).")] = Path("docs/results.md"),
+) -> None:
+    """Rewrite the report from the CSV files of a grid (finished cells only)."""
+    from trainer.bench import write_report
+
+    if not (out / "grid.json").exists():
+        raise typer.BadParameter(f"{out} holds no grid (no grid.json); run `preflab bench paper --out {out}` first",
+                                 param_hint="--out")  # fmt: skip
+    typer.echo(f"report: {write_report(out, doc)}")

@@ -1,0 +1,156 @@
+"""``preflab bench paper``: a tiny grid end to end (real runs, real MuJoCo), its resume,
+its report, and its refusals."""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import json
+import re
+
+import pytest
+from typer.testing import CliRunner
+
+from preflab.cli import app
+from trainer.bench import GridSpec, cell_dir, load_spec
+from trainer.run import normalized_return
+
+TINY = [
+    "--regimes", "few", "--teachers", "oracle", "--seeds", "0", "--labels", "8", "--sweep", "", "--steps", "2048",
+    "--rounds", "2", "--eval-episodes", "2", "--set", "n_envs=2", "--set", "ppo_n_steps=256",
+    "--set", "value_warmup_timesteps=512", "--set", "reward_epochs=5", "--set", "bc_updates=50",
+    "--set", "segments_per_round=12",
+]  # fmt: skip
+
+
+def _rows(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _bench(out, *args):
+    return CliRunner().invoke(app, ["bench", "paper", "--out", str(out), "--doc", str(out / "results.md"), *TINY, *args])
+
+
+def test_normalised_return_is_zero_for_random_and_one_for_the_expert():
+    assert normalized_return(10.0, 110.0, 10.0) == 0.0
+    assert normalized_return(110.0, 110.0, 10.0) == 1.0
+    assert normalized_return(60.0, 110.0, 10.0) == pytest.approx(0.5)
+    assert normalized_return(60.0, None, 10.0) == ""
+
+
+@pytest.mark.slow
+def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
+    out = tmp_path / "grid"
+    # The report lists the commands that made it, as typed (sys.argv).
+    monkeypatch.setattr("sys.argv", ["/usr/bin/preflab", "bench", "paper", "--out", str(out)])
+    result = _bench(out, "--methods", "bc_only,bc_pref,pref_only")
+    assert result.exit_code == 0, result.output
+    assert "3 to run" in result.output
+
+    ref = json.loads((out / "reference.json").read_text())
+    assert ref["expert_return"] > 3000 and ref["random_return"] < 100
+    rounds = _rows(out / "rounds.csv")
+    by_method = {}
+    for r in rounds:
+        by_method.setdefault(r["method"], []).append(r)
+    assert sorted(by_method) == ["bc_only", "bc_pref", "pref_only"]
+    assert [r["round"] for r in by_method["bc_only"]] == ["0"]
+    assert [r["round"] for r in by_method["bc_pref"]] == ["0", "1", "2"]
+    assert [int(r["labels"]) for r in by_method["pref_only"]] == [0, 4, 8]
+    for r in rounds:  # the report's normalisation, recomputed from the raw return
+        want = (float(r["true_return_mean"]) - ref["random_return"]) / (ref["expert_return"] - ref["random_return"])
+        assert float(r["normalized_return"]) == pytest.approx(want)
+    # BC only and BC + preferences start from the same cloned policy (same seed, same demos).
+    assert by_method["bc_only"][0]["true_return_mean"] == by_method["bc_pref"][0]["true_return_mean"]
+
+    summary = _rows(out / "summary.csv")
+    assert {(s["method"], s["seeds"]) for s in summary} == {("bc_only", "1"), ("bc_pref", "1"), ("pref_only", "1")}
+
+    doc = (out / "results.md").read_text()
+    assert "| normalised return ≥ 0.9 (final round) |" in doc
+    assert f"preflab bench paper --out {out}" in doc and "Cells finished: 3 of 3" in doc
+    for link in re.findall(r"\]\(([^)]+\.svg)\)", doc):
+        svg = (out / link).read_text()
+        assert svg.startswith("<svg")
+    fig4 = (out / "results-figures" / "fig4_few_oracle.svg").read_text()
+    assert fig4.count('class="point"') == 6  # two methods with curves × three rounds; BC only is a line
+
+    # Starting again finds everything finished and runs nothing.
+    metrics = cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "metrics.csv"
+    before = metrics.read_text()
+    again = _bench(out, "--methods", "bc_only,bc_pref,pref_only")
+    assert again.exit_code == 0, again.output
+    assert "3 finished, 0 to run" in again.output
+    assert metrics.read_text() == before
+
+    # A cell cut off after round 1 (its state says so) is resumed, and only it runs.
+    state_path = metrics.parent / "state.json"
+    state = json.loads(state_path.read_text())
+    state["completed_round"] = 1
+    state_path.write_text(json.dumps(state))
+    resumed = _bench(out, "--methods", "bc_only,bc_pref,pref_only")
+    assert resumed.exit_code == 0, resumed.output
+    assert "2 finished, 1 to run" in resumed.output
+    assert [r["round"] for r in _rows(metrics)] == ["0", "1", "2"]
+    assert "resuming" in (metrics.parent / "run.log").read_text()
+
+    # A later call may add a method to the same directory; the report covers the union.
+    added = _bench(out, "--methods", "true_reward")
+    assert added.exit_code == 0, added.output
+    assert "1 cells, 0 finished, 1 to run" in added.output
+    assert load_spec(out).methods == ("bc_only", "bc_pref", "pref_only", "true_reward")
+    assert "Cells finished: 4 of 4" in (out / "results.md").read_text()
+
+
+def _text(result) -> str:
+    """CLI output with typer's error box (borders, wrapping) flattened."""
+    return " ".join(re.sub(r"[│╭╮╰╯─]", " ", result.output).split())
+
+
+def _cell(out, method):
+    spec = load_spec(out)
+    return next(c for c in spec.cells() if c.method == method)
+
+
+def test_a_cell_locked_by_another_process_is_left_alone(tmp_path):
+    out = tmp_path / "grid"
+    spec_args = ["--methods", "bc_only"]
+    dry = _bench(out, *spec_args, "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    assert "would run bc_only few seed 0" in dry.output
+    # The dry run wrote nothing; lock the cell's directory as a running grid would.
+    assert not (out / "grid.json").exists()
+    spec = GridSpec(
+        methods=("bc_only",), regimes=("few",), teachers=("oracle",), seeds=(0,), labels=8, sweep=(), steps=2048,
+        rounds=2, eval_episodes=2,
+        overrides={"n_envs": 2, "ppo_n_steps": 256, "value_warmup_timesteps": 512, "reward_epochs": 5,
+                   "bc_updates": 50, "segments_per_round": 12},
+    )  # fmt: skip
+    directory = cell_dir(out, spec, spec.cells()[0])
+    directory.mkdir(parents=True)
+    with (directory / "cell.lock").open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        result = _bench(out, *spec_args)
+    assert "another `preflab bench` is running it" in result.output
+    assert not (directory / "metrics.csv").exists()
+
+
+def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
+    out = tmp_path / "grid"
+    bad = _bench(out, "--methods", "bc_pref,dagger")
+    assert bad.exit_code == 2 and "unknown method(s) dagger" in _text(bad)
+    bad = _bench(out, "--set", "seed=3")
+    assert bad.exit_code == 2 and "cannot set seed" in _text(bad)
+    bad = _bench(out, "--set", "n_envs=many")
+    assert bad.exit_code == 2 and "not a valid" in _text(bad)
+    # A directory keeps one budget: another --steps is refused, nothing there changes.
+    (out).mkdir()
+    first = _bench(out, "--methods", "bc_only")
+    assert first.exit_code == 0, first.output
+    grid = (out / "grid.json").read_text()
+    other = CliRunner().invoke(app, ["bench", "paper", "--out", str(out), *TINY, "--methods", "bc_only", "--steps", "4096"])
+    assert other.exit_code == 2 and "other settings" in _text(other) and "steps 2048 there" in _text(other)
+    assert (out / "grid.json").read_text() == grid
+    missing = CliRunner().invoke(app, ["bench", "report", "--out", str(tmp_path / "nothing")])
+    assert missing.exit_code == 2 and "no grid.json" in _text(missing)

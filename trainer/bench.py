@@ -1,0 +1,939 @@
+"""``preflab bench paper``: the paper's comparison as a resumable grid of runs.
+
+A *cell* is one run: (env, method, demo regime, teacher, label budget, seed). Every cell
+is a ``trainer.run`` run (or the ``imitation`` peer, in its own virtual environment) in
+its own directory under ``ROOT/runs``, started as a subprocess so that cells can run side
+by side and a crash or Ctrl-C loses at most the round in progress: starting the grid
+again skips finished cells and resumes the others where they stopped.
+
+A cell's directory name ends with a hash of its full settings, so changing a setting
+makes new cells instead of mixing results; the report reads only the cells of the grid it
+is given. After the runs, :func:`aggregate` writes ``rounds.csv`` (every round of every
+cell, with the normalised return), ``summary.csv`` (one row per method × regime ×
+teacher × label budget, over seeds) and the plots, and :func:`write_report` turns those
+files into ``docs/results.md``. Nothing in the report is typed in by hand.
+
+Returns are normalised as (R − R_random) / (R_expert − R_random), with the bundled
+expert's demo return as 1.0 and uniformly random actions (same evaluation episodes) as 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import hashlib
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, fields, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from trainer.run import EVAL_SEED, METRIC_FIELDS, STATE_FILE, RunConfig, normalized_return
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PEER_DIR = REPO_ROOT / "benchmarks" / "imitation_peer"
+PEER_PYTHON = PEER_DIR / ".venv" / "bin" / "python"
+PEER_SCRIPT = PEER_DIR / "run_peer.py"
+
+Log = Callable[[str], None]
+
+# method name → (trainer.run method, RunConfig overrides). "imitation" is the peer.
+# A variant of the product's method is a new name here, so that a change to the method
+# is measured against the one before it in the same grid.
+METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    "bc_only": ("bc_only", {}),
+    "pref_only": ("pref_only", {}),
+    "bc_pref": ("bc_pref", {}),
+    "true_reward": ("true_reward", {}),
+    "imitation": ("imitation", {}),
+}
+METHOD_LABELS = {
+    "bc_only": "BC only",
+    "pref_only": "preferences only",
+    "bc_pref": "BC + preferences",
+    "true_reward": "PPO on true reward",
+    "imitation": "imitation (peer)",
+}
+# Demo regimes: the RunConfig settings of the demos BC trains on.
+REGIMES: dict[str, dict[str, int]] = {
+    "few": {"demo_episodes": 0, "n_demo_segments": 5, "demo_segment_len": 60},  # 5 windows of 60 steps
+    "some": {"demo_episodes": 4, "n_demo_segments": 0},  # 4 whole expert episodes
+}
+TEACHERS: dict[str, tuple[str, dict[str, float]]] = {
+    "oracle": ("oracle", {}),
+    "mistake": ("mistake", {"eps_mistake": 0.1}),
+}
+NO_DEMOS = {"pref_only", "imitation"}
+NO_TEACHER = {"bc_only", "true_reward"}
+NO_LABELS = NO_TEACHER
+
+
+@dataclass(frozen=True)
+class Cell:
+    env_id: str
+    method: str
+    regime: str  # "few" | "some" | "none" (no demos)
+    teacher: str  # "oracle" | "mistake" | "none" (no labels)
+    labels: int  # 0 for methods without labels
+    seed: int
+
+    @property
+    def group(self) -> tuple[str, str, str, str, int]:
+        return (self.env_id, self.method, self.regime, self.teacher, self.labels)
+
+
+@dataclass
+class GridSpec:
+    """What the grid runs; saved with the results."""
+
+    env_id: str = "Hopper-v5"
+    methods: tuple[str, ...] = ("bc_only", "bc_pref", "pref_only", "imitation", "true_reward")
+    regimes: tuple[str, ...] = ("few", "some")
+    teachers: tuple[str, ...] = ("oracle", "mistake")
+    seeds: tuple[int, ...] = (0, 1, 2)
+    labels: int = 500
+    sweep: tuple[int, ...] = (100, 250, 1000)
+    sweep_methods: tuple[str, ...] = ("pref_only", "bc_pref", "imitation")
+    steps: int = 1_000_000
+    rounds: int = 10
+    eval_episodes: int = 10
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """RunConfig settings applied to every run cell (e.g. smaller nets for a quick grid)."""
+
+    def check(self) -> None:
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+        unknown = [r for r in self.regimes if r not in REGIMES]
+        if unknown:
+            raise ValueError(f"unknown demo regime(s) {', '.join(unknown)}; choose from {', '.join(REGIMES)}")
+        unknown = [t for t in self.teachers if t not in TEACHERS]
+        if unknown:
+            raise ValueError(f"unknown teacher(s) {', '.join(unknown)}; choose from {', '.join(TEACHERS)}")
+        if not self.seeds:
+            raise ValueError("the grid needs at least one seed")
+        names = {f.name for f in fields(RunConfig)}
+        bad = [k for k in self.overrides if k not in names or k in _CELL_FIELDS]
+        if bad:
+            raise ValueError(f"cannot set {', '.join(bad)}: not a run setting, or one the grid sets per cell")
+        if self.labels < self.rounds:
+            raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
+
+    def cells(self) -> list[Cell]:
+        """Every cell, in the order they run: the headline comparison (first teacher, first
+        regime) seed by seed, so a partial grid already compares every method on it; then
+        the other regimes and teachers; then the label sweep."""
+        out: list[Cell] = []
+        for teacher in self.teachers:
+            for regime in self.regimes:
+                for seed in self.seeds:
+                    for method in self.methods:
+                        t = "none" if method in NO_TEACHER else teacher
+                        r = "none" if method in NO_DEMOS else regime
+                        labels = 0 if method in NO_LABELS else self.labels
+                        cell = Cell(self.env_id, method, r, t, labels, seed)
+                        if cell not in out:
+                            out.append(cell)
+        for seed in self.seeds:
+            for budget in self.sweep:
+                if budget == self.labels:
+                    continue
+                for method in self.methods:
+                    if method not in self.sweep_methods:
+                        continue
+                    regime = "none" if method in NO_DEMOS else self.regimes[0]
+                    out.append(Cell(self.env_id, method, regime, self.teachers[0], budget, seed))
+        return out
+
+    def run_config(self, cell: Cell) -> RunConfig:
+        base_method, method_overrides = METHODS[cell.method]
+        teacher, teacher_params = TEACHERS.get(cell.teacher, ("oracle", {}))
+        config = RunConfig(
+            env_id=cell.env_id,
+            method=base_method if base_method != "imitation" else "pref_only",
+            teacher=teacher,
+            teacher_params=dict(teacher_params),
+            labels=cell.labels or self.labels,
+            steps=self.steps,
+            rounds=self.rounds,
+            seed=cell.seed,
+            eval_episodes=self.eval_episodes,
+            **REGIMES.get(cell.regime, {}),
+        )
+        return replace(config, **{**self.overrides, **method_overrides})
+
+
+_CELL_FIELDS = {"env_id", "method", "teacher", "teacher_params", "labels", "steps", "rounds", "seed", "eval_episodes"}
+
+
+_GRID_LISTS = ("methods", "regimes", "teachers", "seeds", "sweep", "sweep_methods")
+
+
+def merge_specs(saved: GridSpec, new: GridSpec) -> GridSpec:
+    """One results directory holds one budget; a later run may add methods, regimes,
+    teachers, seeds or label budgets to it (the union is what the report covers)."""
+    differ = [
+        k for k in ("env_id", "labels", "steps", "rounds", "eval_episodes", "overrides")
+        if getattr(saved, k) != getattr(new, k)
+    ]  # fmt: skip
+    if differ:
+        detail = ", ".join(f"{k} {getattr(saved, k)!r} there, {getattr(new, k)!r} asked" for k in differ)
+        raise ValueError(f"the results directory holds a grid with other settings ({detail}); pass another --out")
+
+    def union(a: tuple[Any, ...], b: tuple[Any, ...]) -> tuple[Any, ...]:
+        return tuple(dict.fromkeys([*a, *b]))
+
+    return replace(saved, **{k: union(getattr(saved, k), getattr(new, k)) for k in _GRID_LISTS})
+
+
+def quick_spec(**kw: Any) -> GridSpec:
+    """A grid that finishes in a few minutes on one core: one seed, the oracle, few demos,
+    every method, 16k PPO steps in 2 rounds and 40 labels."""
+    spec = GridSpec(
+        regimes=("few",),
+        teachers=("oracle",),
+        seeds=(0,),
+        labels=40,
+        sweep=(),
+        steps=16_384,
+        rounds=2,
+        eval_episodes=3,
+        overrides={"value_warmup_timesteps": 2048, "reward_epochs": 20, "bc_updates": 300},
+    )
+    return replace(spec, **kw)
+
+
+# --------------------------------------------------------------------------- cells on disk
+def _settings_hash(data: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
+    """What defines a cell's run (the directory hash covers exactly this)."""
+    if cell.method == "imitation":
+        return {
+            "kind": "imitation",
+            "env_id": cell.env_id,
+            "teacher": TEACHERS[cell.teacher][0],
+            "teacher_params": TEACHERS[cell.teacher][1],
+            "labels": cell.labels,
+            "steps": spec.steps,
+            "rounds": spec.rounds,
+            "seed": cell.seed,
+            "eval_episodes": spec.eval_episodes,
+        }
+    return {"kind": "run", "config": asdict(spec.run_config(cell))}
+
+
+def cell_dir(root: Path, spec: GridSpec, cell: Cell) -> Path:
+    settings = cell_settings(spec, cell)
+    name = f"seed{cell.seed}-{_settings_hash(settings)}"
+    return root / "runs" / cell.env_id / cell.method / cell.regime / cell.teacher / f"L{cell.labels}" / name
+
+
+def is_complete(directory: Path, rounds: int, method: str) -> bool:
+    state_path = directory / STATE_FILE
+    if not state_path.exists():
+        return False
+    try:
+        state = json.loads(state_path.read_text())
+    except (OSError, ValueError):
+        return False
+    if method == "imitation":
+        return bool(state.get("done"))
+    want = 0 if METHODS[method][0] == "bc_only" else rounds
+    return int(state.get("completed_round", -1)) >= want
+
+
+def peer_available() -> bool:
+    return PEER_PYTHON.exists() and PEER_SCRIPT.exists()
+
+
+def _cell_command(settings: dict[str, Any], directory: Path) -> list[str]:
+    if settings["kind"] == "imitation":
+        teacher_args: list[str] = []
+        for key, value in settings["teacher_params"].items():
+            teacher_args += [f"--{key.replace('_', '-')}", str(value)]
+        return [
+            str(PEER_PYTHON), str(PEER_SCRIPT), "--out", str(directory), "--env", settings["env_id"],
+            "--seed", str(settings["seed"]), "--labels", str(settings["labels"]), "--steps", str(settings["steps"]),
+            "--rounds", str(settings["rounds"]), "--teacher", settings["teacher"],
+            "--eval-episodes", str(settings["eval_episodes"]), *teacher_args,
+        ]  # fmt: skip
+    return [sys.executable, "-m", "trainer.bench", "run-cell", str(directory)]
+
+
+def _run_cell_main(directory: Path) -> int:
+    """Entry point of one run cell's subprocess: the run described by ``cell.json``."""
+    from trainer.run import run
+
+    settings = json.loads((directory / "cell.json").read_text())
+    config = RunConfig(**settings["config"])
+    run(config, directory, log=lambda line: print(line, flush=True))
+    return 0
+
+
+# --------------------------------------------------------------------------- running
+@dataclass
+class CellResult:
+    cell: Cell
+    directory: Path
+    status: str  # "done" (already), "ran", "failed", "skipped"
+    seconds: float = 0.0
+    message: str = ""
+
+
+def run_grid(
+    spec: GridSpec,
+    root: Path,
+    *,
+    jobs: int = 1,
+    log: Log = print,
+    dry_run: bool = False,
+) -> list[CellResult]:
+    """Run every unfinished cell of ``spec`` under ``root`` (``jobs`` at a time).
+
+    ``root/grid.json`` keeps the union of every grid run there (what the report covers);
+    a cell another process is running (its lock is held) is left to that process.
+    """
+    spec.check()
+    root.mkdir(parents=True, exist_ok=True)
+    union = merge_specs(load_spec(root), spec) if (root / "grid.json").exists() else spec
+    if not dry_run:
+        (root / "grid.json").write_text(json.dumps(asdict(union), indent=2))
+        _record_command(root)
+    todo: list[tuple[Cell, Path]] = []
+    results: list[CellResult] = []
+    for cell in spec.cells():
+        directory = cell_dir(root, spec, cell)
+        if is_complete(directory, spec.rounds, cell.method):
+            results.append(CellResult(cell, directory, "done"))
+        elif cell.method == "imitation" and not peer_available():
+            results.append(
+                CellResult(cell, directory, "skipped", message="imitation peer not set up: bash benchmarks/imitation_peer/setup.sh")
+            )
+        else:
+            todo.append((cell, directory))
+    done = sum(r.status == "done" for r in results)
+    skipped = [r for r in results if r.status == "skipped"]
+    log(f"grid: {len(spec.cells())} cells, {done} finished, {len(todo)} to run, {len(skipped)} skipped")
+    if skipped:
+        log(f"  skipped {len(skipped)} imitation cells: {skipped[0].message}")
+    if dry_run:
+        for cell, directory in todo:
+            log(f"  would run {_describe(cell)} in {directory}")
+        return results + [CellResult(c, d, "pending") for c, d in todo]
+
+    procs: dict[int, subprocess.Popen[bytes]] = {}
+    lock = threading.Lock()
+    stopping = threading.Event()
+
+    def execute(item: tuple[Cell, Path]) -> CellResult:
+        cell, directory = item
+        if stopping.is_set():
+            return CellResult(cell, directory, "pending")
+        settings = cell_settings(spec, cell)
+        directory.mkdir(parents=True, exist_ok=True)
+        lock_file = (directory / "cell.lock").open("a")
+        try:
+            fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock_file.close()
+            log(f"busy  {_describe(cell)}: another `preflab bench` is running it")
+            return CellResult(cell, directory, "busy")
+        try:
+            return _execute_locked(cell, directory, settings)
+        finally:
+            lock_file.close()
+
+    def _execute_locked(cell: Cell, directory: Path, settings: dict[str, Any]) -> CellResult:
+        if is_complete(directory, spec.rounds, cell.method):
+            return CellResult(cell, directory, "done")
+        (directory / "cell.json").write_text(json.dumps({"cell": asdict(cell), **settings}, indent=2))
+        if settings["kind"] == "imitation" and not is_complete(directory, spec.rounds, cell.method):
+            # The peer restarts an interrupted run from scratch: drop its partial rows.
+            for name in ("metrics.csv", STATE_FILE):
+                (directory / name).unlink(missing_ok=True)
+        cmd = _cell_command(settings, directory)
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
+        env.setdefault("MUJOCO_GL", "egl")
+        start = time.perf_counter()
+        log(f"start {_describe(cell)}")
+        with (directory / "run.log").open("ab") as out:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=env)
+            with lock:
+                procs[proc.pid] = proc
+            code = proc.wait()
+            with lock:
+                procs.pop(proc.pid, None)
+        seconds = time.perf_counter() - start
+        if code == 0 and is_complete(directory, spec.rounds, cell.method):
+            log(f"done  {_describe(cell)} in {seconds:.0f}s")
+            return CellResult(cell, directory, "ran", seconds)
+        tail = _tail(directory / "run.log")
+        log(f"FAILED {_describe(cell)} (exit {code}) — see {directory / 'run.log'}:\n{tail}")
+        return CellResult(cell, directory, "failed", seconds, message=tail)
+
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    futures = [pool.submit(execute, item) for item in todo]
+    try:
+        for fut in futures:
+            results.append(fut.result())
+    except KeyboardInterrupt:
+        stopping.set()
+        with lock:
+            for proc in procs.values():
+                proc.terminate()
+        log("interrupted: run the same command again to resume")
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return results
+
+
+def _describe(cell: Cell) -> str:
+    parts = [cell.method, cell.regime if cell.regime != "none" else "", cell.teacher if cell.teacher != "none" else ""]
+    labels = f"{cell.labels} labels" if cell.labels else ""
+    return " ".join(p for p in [*parts, labels, f"seed {cell.seed}"] if p)
+
+
+def _tail(path: Path, lines: int = 8) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def _record_command(root: Path) -> None:
+    path = root / "commands.json"
+    history = json.loads(path.read_text()) if path.exists() else []
+    argv = " ".join(["preflab", *sys.argv[1:]]) if Path(sys.argv[0]).name == "preflab" else " ".join(sys.argv)
+    history.append({"at": _now(), "command": argv, "machine": machine_description()})
+    path.write_text(json.dumps(history, indent=2))
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()}: {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}, {platform.system()}"
+
+
+# --------------------------------------------------------------------------- aggregation
+ROUND_FIELDS = ["env_id", "method", "regime", "teacher", "label_budget", "seed", "cell"] + METRIC_FIELDS
+SUMMARY_FIELDS = [
+    "env_id", "method", "regime", "teacher", "label_budget", "seeds", "rounds_done",
+    "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
+    "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
+    "final_corr_mean", "wall_time_s_mean",
+]  # fmt: skip
+
+
+def reference(root: Path, spec: GridSpec) -> dict[str, float | None]:
+    """Expert and random returns for the grid's env (measured once, saved)."""
+    path = root / "reference.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("env_id") == spec.env_id and saved.get("eval_episodes") == spec.eval_episodes:
+            return saved
+    from trainer.run import reference_returns
+
+    expert, rand = reference_returns(RunConfig(env_id=spec.env_id, eval_episodes=spec.eval_episodes))
+    data = {
+        "env_id": spec.env_id,
+        "eval_episodes": spec.eval_episodes,
+        "eval_seed": EVAL_SEED,
+        "expert_return": expert,
+        "random_return": rand,
+    }
+    root.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))
+    return data
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _f(value: Any) -> float | None:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(out) else out
+
+
+def _mean(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _std(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.std(vals)) if vals else None
+
+
+@dataclass
+class GridData:
+    spec: GridSpec
+    ref: dict[str, Any]
+    rows: list[dict[str, Any]]  # every round of every finished-or-partial cell
+    summary: list[dict[str, Any]]
+    cells: dict[Cell, Path]
+    complete: dict[Cell, bool]
+
+
+def aggregate(spec: GridSpec, root: Path) -> GridData:
+    """Read every cell's metrics, normalise, summarise; write rounds.csv and summary.csv."""
+    ref = reference(root, spec)
+    expert, rand = ref["expert_return"], ref["random_return"]
+    rows: list[dict[str, Any]] = []
+    cells: dict[Cell, Path] = {}
+    complete: dict[Cell, bool] = {}
+    for cell in spec.cells():
+        directory = cell_dir(root, spec, cell)
+        cells[cell] = directory
+        complete[cell] = is_complete(directory, spec.rounds, cell.method)
+        for m in _read_csv(directory / "metrics.csv"):
+            mean = _f(m.get("true_return_mean"))
+            row: dict[str, Any] = dict(m)
+            row.update(
+                env_id=cell.env_id, method=cell.method, regime=cell.regime, teacher=cell.teacher,
+                label_budget=cell.labels, seed=cell.seed, cell=str(directory.relative_to(root)),
+            )  # fmt: skip
+            row["normalized_return"] = normalized_return(mean, expert, rand) if mean is not None else ""
+            rows.append(row)
+    with (root / "rounds.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=ROUND_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+    by_group: dict[tuple, dict[int, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        key = (row["env_id"], row["method"], row["regime"], row["teacher"], int(row["label_budget"]))
+        by_group[key][int(row["seed"])].append(row)
+    summary: list[dict[str, Any]] = []
+    for key, seeds in by_group.items():
+        finished = {
+            s: rs for s, rs in seeds.items() if complete.get(Cell(key[0], key[1], key[2], key[3], key[4], s), False)
+        }
+        if not finished:
+            continue
+        per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
+        reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None]
+        summary.append(
+            {
+                "env_id": key[0], "method": key[1], "regime": key[2], "teacher": key[3], "label_budget": key[4],
+                "seeds": len(per_seed), "rounds_done": max(p["rounds"] for p in per_seed),
+                "start_norm_mean": _mean(p["start"] for p in per_seed),
+                "final_norm_mean": _mean(p["final"] for p in per_seed),
+                "final_norm_std": _std(p["final"] for p in per_seed),
+                "best_norm_mean": _mean(p["best"] for p in per_seed),
+                "final_return_mean": _mean(p["final_return"] for p in per_seed),
+                "worst_vs_start_mean": _mean(p["worst_vs_start"] for p in per_seed),
+                "rounds_below_start_mean": _mean(p["rounds_below_start"] for p in per_seed),
+                "labels_to_0.8": float(np.median(reached)) if reached else None,
+                "reached_0.8": f"{len(reached)}/{len(per_seed)}",
+                "final_corr_mean": _mean(p["final_corr"] for p in per_seed),
+                "wall_time_s_mean": _mean(p["wall"] for p in per_seed),
+            }
+        )  # fmt: skip
+    order = {m: i for i, m in enumerate(spec.methods)}
+    summary.sort(key=lambda s: (s["teacher"], s["label_budget"], s["regime"], order.get(s["method"], 99)))
+    with (root / "summary.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=SUMMARY_FIELDS)
+        w.writeheader()
+        w.writerows([{k: ("" if v is None else v) for k, v in s.items()} for s in summary])
+    return GridData(spec, ref, rows, summary, cells, complete)
+
+
+def _seed_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    norms = [_f(r["normalized_return"]) for r in rows]
+    returns = [_f(r["true_return_mean"]) for r in rows]
+    start_return = returns[0]
+    later = [r for r in returns[1:] if r is not None]
+    labels_to = None
+    for r, n in zip(rows, norms):
+        if n is not None and n >= 0.8 and int(r["round"]) > 0:
+            labels_to = int(r["labels"] or 0)
+            break
+    return {
+        "rounds": int(rows[-1]["round"]),
+        "start": norms[0],
+        "final": norms[-1],
+        "best": max((n for n in norms if n is not None), default=None),
+        "final_return": returns[-1],
+        "worst_vs_start": (min(later) / start_return) if later and start_return and start_return > 0 else None,
+        "rounds_below_start": sum(1 for r in later if start_return is not None and r < start_return) if later else None,
+        "labels_to_0.8": labels_to,
+        "final_corr": _f(rows[-1].get("return_corr")),
+        "wall": _f(rows[-1].get("wall_time_s")),
+    }
+
+
+# --------------------------------------------------------------------------- plots
+def _curve(rows: list[dict[str, Any]], x_key: str) -> tuple[list[tuple[float, float]], list[float]]:
+    """Mean ± std over seeds of the normalised return per round."""
+    by_round: dict[int, list[tuple[float, float]]] = defaultdict(list)
+    for r in rows:
+        n = _f(r["normalized_return"])
+        x = _f(r[x_key])
+        if n is not None and x is not None:
+            by_round[int(r["round"])].append((x, n))
+    points, spread = [], []
+    for rnd in sorted(by_round):
+        xs, ns = zip(*by_round[rnd])
+        points.append((float(np.mean(xs)), float(np.mean(ns))))
+        spread.append(float(np.std(ns)))
+    return points, spread
+
+
+def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
+    """SVG figures (the paper's Figures 4, 3a, 3b and a label sweep); name → file name."""
+    from app.plots import RefLine, Series, line_chart
+
+    spec = data.spec
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, str] = {}
+    done_rows = [r for r in data.rows if _row_complete(data, r)]
+
+    def write(name: str, svg: str) -> None:
+        (out_dir / f"{name}.svg").write_text(str(svg))
+        figures[name] = f"{name}.svg"
+
+    for teacher in spec.teachers:
+        for regime in spec.regimes:
+            series = []
+            refs = [RefLine("expert", 1.0, "#000000", "4 3")]
+            for method in spec.methods:
+                rows = [
+                    r for r in done_rows
+                    if r["method"] == method and int(r["label_budget"]) in (0, spec.labels)
+                    and r["regime"] in (regime, "none") and r["teacher"] in (teacher, "none")
+                ]  # fmt: skip
+                if not rows:
+                    continue
+                if method == "bc_only":
+                    bc = _mean(_f(r["normalized_return"]) for r in rows)
+                    if bc is not None:
+                        refs.append(RefLine("BC only", bc, "#D55E00", "2 3"))
+                    continue
+                points, spread = _curve(rows, "env_steps")
+                series.append(Series(METHOD_LABELS.get(method, method), points, spread))
+            write(
+                f"fig4_{regime}_{teacher}",
+                line_chart(
+                    series, title=f"{spec.env_id}: normalised true return, {regime} demos, {teacher} teacher, "
+                    f"{spec.labels} labels", x_label="PPO env steps", y_label="normalised return",
+                    chart_id=f"fig4-{regime}-{teacher}", ref_lines=refs, integer_x=False,
+                ),
+            )  # fmt: skip
+
+    # Figure 3a: the BC loss curve per demo regime (mean over seeds).
+    series = []
+    for regime in spec.regimes:
+        curves: dict[int, list[float]] = defaultdict(list)
+        for cell, directory in data.cells.items():
+            if cell.regime != regime or METHODS[cell.method][0] not in ("bc_only", "bc_pref") or not data.complete[cell]:
+                continue
+            for r in _read_csv(directory / "checkpoints" / "round_000" / "bc_loss.csv"):
+                curves[int(r["updates"])].append(float(r["train_loss"]))
+        if curves:
+            series.append(Series(f"{regime} demos", [(u, float(np.mean(v))) for u, v in sorted(curves.items())]))
+    write(
+        "fig3a_bc_loss",
+        line_chart(series, title="BC loss (MSE to the demo actions)", x_label="gradient steps", y_label="train loss",
+                   chart_id="fig3a"),
+    )  # fmt: skip
+
+    # Figure 3b: the reward net's loss after each round's fit (headline budget, first teacher).
+    series = []
+    for method in spec.methods:
+        if METHODS[method][0] not in ("bc_pref", "pref_only"):
+            continue
+        for kind in ("train_loss", "val_loss"):
+            per_round: dict[int, list[float]] = defaultdict(list)
+            for cell, directory in data.cells.items():
+                if cell.method != method or cell.labels != spec.labels or cell.teacher != spec.teachers[0]:
+                    continue
+                if cell.regime not in (spec.regimes[0], "none") or not data.complete[cell]:
+                    continue
+                last: dict[int, float] = {}
+                for r in _read_csv(directory / "reward_fit.csv"):
+                    v = _f(r.get(kind))
+                    if v is not None:
+                        last[int(r["round"])] = v
+                for rnd, v in last.items():
+                    per_round[rnd].append(v)
+            if per_round:
+                label = f"{METHOD_LABELS.get(method, method)}, {'train' if kind == 'train_loss' else 'validation'}"
+                series.append(Series(label, [(k, float(np.mean(v))) for k, v in sorted(per_round.items())]))
+    write(
+        "fig3b_reward_loss",
+        line_chart(series, title="Reward model loss after each round's fit (Bradley-Terry cross-entropy)",
+                   x_label="round", y_label="loss", chart_id="fig3b"),
+    )  # fmt: skip
+
+    # Final normalised return against the label budget.
+    budgets = sorted({spec.labels, *spec.sweep})
+    if len(budgets) > 1:
+        series = []
+        for method in spec.methods:
+            if method not in spec.sweep_methods:
+                continue
+            pts, spread = [], []
+            for s in data.summary:
+                if s["method"] == method and s["teacher"] == spec.teachers[0] and s["regime"] in (spec.regimes[0], "none"):
+                    if s["label_budget"] in budgets and s["final_norm_mean"] is not None:
+                        pts.append((s["label_budget"], s["final_norm_mean"]))
+                        spread.append(s["final_norm_std"] or 0.0)
+            if pts:
+                order = np.argsort([p[0] for p in pts])
+                series.append(Series(METHOD_LABELS.get(method, method), [pts[i] for i in order], [spread[i] for i in order]))
+        write(
+            "labels_sweep",
+            line_chart(series, title="Final normalised return against the number of labels", x_label="labels",
+                       y_label="normalised return", chart_id="labels", ref_lines=[RefLine("expert", 1.0, "#000000", "4 3")]),
+        )  # fmt: skip
+    return figures
+
+
+def _row_complete(data: GridData, row: dict[str, Any]) -> bool:
+    cell = Cell(row["env_id"], row["method"], row["regime"], row["teacher"], int(row["label_budget"]), int(row["seed"]))
+    return data.complete.get(cell, False)
+
+
+# --------------------------------------------------------------------------- the report
+def load_spec(root: Path) -> GridSpec:
+    saved = json.loads((root / "grid.json").read_text())
+    for key in ("methods", "regimes", "teachers", "seeds", "sweep", "sweep_methods"):
+        saved[key] = tuple(saved[key])
+    return GridSpec(**saved)
+
+
+def _fmt(value: Any, digits: int = 2) -> str:
+    if value is None or value == "":
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _find(summary: list[dict[str, Any]], method: str, regime: str, teacher: str, labels: int) -> dict[str, Any] | None:
+    for s in summary:
+        if (s["method"], s["label_budget"]) == (method, labels) and s["regime"] in (regime, "none"):
+            if s["teacher"] in (teacher, "none"):
+                return s
+    return None
+
+
+def target_checks(data: GridData) -> list[tuple[str, str, str]]:
+    """(target, measured, verdict) for issue 5's targets on the headline cell."""
+    spec = data.spec
+    teacher = "oracle" if "oracle" in spec.teachers else spec.teachers[0]
+    regime = "few" if "few" in spec.regimes else spec.regimes[0]
+    ours = _find(data.summary, "bc_pref", regime, teacher, spec.labels)
+    checks: list[tuple[str, str, str]] = []
+    if ours is None:
+        return [("BC + preferences at the headline budget", "not run yet", "–")]
+    final = ours["final_norm_mean"]
+    checks.append(("normalised return ≥ 0.9 (final round)", _fmt(final), _verdict(final is not None and final >= 0.9)))
+    checks.append(("… and > 1.0 (outdo the demonstrator)", _fmt(final), _verdict(final is not None and final > 1.0)))
+    for other, label in (("pref_only", "preferences only"), ("imitation", "the imitation peer")):
+        peer = _find(data.summary, other, regime, teacher, spec.labels)
+        if peer is None or peer["final_norm_mean"] is None:
+            checks.append((f"≥ 1.3× {label}", "not run", "–"))
+            continue
+        base = peer["final_norm_mean"]
+        ratio = final / base if base and base > 0 else math.inf
+        checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} ({_fmt(ratio)}×)", _verdict(ratio >= 1.3)))
+    bc = _find(data.summary, "bc_only", regime, "none", 0)
+    if bc is not None:
+        checks.append(("above BC only", f"{_fmt(final)} vs {_fmt(bc['final_norm_mean'])}", _verdict(final > bc["final_norm_mean"])))
+    pref = _find(data.summary, "pref_only", regime, teacher, spec.labels)
+    ours_l, pref_l = ours["labels_to_0.8"], (pref or {}).get("labels_to_0.8")
+    measured = f"{_fmt(ours_l, 0)} ({ours['reached_0.8']} seeds) vs {_fmt(pref_l, 0)} ({(pref or {}).get('reached_0.8', '–')})"
+    if ours_l is None:
+        verdict = "missed (0.8 never reached)"
+    elif pref_l is None:
+        verdict = "met (preferences only never reached 0.8)" if pref else "–"
+    else:
+        verdict = _verdict(pref_l >= 2 * ours_l)
+    checks.append(("labels to reach 0.8: ≥ 2× fewer than preferences only", measured, verdict))
+    dip = ours["worst_vs_start_mean"]
+    checks.append(
+        ("dip after PPO starts (worst round ÷ BC's return; rounds below BC)",
+         f"{_fmt(dip)}; {_fmt(ours['rounds_below_start_mean'], 1)} of {ours['rounds_done']} rounds", "reported"),
+    )  # fmt: skip
+    wall = ours["wall_time_s_mean"]
+    checks.append(("one run under 25 min of one core", f"{_fmt(wall / 60 if wall else None, 1)} min", _verdict(wall is not None and wall < 25 * 60)))
+    return checks
+
+
+def _verdict(ok: bool) -> str:
+    return "**met**" if ok else "**missed**"
+
+
+def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's comparison") -> Path:
+    """Aggregate ``root`` and write the Markdown report ``doc`` (plots beside it)."""
+    spec = load_spec(root)
+    data = aggregate(spec, root)
+    fig_dir = doc.parent / (doc.stem + "-figures")
+    figures = write_plots(data, fig_dir)
+    rel = fig_dir.name
+    commands = json.loads((root / "commands.json").read_text()) if (root / "commands.json").exists() else []
+    n_done = sum(data.complete.values())
+    lines = [
+        f"# {title}",
+        "",
+        "Generated by `preflab bench report` from the CSV files under "
+        f"`{_display_path(root)}` (`rounds.csv`, `summary.csv`); do not edit by hand, rerun the command.",
+        "",
+        f"- Generated: {_now()}",
+        f"- Machine: {commands[-1]['machine'] if commands else machine_description()}",
+        f"- Cells finished: {n_done} of {len(data.cells)}",
+        f"- Env {spec.env_id}; {spec.steps:,} PPO env steps in {spec.rounds} rounds; {spec.labels} labels (headline)"
+        + (f", sweep {', '.join(map(str, spec.sweep))} for {', '.join(spec.sweep_methods)}" if spec.sweep else "")
+        + f"; seeds {', '.join(map(str, spec.seeds))}; {spec.eval_episodes} evaluation episodes per round "
+        f"(episode seeds {EVAL_SEED}…)",
+        f"- Normalised return = (R − R_random) / (R_expert − R_random) with R_expert = "
+        f"{_fmt(data.ref['expert_return'], 1)} (bundled demos) and R_random = {_fmt(data.ref['random_return'], 1)} "
+        "(uniform random actions, same episodes)",
+        f"- Demo regimes: " + "; ".join(f"`{k}` = {_regime_text(k)}" for k in spec.regimes),
+        f"- Teachers: " + "; ".join(f"`{t}` = {_teacher_text(t)}" for t in spec.teachers),
+    ]
+    if spec.overrides:
+        lines.append(f"- Run settings changed from `preflab run`'s defaults: `{json.dumps(spec.overrides)}`")
+    lines += ["", "Commands that produced these results:", "", "```"]
+    seen = []
+    for c in commands:
+        if c["command"] not in seen:
+            seen.append(c["command"])
+    lines += seen or ["(none recorded)"]
+    lines += ["```", "", "## Targets (BC + preferences, headline budget)", ""]
+    lines.append(_table(["target", "measured", "verdict"], target_checks(data)))
+    lines += ["", "## Summary", ""]
+    lines.append(
+        "Final = the last round's normalised return, mean (± std) over seeds; best = the mean over seeds of each "
+        "seed's best round; worst ÷ start = the worst round's return after PPO starts divided by round 0's "
+        "(BC, or the random policy); labels to 0.8 = the median over seeds that reached 0.8 of the labels used by "
+        "the first round at 0.8; corr = Pearson correlation of the learned reward with the true return on the "
+        "last round's segments."
+    )
+    lines.append("")
+    headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "best", "worst ÷ start",
+               "labels to 0.8", "corr", "min/run"]  # fmt: skip
+    rows = [
+        [METHOD_LABELS.get(s["method"], s["method"]), s["regime"], s["teacher"], s["label_budget"] or "–", s["seeds"],
+         s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s["best_norm_mean"], s["worst_vs_start_mean"],
+         f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"],
+         (s["wall_time_s_mean"] or 0) / 60]
+        for s in data.summary
+    ]  # fmt: skip
+    lines.append(_table(headers, rows) if rows else "No cell has finished yet.")
+    lines += ["", "## Figures", ""]
+    captions = {
+        "fig3a_bc_loss": "BC loss per gradient step (the paper's Figure 3a).",
+        "fig3b_reward_loss": "Reward model loss after each round's refit (the paper's Figure 3b).",
+        "labels_sweep": "Final normalised return against the label budget.",
+    }
+    for name, file in figures.items():
+        caption = captions.get(name)
+        if caption is None and name.startswith("fig4_"):
+            _, regime, teacher = name.split("_", 2)
+            caption = (
+                f"Learning curves, {regime} demos, {teacher} teacher (the paper's Figure 4): mean ± std over seeds; "
+                "dashed: the expert (1.0) and BC only."
+            )
+        lines += [f"![{caption}]({rel}/{file})", "", f"*{caption}*", ""]
+    lines += ["## Per round (mean over finished seeds)", ""]
+    lines.append(_round_table(data))
+    missing = [c for c, ok in data.complete.items() if not ok]
+    if missing:
+        lines += ["", f"## Not finished ({len(missing)} cells)", ""]
+        lines += [f"- {_describe(c)}" for c in missing[:60]]
+        if len(missing) > 60:
+            lines.append(f"- … and {len(missing) - 60} more")
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text("\n".join(lines) + "\n")
+    return doc
+
+
+def _round_table(data: GridData) -> str:
+    groups: dict[tuple, dict[int, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for r in data.rows:
+        if _row_complete(data, r) and int(r["label_budget"]) in (0, data.spec.labels):
+            groups[(r["method"], r["regime"], r["teacher"])][int(r["round"])].append(r)
+    out = []
+    for (method, regime, teacher), rounds in groups.items():
+        for rnd, rs in sorted(rounds.items()):
+            out.append(
+                [METHOD_LABELS.get(method, method), regime, teacher, rnd, _mean(_f(r["env_steps"]) for r in rs),
+                 _mean(_f(r["labels"]) for r in rs), _mean(_f(r["true_return_mean"]) for r in rs),
+                 _mean(_f(r["normalized_return"]) for r in rs), _mean(_f(r.get("reward_val_acc")) for r in rs),
+                 _mean(_f(r.get("return_corr")) for r in rs), len(rs)]
+            )  # fmt: skip
+    if not out:
+        return "No cell has finished yet."
+    for row in out:
+        row[4] = f"{row[4]:,.0f}" if row[4] is not None else None
+        row[5] = f"{row[5]:.0f}" if row[5] is not None else None
+        row[6] = f"{row[6]:.0f}" if row[6] is not None else None
+    return _table(["method", "demos", "teacher", "round", "env steps", "labels", "return", "normalised",
+                   "reward val acc", "corr", "seeds"], out)  # fmt: skip
+
+
+def _regime_text(regime: str) -> str:
+    r = REGIMES[regime]
+    if r.get("n_demo_segments"):
+        return f"{r['n_demo_segments']} windows of {r['demo_segment_len']} expert steps"
+    return f"{r['demo_episodes']} whole expert episodes"
+
+
+def _teacher_text(teacher: str) -> str:
+    name, params = TEACHERS[teacher]
+    return name + (f" ({', '.join(f'{k}={v}' for k, v in params.items())})" if params else " (prefers the higher true return)")
+
+
+def _display_path(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+if __name__ == "__main__":  # python -m trainer.bench run-cell DIR (the grid's subprocesses)
+    if len(sys.argv) == 3 and sys.argv[1] == "run-cell":
+        sys.exit(_run_cell_main(Path(sys.argv[2])))
+    print("usage: python -m trainer.bench run-cell DIR", file=sys.stderr)
+    sys.exit(2)
