@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from trainer.run import EVAL_SEED, METRIC_FIELDS, STATE_FILE, RunConfig, normalized_return
+from trainer.run import EVAL_SEED, METRIC_FIELDS, STATE_FILE, RunConfig, config_identity, normalized_return
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PEER_DIR = REPO_ROOT / "benchmarks" / "imitation_peer"
@@ -58,6 +58,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref": ("bc_pref", {}),
     "true_reward": ("true_reward", {}),
     "imitation": ("imitation", {}),
+    # Variants of the product's method, each measured against the one before it:
+    "bc_pref+demo": ("bc_pref", {"demo_prefs": 20}),  # + 20 automatic "demo beats policy" pairs per round
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -65,6 +67,7 @@ METHOD_LABELS = {
     "bc_pref": "BC + preferences",
     "true_reward": "PPO on true reward",
     "imitation": "imitation (peer)",
+    "bc_pref+demo": "BC + preferences + demo pairs",
 }
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
@@ -234,7 +237,7 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
             "seed": cell.seed,
             "eval_episodes": spec.eval_episodes,
         }
-    return {"kind": "run", "config": asdict(spec.run_config(cell))}
+    return {"kind": "run", "config": config_identity(asdict(spec.run_config(cell)))}
 
 
 def cell_dir(root: Path, spec: GridSpec, cell: Cell) -> Path:
@@ -757,12 +760,12 @@ def _find(summary: list[dict[str, Any]], method: str, regime: str, teacher: str,
     return None
 
 
-def target_checks(data: GridData) -> list[tuple[str, str, str]]:
-    """(target, measured, verdict) for issue 5's targets on the headline cell."""
+def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, str, str]]:
+    """(target, measured, verdict) for issue 5's targets on ``method``'s headline cell."""
     spec = data.spec
     teacher = "oracle" if "oracle" in spec.teachers else spec.teachers[0]
     regime = "few" if "few" in spec.regimes else spec.regimes[0]
-    ours = _find(data.summary, "bc_pref", regime, teacher, spec.labels)
+    ours = _find(data.summary, method, regime, teacher, spec.labels)
     checks: list[tuple[str, str, str]] = []
     if ours is None:
         return [("BC + preferences at the headline budget", "not run yet", "–")]
@@ -840,9 +843,12 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
         if c["command"] not in seen:
             seen.append(c["command"])
     lines += seen or ["(none recorded)"]
-    lines += ["```", "", "## Targets (BC + preferences, headline budget)", ""]
-    lines.append(_table(["target", "measured", "verdict"], target_checks(data)))
-    lines += ["", "## Summary", ""]
+    lines += ["```", ""]
+    for method in spec.methods:
+        if METHODS[method][0] == "bc_pref":
+            lines += [f"## Targets: {METHOD_LABELS.get(method, method)} (headline budget)", ""]
+            lines += [_table(["target", "measured", "verdict"], target_checks(data, method)), ""]
+    lines += ["## Summary", ""]
     lines.append(
         "Final = the last round's normalised return, mean (± std) over seeds; best = the mean over seeds of each "
         "seed's best round; worst ÷ start = the worst round's return after PPO starts divided by round 0's "

@@ -50,6 +50,15 @@ METRIC_FIELDS = [
     "wall_time_s",
 ]
 STATE_FILE = "state.json"
+# Settings added after results were recorded, with the value that reproduces the runs
+# made before them: a config holding that value is the same run as one without the key
+# (so old run directories resume and old grid cells stay valid).
+LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0}
+
+
+def config_identity(config: dict[str, Any]) -> dict[str, Any]:
+    """A run config as compared on resume: later settings at their neutral value dropped."""
+    return {k: v for k, v in config.items() if not (k in LATER_SETTINGS and v == LATER_SETTINGS[k])}
 # Every evaluation uses the same episode seeds, so rounds differ only by the policy.
 EVAL_SEED = 10_000
 
@@ -93,6 +102,10 @@ class RunConfig:
     ppo_n_steps: int = 0
     ppo_lr: float = 3e-4
     """Steps per env per PPO update (0: 2048 / n_envs)."""
+    demo_prefs: int = 0
+    """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
+    the demos BC trains on against an equally long window of a policy segment, the demo
+    preferred. They do not count as labels."""
 
     def check(self) -> None:
         if self.method not in METHODS:
@@ -306,9 +319,10 @@ class Run:
                 raise RuntimeError(f"{self.out} holds metrics but no {STATE_FILE}; pass a new --out")
             return None
         state = json.loads(state_path.read_text())
-        saved = json.loads((self.out / "config.json").read_text())
-        if saved != json.loads(json.dumps(self._config_dict())):
-            diff = sorted(k for k in set(saved) | set(self._config_dict()) if saved.get(k) != self._config_dict().get(k))
+        saved = config_identity(json.loads((self.out / "config.json").read_text()))
+        current = config_identity(json.loads(json.dumps(self._config_dict())))
+        if saved != current:
+            diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
             raise RuntimeError(
                 f"{self.out} holds a run with other settings (differs in: {', '.join(diff)}); "
                 "rerun with the same settings to resume it, or pass a new --out"
@@ -317,7 +331,7 @@ class Run:
 
     def _drop_rows_after(self, completed_round: int) -> None:
         """Forget metrics/labels a round wrote before it was interrupted (it reruns)."""
-        for name in ("metrics.csv", "labels.csv", "reward_fit.csv"):
+        for name in ("metrics.csv", "labels.csv", "auto_labels.csv", "reward_fit.csv"):
             path = self.out / name
             if not path.exists():
                 continue
@@ -345,8 +359,8 @@ class Run:
                 w.writeheader()
             w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
 
-    def _append_labels(self, rows: list[dict[str, Any]]) -> None:
-        path = self.out / "labels.csv"
+    def _append_labels(self, rows: list[dict[str, Any]], name: str = "labels.csv") -> None:
+        path = self.out / name
         new = not path.exists()
         fields = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
         with path.open("a", newline="") as f:
@@ -358,11 +372,12 @@ class Run:
     def _load_labelled(self) -> "LabelledData":
         """Labelled segments and preferences saved by finished rounds."""
         data = LabelledData()
-        path = self.out / "labels.csv"
-        if path.exists():
-            with path.open() as f:
-                for row in csv.DictReader(f):
-                    data.add_row(row, self.segments_dir)
+        for name, counted in (("labels.csv", True), ("auto_labels.csv", False)):
+            path = self.out / name
+            if path.exists():
+                with path.open() as f:
+                    for row in csv.DictReader(f):
+                        data.add_row(row, self.segments_dir, counted=counted)
         return data
 
     # -- the run
@@ -447,8 +462,14 @@ class Run:
         return bundle, None, bc_demos, state
 
     def _label_and_fit(
-        self, r: int, bundle: Any, reward_model: Any, data: "LabelledData", rng: np.random.Generator
-    ) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+        self,
+        r: int,
+        bundle: Any,
+        reward_model: Any,
+        data: "LabelledData",
+        rng: np.random.Generator,
+        bc_demos: Demos | None = None,
+    ) -> tuple[Any, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
         """Segments of the current policy → pairs → teacher labels → reward refit."""
         from trainer.reward_model import return_correlation
         from trainer.teachers import make_teacher
@@ -472,6 +493,12 @@ class Run:
         teacher.set_margin(float(np.mean([s.true_return for s in round_segs])))
         choices = label_pairs(teacher, round_segs, pairs, rng)
         label_rows = data.add_round(r, round_segs, pairs, choices, rng, cfg.val_fraction, self.segments_dir)
+        auto_rows: list[dict[str, Any]] = []
+        if cfg.demo_prefs > 0 and bc_demos is not None:
+            segs, auto_pairs = demo_comparisons(bc_demos, round_segs, cfg.demo_prefs, rng)
+            auto_rows = data.add_round(
+                r, segs, auto_pairs, ["left"] * len(auto_pairs), rng, 0.0, self.segments_dir, prefix="demo", counted=False
+            )
         counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
         if not data.prefs:
             raise RuntimeError(
@@ -501,7 +528,7 @@ class Run:
         self.log(
             f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, corr {row['return_corr']:.2f}"
         )
-        return reward_model, row, label_rows
+        return reward_model, row, label_rows, auto_rows
 
     def _round(
         self,
@@ -517,9 +544,12 @@ class Run:
         rng = np.random.default_rng([cfg.seed, r])
         row: dict[str, Any] = {"round": r, "method": cfg.method}
         label_rows: list[dict[str, Any]] = []
+        auto_rows: list[dict[str, Any]] = []
         uses_prefs = cfg.method in ("bc_pref", "pref_only")
         if uses_prefs:
-            reward_model, fit_row, label_rows = self._label_and_fit(r, bundle, reward_model, data, rng)
+            reward_model, fit_row, label_rows, auto_rows = self._label_and_fit(
+                r, bundle, reward_model, data, rng, bc_demos if cfg.method == "bc_pref" else None
+            )
             row.update(fit_row)
         ckpt = self.ckpt_dir / f"round_{r:03d}"
         bundle = ppo_round(
@@ -550,6 +580,8 @@ class Run:
         # Labels, metrics, then the state: a crash before the state is written reruns the round.
         if label_rows:
             self._append_labels(label_rows)
+        if auto_rows:
+            self._append_labels(auto_rows, "auto_labels.csv")
         self._append_metrics(row)
         state.update(completed_round=r, wall_time_s=row["wall_time_s"])
         self._write_state(state)
@@ -567,8 +599,8 @@ class LabelledData:
     val_mask: list[bool] = field(default_factory=list)
     n_labels: int = 0
 
-    def _add_label(self, left: str, right: str, choice: str, is_val: bool) -> float | None:
-        self.n_labels += 1
+    def _add_label(self, left: str, right: str, choice: str, is_val: bool, counted: bool = True) -> float | None:
+        self.n_labels += int(counted)
         target = preference_target(choice, self.index[left], self.index[right])
         if target is None:
             return None
@@ -576,13 +608,13 @@ class LabelledData:
         self.val_mask.append(is_val)
         return target[2]
 
-    def add_row(self, row: dict[str, str], segments_dir: Path) -> None:
+    def add_row(self, row: dict[str, str], segments_dir: Path, counted: bool = True) -> None:
         """Re-add one saved ``labels.csv`` row (on resume)."""
         for name in (row["left"], row["right"]):
             if name not in self.index:
                 self.index[name] = len(self.segments)
                 self.segments.append(Segment.load(segments_dir / name))
-        self._add_label(row["left"], row["right"], row["choice"], row["is_val"] == "1")
+        self._add_label(row["left"], row["right"], row["choice"], row["is_val"] == "1", counted)
 
     def add_round(
         self,
@@ -593,23 +625,27 @@ class LabelledData:
         rng: np.random.Generator,
         val_fraction: float,
         segments_dir: Path,
+        *,
+        prefix: str = "",
+        counted: bool = True,
     ) -> list[dict[str, Any]]:
         """Add a round's labels (saving their segments); returns the ``labels.csv`` rows.
 
         Whether a label is held out for validation is drawn here, once, and kept.
+        ``counted=False`` adds preferences that are not labels (automatic ones).
         """
         rows = []
         for (i, j), choice in zip(pairs, choices):
             names = []
             for k in (i, j):
-                name = f"r{r:03d}_{k:03d}.npz"
+                name = f"r{r:03d}_{prefix}{k:03d}.npz"
                 if name not in self.index:
                     round_segs[k].save(segments_dir / name)
                     self.index[name] = len(self.segments)
                     self.segments.append(round_segs[k])
                 names.append(name)
-            is_val = bool(rng.random() < val_fraction)
-            target = self._add_label(names[0], names[1], choice, is_val)
+            is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
+            target = self._add_label(names[0], names[1], choice, is_val, counted)
             rows.append(
                 {
                     "round": r,
@@ -623,6 +659,51 @@ class LabelledData:
                 }
             )
         return rows
+
+
+def demo_comparisons(
+    demos: Demos, segments: Sequence[Segment], n: int, rng: np.random.Generator
+) -> tuple[list[Segment], list[tuple[int, int]]]:
+    """``n`` (demo window, policy window) pairs of equal length, the demo first.
+
+    The length is the shorter of the demo episodes (windows) and the policy segments;
+    each pair takes a random window of a random demo episode and of a random segment.
+    Returns the segments (demo windows, then policy windows) and the index pairs.
+    """
+    spans = [s for s in demos.episodes() if s.stop > s.start]
+    length = min(min(s.stop - s.start for s in spans), min(seg.n_steps for seg in segments))
+    env_id = segments[0].env_id
+    demo_segs: list[Segment] = []
+    policy_segs: list[Segment] = []
+    for _ in range(n):
+        span = spans[int(rng.integers(len(spans)))]
+        start = span.start + int(rng.integers(span.stop - span.start - length + 1))
+        window = slice(start, start + length)
+        demo_segs.append(
+            Segment(
+                obs=demos.obs[window],
+                actions=demos.actions[window],
+                true_rewards=np.nan_to_num(demos.rewards[window]),
+                qpos=np.zeros((length, 0)),
+                qvel=np.zeros((length, 0)),
+                env_id=env_id,
+                meta={"source": "demo", "start": int(start)},
+            )
+        )
+        seg = segments[int(rng.integers(len(segments)))]
+        k = int(rng.integers(seg.n_steps - length + 1))
+        policy_segs.append(
+            Segment(
+                obs=seg.obs[k : k + length],
+                actions=seg.actions[k : k + length],
+                true_rewards=seg.true_rewards[k : k + length],
+                qpos=seg.qpos[k : k + length],
+                qvel=seg.qvel[k : k + length],
+                env_id=env_id,
+                meta=dict(seg.meta, source="policy-window", window_start=k),
+            )
+        )
+    return demo_segs + policy_segs, [(i, n + i) for i in range(n)]
 
 
 def run(config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> Path:

@@ -91,3 +91,50 @@ def test_bad_settings_are_explained(demos_file, tmp_path):
 def test_labels_are_spread_over_rounds():
     assert labels_schedule(500, 10) == [50] * 10
     assert labels_schedule(11, 3) == [4, 4, 3]
+
+
+def test_demo_pairs_are_added_each_round_without_counting_as_labels(demos_file, tmp_path):
+    out = tmp_path / "demo-pairs"
+
+    def stop_in_round_2(line: str) -> None:
+        if line.startswith("round 2:"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out, log=stop_in_round_2)
+    run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out)
+    auto = _rows(out / "auto_labels.csv")
+    assert [r["round"] for r in auto] == ["1"] * 4 + ["2"] * 4
+    assert {r["choice"] for r in auto} == {"left"} and {r["is_val"] for r in auto} == {"0"}
+    # Left: a 40-step window of the demos BC trained on; right: as long a piece of a policy segment.
+    from trainer.types import Segment
+
+    for r in auto:
+        left, right = Segment.load(out / "segments" / r["left"]), Segment.load(out / "segments" / r["right"])
+        assert left.meta["source"] == "demo" and right.meta["source"] == "policy-window"
+        assert left.n_steps == right.n_steps == 40
+    rows = _rows(out / "metrics.csv")
+    assert [int(r["labels"]) for r in rows] == [0, 8, 16]  # the teacher's labels only
+    assert int(rows[2]["usable_labels"]) >= 8 + 8  # round 2's fit used the demo pairs too
+    assert len(_rows(out / "labels.csv")) == 16
+
+
+def test_a_run_from_before_a_setting_existed_still_resumes(demos_file, tmp_path):
+    import json
+
+    out = tmp_path / "old"
+
+    def stop_in_round_2(line: str) -> None:
+        if line.startswith("round 2:"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(_config(demos_file), out, log=stop_in_round_2)
+    saved = json.loads((out / "config.json").read_text())
+    del saved["demo_prefs"]  # as written before the setting existed
+    (out / "config.json").write_text(json.dumps(saved))
+    lines = []
+    run(_config(demos_file), out, log=lines.append)
+    assert lines[0].startswith("resuming")
+    with pytest.raises(RuntimeError, match="demo_prefs"):
+        run(_config(demos_file, demo_prefs=2), out)
