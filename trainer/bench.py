@@ -261,7 +261,14 @@ def is_complete(directory: Path, rounds: int, method: str) -> bool:
 
 
 def peer_available() -> bool:
-    return PEER_PYTHON.exists() and PEER_SCRIPT.exists()
+    """The imitation peer's venv is built (``benchmarks/imitation_peer/setup.sh`` finished)."""
+    return PEER_PYTHON.exists() and PEER_SCRIPT.exists() and (PEER_PYTHON.parent.parent / ".preflab-peer-installed").exists()
+
+
+def setup_peer(log: Log = print) -> None:
+    """Build the imitation peer's own virtual environment (a minute or two, ~2 GB)."""
+    log("building the imitation peer's venv (benchmarks/imitation_peer/setup.sh)")
+    subprocess.run(["bash", str(PEER_DIR / "setup.sh")], check=True, stdout=subprocess.DEVNULL)
 
 
 def _cell_command(settings: dict[str, Any], directory: Path) -> list[str]:

@@ -78,11 +78,19 @@ def paper(
         Optional[Path], typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List the cells that would run, run nothing.")] = False,
+    setup_peer: Annotated[
+        bool, typer.Option("--setup-peer", help="Build the imitation peer's own venv first if it is missing (~2 GB).")
+    ] = False,
 ) -> None:
-    """Run (or resume) the paper's comparison grid, then write the report."""
-    from dataclasses import replace
+    """Run (or resume) the paper's comparison grid, then write the report.
 
-    from trainer.bench import GridSpec, quick_spec, run_grid, write_report
+    The imitation peer runs in its own virtual environment; without it (see --setup-peer)
+    its cells are skipped and the report says so.
+    """
+    from dataclasses import replace
+    from subprocess import CalledProcessError
+
+    from trainer.bench import GridSpec, peer_available, quick_spec, run_grid, setup_peer as build_peer, write_report
 
     spec = quick_spec() if quick else GridSpec()
     changes: dict[str, Any] = {}
@@ -107,6 +115,12 @@ def paper(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     root = out if out is not None else (QUICK_OUT if quick else DEFAULT_OUT)
+    if setup_peer and "imitation" in spec.methods and not peer_available() and not dry_run:
+        try:
+            build_peer(log=typer.echo)
+        except CalledProcessError:
+            typer.secho("building the imitation peer failed; see the output above", fg="red", err=True)
+            raise typer.Exit(1) from None
     try:
         results = run_grid(spec, root, jobs=jobs, log=typer.echo, dry_run=dry_run)
     except ValueError as exc:
