@@ -1,4 +1,4 @@
-"""``preflab expert``: train a PPO expert on an env's true reward and evaluate it.
+"""``preflab expert``: train an expert (PPO, SAC or TD3) on an env's true reward and evaluate it.
 
 The expert exists to produce demonstrations for behavioural cloning; see
 ``trainer.demos``. Heavy imports (torch, SB3, MuJoCo) happen inside the commands.
@@ -6,14 +6,15 @@ The expert exists to produce demonstrations for behavioural cloning; see
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
-expert_app = typer.Typer(help="Train and evaluate the PPO experts that demonstrations come from.", no_args_is_help=True)
+expert_app = typer.Typer(help="Train and evaluate the experts (PPO, SAC, TD3) that demonstrations come from.", no_args_is_help=True)
 
 
 def register(app: typer.Typer) -> None:
@@ -29,47 +30,117 @@ def _check_env_id(env_id: str) -> None:
         raise typer.BadParameter(f"unknown gymnasium env id {env_id!r}.{hint}", param_hint="--env")
 
 
+def _parse_params(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs; each value is read as JSON (numbers, lists, objects), else a string."""
+    params: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(f"{item!r} is not KEY=VALUE (e.g. learning_starts=1000)", param_hint="--param")
+        try:
+            params[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key.strip()] = value
+    return params
+
+
 @expert_app.command("train")
 def train(
     env: Annotated[str, typer.Option("--env", help="Gymnasium env id, e.g. Hopper-v5.")],
-    out: Annotated[Path, typer.Option("--out", help="Directory to write model.zip, vecnormalize.pkl, expert.json.")],
+    out: Annotated[Path, typer.Option("--out", help="Directory to write model.zip, expert.json, train_log.csv (+ vecnormalize.pkl for PPO).")],
     steps: Annotated[int, typer.Option("--steps", min=1, help="Total env steps to train for (across resumes).")] = 1_000_000,
-    seed: Annotated[int, typer.Option("--seed", help="Seed for PPO and the training envs.")] = 0,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue from the newest checkpoint.")] = False,
+    seed: Annotated[int, typer.Option("--seed", help="Seed for the algorithm and the training envs.")] = 0,
+    algo: Annotated[
+        Optional[str],
+        typer.Option("--algo", help="ppo, sac or td3. Default: the env's (sac for Humanoid-v5, ppo otherwise); on --resume, the run's."),
+    ] = None,
+    param: Annotated[
+        list[str], typer.Option("--param", help="Override one setting, KEY=VALUE with a JSON value (repeatable), e.g. learning_starts=1000.")
+    ] = [],
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the newest checkpoint (same algorithm and settings).")] = False,
     checkpoints: Annotated[
         Optional[Path], typer.Option("--checkpoints", help="Checkpoint directory (default OUT/checkpoints).")
     ] = None,
     checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", min=1, help="Steps between checkpoints.")] = 50_000,
+    replay_buffer_checkpoint: Annotated[
+        bool,
+        typer.Option(
+            "--replay-buffer-checkpoint/--no-replay-buffer-checkpoint",
+            help="SAC/TD3: keep the replay buffer in the newest checkpoint (Humanoid, 1M transitions: 2.9 GB). "
+            "Without it a resumed run refills the buffer with learning_starts steps before updating again.",
+        ),
+    ] = True,
     n_envs: Annotated[int, typer.Option("--n-envs", min=1, help="Parallel envs (in one process).")] = 1,
+    eval_every: Annotated[
+        int, typer.Option("--eval-every", min=0, help="Steps between evaluations logged to OUT/train_log.csv (0: none).")
+    ] = 25_000,
+    eval_every_episodes: Annotated[
+        int, typer.Option("--eval-every-episodes", min=1, help="Deterministic episodes per periodic evaluation.")
+    ] = 5,
+    final_model: Annotated[
+        Optional[str],
+        typer.Option("--final-model", help="best (highest periodic eval; default for sac/td3) or last (default for ppo)."),
+    ] = None,
     eval_episodes: Annotated[int, typer.Option("--eval-episodes", min=1, help="Episodes for the final evaluation.")] = 10,
     log_every: Annotated[int, typer.Option("--log-every", min=1, help="Steps between progress lines.")] = 10_000,
 ) -> None:
-    """Train a PPO + VecNormalize expert on the env's true reward (resumable)."""
-    _check_env_id(env)
-    from trainer.demos import latest_checkpoint, train_expert
+    """Train an expert on the env's true reward: PPO + VecNormalize, SAC or TD3 (resumable).
 
+    SIGTERM or Ctrl-C writes a checkpoint and exits (code 130); continue with --resume.
+    """
+    _check_env_id(env)
+    from trainer.demos import ALGOS, check_algo, latest_checkpoint, train_expert
+
+    if algo is not None:
+        try:
+            algo = check_algo(algo)
+        except ValueError:
+            raise typer.BadParameter(f"unknown algorithm {algo!r}; use one of {', '.join(ALGOS)}", param_hint="--algo") from None
+    if final_model is not None and final_model not in ("best", "last"):
+        raise typer.BadParameter(f"{final_model!r}: use best or last", param_hint="--final-model")
+    hyperparams = _parse_params(param)
     ckpt_dir = checkpoints if checkpoints is not None else out / "checkpoints"
-    if resume and latest_checkpoint(ckpt_dir) is None:
+    latest = latest_checkpoint(ckpt_dir)
+    if resume and latest is None:
         raise typer.BadParameter(
             f"no checkpoint to resume from in {ckpt_dir}; run without --resume (or pass --checkpoints DIR)",
             param_hint="--resume",
         )
-    if not resume and latest_checkpoint(ckpt_dir) is not None:
+    if not resume and latest is not None:
         raise typer.BadParameter(
             f"{ckpt_dir} already holds checkpoints; add --resume to continue them, or pick another --checkpoints dir",
             param_hint="--resume",
         )
+    if resume and latest is not None:
+        run_algo = latest.state.get("algo", "ppo")
+        if algo is not None and algo != run_algo:
+            raise typer.BadParameter(
+                f"the checkpoints in {ckpt_dir} are a {run_algo} run, not {algo}; resume with --algo {run_algo} "
+                f"(or leave --algo out), or start a new run with another --checkpoints dir",
+                param_hint="--algo",
+            )
+        if hyperparams:
+            raise typer.BadParameter(
+                "a resumed run keeps the settings it started with; drop --param (see the checkpoint's train_state.json)",
+                param_hint="--param",
+            )
     try:
         train_expert(
             env,
             out,
             steps,
             seed,
+            algo,
             checkpoint_dir=ckpt_dir,
             checkpoint_every=checkpoint_every,
             resume=resume,
             n_envs=n_envs,
+            hyperparams=hyperparams or None,
             eval_episodes=eval_episodes,
+            eval_every=eval_every,
+            eval_every_episodes=eval_every_episodes,
+            final_model=final_model,
+            replay_buffer_checkpoints=replay_buffer_checkpoint,
             log_every=log_every,
             log=lambda s: typer.echo(s),
             command=shlex.join(["preflab", *sys.argv[1:]]),
