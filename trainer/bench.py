@@ -60,6 +60,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "imitation": ("imitation", {}),
     # Variants of the product's method, each measured against the one before it:
     "bc_pref+demo": ("bc_pref", {"demo_prefs": 20}),  # + 20 automatic "demo beats policy" pairs per round
+    "bc_pref+anneal": ("bc_pref", {"ppo_lr_anneal": True}),  # PPO's learning rate falls linearly to 0
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -68,6 +69,7 @@ METHOD_LABELS = {
     "true_reward": "PPO on true reward",
     "imitation": "imitation (peer)",
     "bc_pref+demo": "BC + preferences + demo pairs",
+    "bc_pref+anneal": "BC + preferences, PPO lr annealed",
 }
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {

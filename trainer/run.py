@@ -53,7 +53,7 @@ STATE_FILE = "state.json"
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
-LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0}
+LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False}
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
@@ -102,6 +102,9 @@ class RunConfig:
     ppo_n_steps: int = 0
     ppo_lr: float = 3e-4
     """Steps per env per PPO update (0: 2048 / n_envs)."""
+    ppo_lr_anneal: bool = False
+    """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
+    (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
     demo_prefs: int = 0
     """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
     the demos BC trains on against an equally long window of a policy segment, the demo
@@ -255,6 +258,15 @@ def ppo_round(
         bc_decay_timesteps=bc_decay_timesteps,
         out_dir=out_dir,
     )
+
+
+def anneal_learning_rate(model: Any, lr: float, total_steps: int) -> None:
+    """Make ``model``'s learning rate fall linearly from ``lr`` to 0 at ``total_steps``.
+
+    SB3 computes a schedule's progress per ``learn`` call; the run calls ``learn`` once
+    per round, so the schedule reads the model's own step counter instead."""
+    total = max(1, int(total_steps))
+    model.lr_schedule = lambda _progress: lr * max(0.0, 1.0 - model.num_timesteps / total)
 
 
 def normalized_return(mean: float, expert: float | None, random: float | None) -> float | str:
@@ -552,6 +564,8 @@ class Run:
             )
             row.update(fit_row)
         ckpt = self.ckpt_dir / f"round_{r:03d}"
+        if cfg.ppo_lr_anneal:
+            anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
         bundle = ppo_round(
             bundle,
             reward_model if uses_prefs else None,

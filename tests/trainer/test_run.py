@@ -138,3 +138,20 @@ def test_a_run_from_before_a_setting_existed_still_resumes(demos_file, tmp_path)
     assert lines[0].startswith("resuming")
     with pytest.raises(RuntimeError, match="demo_prefs"):
         run(_config(demos_file, demo_prefs=2), out)
+
+
+def test_annealed_learning_rate_falls_with_the_run_steps_across_rounds():
+    from trainer.ppo import PPOConfig, finetune, new_bundle
+    from trainer.run import anneal_learning_rate
+
+    bundle = new_bundle("Hopper-v5", seed=0, config=PPOConfig(n_envs=2, n_steps=256))
+    lrs = []
+    for _ in range(2):  # two rounds, one learn() call each, as the run does
+        anneal_learning_rate(bundle.model, 3e-4, total_steps=2048)
+        bundle = finetune(bundle, None, "Hopper-v5", 1024, value_warmup_timesteps=0)
+        lrs.append(bundle.model.policy.optimizer.param_groups[0]["lr"])
+    bundle.close()
+    # Each round's last update (after its last rollout) used lr × (1 − steps so far / 2048),
+    # the steps counted over both rounds: half way after round 1, zero at the end.
+    assert lrs[0] == pytest.approx(3e-4 * (1 - 1024 / 2048), rel=0.01)
+    assert lrs[1] == pytest.approx(0.0, abs=1e-9)
