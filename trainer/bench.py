@@ -61,6 +61,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # Variants of the product's method, each measured against the one before it:
     "bc_pref+demo": ("bc_pref", {"demo_prefs": 20}),  # + 20 automatic "demo beats policy" pairs per round
     "bc_pref+anneal": ("bc_pref", {"ppo_lr_anneal": True}),  # PPO's learning rate falls linearly to 0
+    # The critic refits for 20 % of each later round (not 2 % ) after the reward was refitted:
+    "bc_pref+vwarm": ("bc_pref", {"value_rewarmup_timesteps": 20_480}),
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -70,6 +72,7 @@ METHOD_LABELS = {
     "imitation": "imitation (peer)",
     "bc_pref+demo": "BC + preferences + demo pairs",
     "bc_pref+anneal": "BC + preferences, PPO lr annealed",
+    "bc_pref+vwarm": "BC + preferences, longer critic re-warm-up",
 }
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
