@@ -18,10 +18,7 @@ import asyncio
 import datetime as dt
 import json
 import os
-import platform
 import random
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,14 +26,8 @@ from pathlib import Path
 
 import httpx
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _loadgen import calibrate, client_cpu, cpu_seconds, machine, pct, start_server  # noqa: E402
 
 
 def seed(url: str, n_pairs: int, n_labellers: int) -> tuple[int, list[str]]:
@@ -74,27 +65,6 @@ def seed(url: str, n_pairs: int, n_labellers: int) -> tuple[int, list[str]]:
     return exp_id, tokens
 
 
-def start_server(url: str, data_dir: Path, log: Path, workers: int) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    env = dict(os.environ, PREFLAB_DATABASE_URL=url, PREFLAB_DATA_DIR=str(data_dir), PREFLAB_DEV="1",
-               PREFLAB_SECRET="bench-secret")
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "app.main:app_factory", "--host", "127.0.0.1",
-           "--port", str(port), "--log-level", "warning", "--no-access-log", "--workers", str(workers)]
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=open(log, "ab"), stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"uvicorn exited: {log.read_text()[-2000:]}")
-        try:
-            if httpx.get(base + "/healthz", timeout=1).status_code == 200:
-                return proc, base
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.kill()
-    raise SystemExit("uvicorn did not start in 30 s")
-
-
 async def labeller(base: str, token: str, exp_id: int, stop_at: float, record_after: float, stats: dict) -> None:
     headers = {"Authorization": f"Bearer {token}"}
     limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
@@ -125,43 +95,6 @@ async def labeller(base: str, token: str, exp_id: int, stop_at: float, record_af
                     stats["recorded_labels"] += 1
             else:
                 stats["errors"].append(("submit", r.status_code, r.text[:200]))
-
-
-def calibrate() -> float:
-    """Milliseconds for a fixed pure-Python loop: how fast (and how shared) this CPU is right now."""
-    best = float("inf")
-    for _ in range(3):
-        t = time.perf_counter()
-        total = 0
-        for i in range(1_000_000):
-            total += i
-        best = min(best, time.perf_counter() - t)
-    return best * 1000
-
-
-def cpu_seconds(pid: int) -> float:
-    """CPU time (user + system) of a process and its children (uvicorn workers), from /proc."""
-    total = 0.0
-    tick = os.sysconf("SC_CLK_TCK")
-    pids = [pid] + [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    for p in pids:
-        fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-        total += (int(fields[11]) + int(fields[12])) / tick
-    return total
-
-
-def client_cpu() -> float:
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def pct(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    values = sorted(values)
-    return values[min(len(values) - 1, int(q * len(values)))] * 1000
 
 
 async def run_load(base: str, tokens: list[str], exp_id: int, duration: float, warmup: float) -> dict:
@@ -210,7 +143,7 @@ def main() -> None:
         ).fetchone()[0]
     result = {
         "date": dt.date.today().isoformat(),
-        "machine": f"{platform.node()}, {os.cpu_count()} cores, {platform.processor() or platform.machine()}",
+        "machine": machine(),
         "labellers": args.labellers,
         "workers": args.workers,
         "pairs": args.pairs,

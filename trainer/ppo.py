@@ -22,7 +22,10 @@ observation normaliser the actor was trained behind); see ``PolicyBundle``.
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import pickle
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -281,6 +284,23 @@ class BCRegularizedPPO(PPO):
 
 
 # --------------------------------------------------------------------------- bundles
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary name beside ``path``, fsync, rename over ``path``.
+
+    On any failure (a full disk: ``OSError(ENOSPC)``) the temporary file is removed and
+    ``path`` is untouched."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 @dataclass
 class PolicyBundle:
     """A PPO model and the VecNormalize (obs statistics) its actor sees observations through.
@@ -299,11 +319,22 @@ class PolicyBundle:
         return env
 
     def save(self, directory: str | Path) -> Path:
+        """Write ``policy.zip``, ``vecnormalize.pkl`` and ``ppo_config.json``.
+
+        Each file is serialised in memory and appears whole (temporary name, then rename),
+        so a full disk mid-save raises ``OSError(ENOSPC)`` and leaves any earlier files of
+        this directory as they were. (torch writing to a path on a full disk fails with an
+        obscure "unexpected pos" RuntimeError instead.) For the three files to change
+        together, save into a fresh directory and rename it (trainer/worker.py's
+        ``atomic_dir``) or commit with a state file afterwards (trainer/run.py).
+        """
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        self.model.save(directory / "policy.zip")
-        self.vecnorm.save(str(directory / "vecnormalize.pkl"))
-        (directory / "ppo_config.json").write_text(json.dumps(asdict(self.config), indent=2))
+        policy = io.BytesIO()
+        self.model.save(policy)
+        atomic_write_bytes(directory / "policy.zip", policy.getvalue())
+        atomic_write_bytes(directory / "vecnormalize.pkl", pickle.dumps(self.vecnorm))
+        atomic_write_bytes(directory / "ppo_config.json", json.dumps(asdict(self.config), indent=2).encode())
         return directory
 
     def close(self) -> None:

@@ -21,6 +21,7 @@ so fitting and scoring cost one forward pass for the whole ensemble.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -337,7 +338,11 @@ class RewardModel:
         """Write ``reward_model.pt`` (weights + normalisers) and ``reward_model.json``."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        torch.save(self.net.state_dict(), directory / "reward_model.pt")
+        # Serialised in memory, then written by Python: on a full disk torch.save to a path
+        # fails with an obscure "unexpected pos" RuntimeError, a Python write with ENOSPC.
+        weights = io.BytesIO()
+        torch.save(self.net.state_dict(), weights)
+        (directory / "reward_model.pt").write_bytes(weights.getvalue())
         meta = {"config": asdict(self.config), "l2": self.l2.tolist(), "n_fits": self.n_fits}
         (directory / "reward_model.json").write_text(json.dumps(meta, indent=2))
         return directory

@@ -19,6 +19,7 @@ Labels are read by id cursor: a poll is one indexed ``COUNT`` over ``label.id > 
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -55,6 +56,24 @@ class WorkerLockedError(RuntimeError):
 
 class LostLeaseError(RuntimeError):
     """This worker's lease was taken over (it stalled past the lease); it must stop."""
+
+
+class DiskFullError(RuntimeError):
+    """The disk ran out of space while the worker wrote a file; it stopped, nothing lost."""
+
+
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+def disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The "no space left" / "quota exceeded" OSError behind ``exc``, if that is what it is."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 @dataclass
@@ -124,11 +143,15 @@ class WorkerConfig:
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with tmp.open("w") as f:
-        json.dump(data, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    try:
+        with tmp.open("w") as f:
+            json.dump(data, f, indent=2)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk must not be left fuller by a partial file
+        raise
 
 
 def atomic_dir(final: Path, build: Callable[[Path], None]) -> Path:
@@ -557,7 +580,7 @@ class ExperimentWorker:
         cfg = self.config
         with self.db.session() as s:
             # Pairs of earlier rounds that nobody has started are a stale policy's: retire them.
-            stale = select(Comparison.id).where(
+            unstarted = (
                 Comparison.experiment_id == self.experiment_id,
                 Comparison.round_id != round_id,
                 Comparison.is_gold == False,  # noqa: E712  (gold pairs stay until labelled)
@@ -565,7 +588,16 @@ class ExperimentWorker:
                 ~exists().where(Assignment.comparison_id == Comparison.id),
                 ~exists().where(Label.comparison_id == Comparison.id),
             )
-            s.execute(delete(Comparison).where(Comparison.id.in_(stale)))
+            # On PostgreSQL a labeller may be claiming one of these pairs right now (its
+            # row locked, its assignment not yet committed): a plain DELETE waited for that
+            # lock, deleted the pair anyway, and the cascade took the new assignment with it
+            # (the labeller's answer then got a 404; found by benchmarks/bench_load.py). So
+            # lock the pairs nobody is claiming (SKIP LOCKED, as app/assignment.py claims),
+            # then delete them with the conditions re-checked in a new statement, which sees
+            # every claim committed before our locks. SQLite holds the write lock already.
+            ids = s.scalars(select(Comparison.id).where(*unstarted).with_for_update(skip_locked=True)).all()
+            if ids:
+                s.execute(delete(Comparison).where(Comparison.id.in_(ids), *unstarted))
             room = cfg.max_backlog - self.open_pairs(s)
             index = {cid: i for i, cid in enumerate(clip_ids)}
             taken = {
@@ -892,6 +924,11 @@ class ExperimentWorker:
                     break
                 if not self.step():
                     break
+        except Exception as exc:
+            full = disk_full_cause(exc)
+            if full is None:
+                raise
+            raise self._disk_full(full) from exc
         finally:
             self.stop_event.set()
             if self._hb_thread is not None:
@@ -900,7 +937,24 @@ class ExperimentWorker:
                 self._renderer.close()
                 self._renderer = None
             if not self.lost_lease.is_set():
-                self.release()
+                try:
+                    self.release()
+                except Exception as exc:  # do not hide why the worker stopped
+                    log.warning("could not release the lease (%s); it expires by itself", exc)
+
+    def _disk_full(self, exc: OSError) -> DiskFullError:
+        """Say what happened and what to do, in the log and in the worker's phase."""
+        phase = self._phase
+        message = (
+            f"the disk is full: no space left writing {exc.filename or 'under ' + str(self.data_dir)} ({phase}). "
+            f"Nothing was lost: every stage writes to a temporary name and renames it into place, "
+            f"so the last complete checkpoint and {self.state_path.name} are intact and this step "
+            f"is redone when the worker starts again. Free space on the disk holding "
+            f"{self.data_dir} (e.g. delete finished experiments' directories), then start the worker again."
+        )
+        log.error("[%s] %s", self.name, message)
+        self._phase = f"disk full: free space under {self.data_dir}, then restart the worker (was: {phase})"
+        return DiskFullError(message)
 
     def stop(self) -> None:
         self.stop_event.set()

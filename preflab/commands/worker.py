@@ -50,7 +50,7 @@ def worker(
     if all_:
         _supervise_all(max_seconds)
         return
-    from trainer.worker import ExperimentWorker, LostLeaseError, WorkerLockedError
+    from trainer.worker import DiskFullError, ExperimentWorker, LostLeaseError, WorkerLockedError
 
     with database() as db:
         with db.read_session() as s:
@@ -70,6 +70,8 @@ def worker(
             fail(str(exc))
         except LostLeaseError as exc:
             fail(f"{exc}; another worker took over, this one stops.")
+        except DiskFullError as exc:
+            fail(f"The worker stopped: {exc}")
         except KeyboardInterrupt:
             w.stop()
 
