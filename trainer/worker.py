@@ -41,7 +41,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from trainer.labels import preference_target
+from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
 
 log = logging.getLogger("preflab.worker")
@@ -372,12 +372,18 @@ class ExperimentWorker:
             return row.id
 
     def open_pairs(self, s: Any) -> int:
-        """Pairs still wanting labels (what a labeller could be given)."""
+        """Pairs still wanting labels that nobody has skipped: the queue the backlog bounds
+        and the top-up refills. A skipped pair stays open for other labellers but is not
+        counted, or a lone labeller who skips would be left with nothing new to label."""
         return int(
             s.scalar(
                 select(func.count())
                 .select_from(Comparison)
-                .where(Comparison.experiment_id == self.experiment_id, Comparison.labels_done < Comparison.labels_wanted)
+                .where(
+                    Comparison.experiment_id == self.experiment_id,
+                    Comparison.labels_done < Comparison.labels_wanted,
+                    ~exists().where(Label.comparison_id == Comparison.id, Label.choice == SKIP),
+                )
             )
             or 0
         )

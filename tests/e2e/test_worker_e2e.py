@@ -228,3 +228,32 @@ def test_worker_killed_mid_round_resumes_without_loss_or_duplicates(sqlite_url, 
             worker.kill()
         server.stop()
         db.dispose()
+
+
+def test_a_lone_labeller_who_skips_keeps_getting_new_pairs(sqlite_url, tmp_path, tiny_demos):
+    """Skipped pairs stay open for others, but they must not fill the worker's backlog:
+    with one labeller who skips everything, the worker tops the queue up with new pairs."""
+    data_dir = tmp_path / "data"
+    server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
+    exp_id, _, token = _setup(sqlite_url, data_dir, tiny_demos, max_rounds=1, segments_per_round=6)
+    log = tmp_path / "worker.log"
+    worker = _start_worker(sqlite_url, data_dir, log)
+    seen: set[int] = set()
+    try:
+        with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as c:
+            deadline = time.monotonic() + 120
+            # 6 clips make 15 possible pairs; the first batch is pairs_per_round = 6.
+            while time.monotonic() < deadline and len(seen) < 10:
+                a = c.get(f"/api/v1/experiments/{exp_id}/next").json()["assignment"]
+                if a is None:
+                    assert worker.poll() is None, log.read_text()[-3000:]
+                    time.sleep(0.3)
+                    continue
+                seen.add(a["comparison_id"])
+                r = c.post("/api/v1/labels", json={"assignment_id": a["assignment_id"], "choice": "skip"})
+                assert r.status_code in (200, 201), r.text
+        assert len(seen) >= 10, f"only {len(seen)} pairs were offered to a labeller who skips (worker log: {log})"
+    finally:
+        worker.terminate()
+        worker.wait(30)
+        server.stop()
