@@ -34,3 +34,23 @@ def database() -> Iterator[Any]:
 def fail(message: str, code: int = 1) -> None:
     typer.secho(message, fg="red", err=True)
     raise typer.Exit(code)
+
+
+def exit_if_disk_full(exc: BaseException, directory: object, again: str) -> None:
+    """A full disk (ENOSPC/EDQUOT anywhere in ``exc``'s chain) becomes a message saying
+    what to do and exit 1; anything else returns so the caller can re-raise it."""
+    import errno
+
+    full = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in full:
+            where = cur.filename or directory
+            fail(
+                f"The disk is full (no space left writing {where}). Nothing complete was lost: "
+                f"checkpoints are written to a temporary name and renamed. Free space on the disk "
+                f"holding {directory}, then {again}."
+            )
+        cur = cur.__cause__ or cur.__context__

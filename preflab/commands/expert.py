@@ -149,6 +149,11 @@ def train(
         raise typer.Exit(130) from None
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    except OSError as exc:
+        from preflab.commands._common import exit_if_disk_full
+
+        exit_if_disk_full(exc, ckpt_dir, "run the same command with --resume: it continues from the last checkpoint")
+        raise
 
 
 @expert_app.command("eval")

@@ -117,4 +117,9 @@ def register(app: typer.Typer) -> None:
         except (DemoFormatError, FileNotFoundError, RuntimeError, ValueError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=1) from None
+        except OSError as exc:
+            from preflab.commands._common import exit_if_disk_full
+
+            exit_if_disk_full(exc, out, "run the same command again: it resumes after the last complete round")
+            raise
         typer.echo(f"metrics: {metrics}")

@@ -241,3 +241,31 @@ def test_a_full_disk_while_checkpointing_an_expert_keeps_the_previous_checkpoint
     assert result.timesteps == 768
     assert latest_checkpoint(ckpt).timesteps == 768
     assert _no_temporaries(ckpt) == [] and not list(ckpt.glob("tmp_*"))
+
+
+@pytest.mark.slow
+def test_preflab_run_on_a_full_disk_says_what_to_do_and_resumes(tmp_path, tiny_demos, monkeypatch):
+    """The CLI: a full disk while round 1's policy is saved is a message (exit 1, no
+    traceback) naming the directory and the way on; the same command then resumes."""
+    from typer.testing import CliRunner
+
+    from preflab.cli import app
+
+    out = tmp_path / "run"
+    args = ["run", "--out", str(out), "--demos", str(tiny_demos), "--labels", "8", "--steps", "1024", "--rounds", "2",
+            "--n-envs", "1", "--ppo-n-steps", "256", "--value-warmup", "256", "--reward-epochs", "3",
+            "--bc-updates", "20", "--eval-episodes", "1", "--segments-per-round", "8", "--n-demo-segments", "0"]  # fmt: skip
+    disk = FullDisk(out.parent, monkeypatch)
+    disk.fill_when(lambda p: "round_001" in str(p) and "policy.zip" in p.name)
+    runner = CliRunner(env={"COLUMNS": "400"})
+    result = runner.invoke(app, args)
+    assert result.exit_code == 1, result.output
+    text = " ".join(result.output.split())
+    assert "The disk is full" in text and str(out) in text and "run the same command again" in text, text
+    assert "Traceback" not in result.output
+    assert json.loads((out / "state.json").read_text())["completed_round"] == 0
+    disk.free()
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert "resuming" in again.output
+    assert json.loads((out / "state.json").read_text())["completed_round"] == 2
