@@ -63,6 +63,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+anneal": ("bc_pref", {"ppo_lr_anneal": True}),  # PPO's learning rate falls linearly to 0
     # The critic refits for 20 % of each later round (not 2 % ) after the reward was refitted:
     "bc_pref+vwarm": ("bc_pref", {"value_rewarmup_timesteps": 20_480}),
+    # Continue from the previous policy when the learned reward scores the new one clearly worse:
+    "bc_pref+rollback": ("bc_pref", {"rollback": True}),
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -73,6 +75,7 @@ METHOD_LABELS = {
     "bc_pref+demo": "BC + preferences + demo pairs",
     "bc_pref+anneal": "BC + preferences, PPO lr annealed",
     "bc_pref+vwarm": "BC + preferences, longer critic re-warm-up",
+    "bc_pref+rollback": "BC + preferences, learned-reward rollback",
 }
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {

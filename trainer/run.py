@@ -53,7 +53,7 @@ STATE_FILE = "state.json"
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
-LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False}
+LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False, "rollback": False}
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
@@ -105,6 +105,11 @@ class RunConfig:
     ppo_lr_anneal: bool = False
     """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
     (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
+    rollback: bool = False
+    """Before a round's PPO, score this round's segments and the previous round's under the
+    freshly refitted reward model; if this round's policy is clearly worse (by more than two
+    standard errors), continue from the previous policy instead. Uses only the learned
+    reward; the steps the discarded round spent still count."""
     demo_prefs: int = 0
     """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
     the demos BC trains on against an equally long window of a policy segment, the demo
@@ -563,6 +568,8 @@ class Run:
                 r, bundle, reward_model, data, rng, bc_demos if cfg.method == "bc_pref" else None
             )
             row.update(fit_row)
+            if cfg.rollback and r >= 3:
+                bundle = self._maybe_roll_back(r, bundle, reward_model, data)
         ckpt = self.ckpt_dir / f"round_{r:03d}"
         if cfg.ppo_lr_anneal:
             anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
@@ -603,6 +610,40 @@ class Run:
         return bundle, reward_model
 
 
+    def _maybe_roll_back(self, r: int, bundle: Any, reward_model: Any, data: "LabelledData") -> Any:
+        """Round ``r``'s segments come from the policy after round r−1 (checkpoint r−1),
+        round r−1's from the policy after round r−2: if the newer scores clearly worse
+        under the current reward model, PPO continues from checkpoint r−2."""
+        from trainer.ppo import load_bundle
+
+        new, old = data.round_segments(r), data.round_segments(r - 1)
+        if len(new) < 2 or len(old) < 2:
+            return bundle
+        a, b = reward_model.predicted_returns(new), reward_model.predicted_returns(old)
+        se = math.sqrt(float(np.var(a, ddof=1)) / len(a) + float(np.var(b, ddof=1)) / len(b))
+        worse = float(np.mean(a)) < float(np.mean(b)) - 2.0 * se
+        path = self.out / "rollbacks.csv"
+        new_file = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.writer(f)
+            if new_file:
+                w.writerow(["round", "score_new", "score_old", "stderr", "rolled_back"])
+            w.writerow([r, float(np.mean(a)), float(np.mean(b)), se, int(worse)])
+        if not worse:
+            return bundle
+        steps = int(bundle.model.num_timesteps)
+        bundle.close()
+        restored = load_bundle(
+            self.ckpt_dir / f"round_{r - 2:03d}", self.config.env_id, seed=self.config.seed + r, config=self._ppo_config()
+        )
+        restored.model.num_timesteps = steps  # the discarded round's steps were spent
+        self.log(
+            f"round {r}: rolled back to round {r - 2}'s policy (learned-reward score of its segments "
+            f"{np.mean(b):.2f} vs {np.mean(a):.2f} for round {r - 1}'s, ± {se:.2f})"
+        )
+        return restored
+
+
 @dataclass
 class LabelledData:
     """Every labelled segment and usable preference so far (what the reward model fits)."""
@@ -621,6 +662,15 @@ class LabelledData:
         self.prefs.append(target)
         self.val_mask.append(is_val)
         return target[2]
+
+    def round_segments(self, r: int) -> list[Segment]:
+        """The labelled policy segments of round ``r`` (automatic demo pairs left out)."""
+        prefix = f"r{r:03d}_"
+        return [
+            self.segments[i]
+            for name, i in self.index.items()
+            if name.startswith(prefix) and name[len(prefix) :][:1].isdigit()
+        ]
 
     def add_row(self, row: dict[str, str], segments_dir: Path, counted: bool = True) -> None:
         """Re-add one saved ``labels.csv`` row (on resume)."""
