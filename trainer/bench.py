@@ -380,10 +380,12 @@ def run_grid(
         if is_complete(directory, spec.rounds, cell.method):
             return CellResult(cell, directory, "done")
         (directory / "cell.json").write_text(json.dumps({"cell": asdict(cell), **settings}, indent=2))
-        if settings["kind"] == "imitation" and not is_complete(directory, spec.rounds, cell.method):
-            # The peer restarts an interrupted run from scratch: drop its partial rows.
-            for name in ("metrics.csv", STATE_FILE):
-                (directory / name).unlink(missing_ok=True)
+        if settings["kind"] == "imitation" or not _resumable(directory):
+            # The peer restarts an interrupted run from scratch, and so does a run whose
+            # checkpoints are gone (results are kept in git without their binaries).
+            if (directory / STATE_FILE).exists():
+                log(f"restart {_describe(cell)}: its partial run cannot be resumed here")
+            _clear_run_files(directory)
         cmd = _cell_command(settings, directory)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env.setdefault("MUJOCO_GL", "egl")
@@ -419,6 +421,30 @@ def run_grid(
         raise
     pool.shutdown(wait=True)
     return results
+
+
+def _resumable(directory: Path) -> bool:
+    """A partial ``trainer.run`` directory whose last complete round's policy is on disk."""
+    state_path = directory / STATE_FILE
+    if not state_path.exists():
+        return True  # nothing to resume: a fresh start
+    try:
+        done = int(json.loads(state_path.read_text())["completed_round"])
+    except (OSError, ValueError, KeyError):
+        return False
+    return (directory / "checkpoints" / f"round_{done:03d}" / "policy.zip").exists()
+
+
+def _clear_run_files(directory: Path) -> None:
+    """Everything a run wrote, so that it starts again from nothing (cell.json and the
+    log stay)."""
+    for child in directory.iterdir():
+        if child.name in ("cell.json", "run.log", "cell.lock"):
+            continue
+        if child.is_dir():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
 
 
 def _describe(cell: Cell) -> str:

@@ -95,6 +95,16 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert [r["round"] for r in _rows(metrics)] == ["0", "1", "2"]
     assert "resuming" in (metrics.parent / "run.log").read_text()
 
+    # Results come back from git without their binaries: such a partial cell starts over.
+    state["completed_round"] = 1
+    state_path.write_text(json.dumps(state))
+    (metrics.parent / "checkpoints" / "round_001" / "policy.zip").unlink()
+    restarted = _bench(out, "--methods", "bc_only,bc_pref,pref_only")
+    assert restarted.exit_code == 0, restarted.output
+    assert "restart bc_pref few oracle 8 labels seed 0" in restarted.output
+    assert [r["round"] for r in _rows(metrics)] == ["0", "1", "2"]
+    assert len(_rows(metrics.parent / "labels.csv")) == 8  # not the old labels plus new ones
+
     # A later call may add a method to the same directory; the report covers the union.
     added = _bench(out, "--methods", "true_reward")
     assert added.exit_code == 0, added.output
