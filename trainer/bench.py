@@ -386,6 +386,7 @@ def run_grid(
             if (directory / STATE_FILE).exists():
                 log(f"restart {_describe(cell)}: its partial run cannot be resumed here")
             _clear_run_files(directory)
+        untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists()
         cmd = _cell_command(settings, directory)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env.setdefault("MUJOCO_GL", "egl")
@@ -395,10 +396,11 @@ def run_grid(
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO_ROOT, env=env)
             with lock:
                 procs[proc.pid] = proc
-            code = proc.wait()
+            code, cpu = _wait_with_cpu(proc)
             with lock:
                 procs.pop(proc.pid, None)
         seconds = time.perf_counter() - start
+        _add_timing(directory, wall=seconds, cpu=cpu, partial=untimed)
         if code == 0 and is_complete(directory, spec.rounds, cell.method):
             log(f"done  {_describe(cell)} in {seconds:.0f}s")
             return CellResult(cell, directory, "ran", seconds)
@@ -423,6 +425,37 @@ def run_grid(
     return results
 
 
+def _wait_with_cpu(proc: subprocess.Popen[bytes]) -> tuple[int, float]:
+    """Wait for ``proc``; its exit code and the CPU seconds (user + system) it used."""
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, usage.ru_utime + usage.ru_stime
+
+
+TIMING_FILE = "timing.json"
+
+
+def _add_timing(directory: Path, *, wall: float, cpu: float, partial: bool = False) -> None:
+    """Wall and CPU seconds of a cell, summed over the starts it took (resumes included).
+    ``partial``: the cell had run before without being timed (its total is unknown)."""
+    path = directory / TIMING_FILE
+    data = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "cpu_s": 0.0, "starts": 0}
+    data.update(wall_s=data["wall_s"] + wall, cpu_s=data["cpu_s"] + cpu, starts=data["starts"] + 1)
+    if partial:
+        data["partial"] = True
+    path.write_text(json.dumps(data, indent=2))
+
+
+def _cpu_seconds(directory: Path) -> float | None:
+    """The cell's CPU seconds over all its starts; None when unknown."""
+    path = directory / TIMING_FILE
+    try:
+        data = json.loads(path.read_text())
+        return None if data.get("partial") else float(data["cpu_s"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _resumable(directory: Path) -> bool:
     """A partial ``trainer.run`` directory whose last complete round's policy is on disk."""
     state_path = directory / STATE_FILE
@@ -439,7 +472,7 @@ def _clear_run_files(directory: Path) -> None:
     """Everything a run wrote, so that it starts again from nothing (cell.json and the
     log stay)."""
     for child in directory.iterdir():
-        if child.name in ("cell.json", "run.log", "cell.lock"):
+        if child.name in ("cell.json", "run.log", "cell.lock", TIMING_FILE):
             continue
         if child.is_dir():
             shutil.rmtree(child)
@@ -490,7 +523,7 @@ SUMMARY_FIELDS = [
     "env_id", "method", "regime", "teacher", "label_budget", "seeds", "rounds_done",
     "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
     "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
-    "final_corr_mean", "wall_time_s_mean",
+    "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean",
 ]  # fmt: skip
 
 
@@ -588,6 +621,7 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
         if not finished:
             continue
         per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
+        cpu = [_cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)]) for s in finished]
         reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None]
         summary.append(
             {
@@ -604,6 +638,7 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
                 "reached_0.8": f"{len(reached)}/{len(per_seed)}",
                 "final_corr_mean": _mean(p["final_corr"] for p in per_seed),
                 "wall_time_s_mean": _mean(p["wall"] for p in per_seed),
+                "cpu_time_s_mean": _mean(cpu),
             }
         )  # fmt: skip
     order = {m: i for i, m in enumerate(spec.methods)}
@@ -839,8 +874,13 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
         ("dip after PPO starts (worst round ÷ BC's return; rounds below BC)",
          f"{_fmt(dip)}; {_fmt(ours['rounds_below_start_mean'], 1)} of {ours['rounds_done']} rounds", "reported"),
     )  # fmt: skip
-    wall = ours["wall_time_s_mean"]
-    checks.append(("one run under 25 min of one core", f"{_fmt(wall / 60 if wall else None, 1)} min", _verdict(wall is not None and wall < 25 * 60)))
+    cpu, wall = ours["cpu_time_s_mean"], ours["wall_time_s_mean"]
+    if cpu is not None:
+        measured = f"{cpu / 60:.1f} CPU-min ({wall / 60:.1f} min wall on a shared machine)" if wall else f"{cpu / 60:.1f} CPU-min"
+        checks.append(("one run under 25 min of one core", measured, _verdict(cpu < 25 * 60)))
+    else:
+        measured = f"{_fmt(wall / 60 if wall else None, 1)} min wall (CPU time not recorded; the machine was shared)"
+        checks.append(("one run under 25 min of one core", measured, "not measured"))
     return checks
 
 
@@ -899,12 +939,12 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
     )
     lines.append("")
     headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "best", "worst ÷ start",
-               "labels to 0.8", "corr", "min/run"]  # fmt: skip
+               "labels to 0.8", "corr", "CPU-min/run"]  # fmt: skip
     rows = [
         [METHOD_LABELS.get(s["method"], s["method"]), s["regime"], s["teacher"], s["label_budget"] or "–", s["seeds"],
          s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s["best_norm_mean"], s["worst_vs_start_mean"],
          f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"],
-         (s["wall_time_s_mean"] or 0) / 60]
+         s["cpu_time_s_mean"] / 60 if s["cpu_time_s_mean"] else None]
         for s in data.summary
     ]  # fmt: skip
     lines.append(_table(headers, rows) if rows else "No cell has finished yet.")
@@ -923,6 +963,8 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
                 "dashed: the expert (1.0) and BC only."
             )
         lines += [f"![{caption}]({rel}/{file})", "", f"*{caption}*", ""]
+    lines += ["## Where the return fell, and what the reward model said", ""]
+    lines += diagnostics(data) + [""]
     lines += ["## Per round (mean over finished seeds)", ""]
     lines.append(_round_table(data))
     missing = [c for c, ok in data.complete.items() if not ok]
@@ -934,6 +976,48 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text("\n".join(lines) + "\n")
     return doc
+
+
+def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
+    """For every seed of the preference methods: the rounds where the normalised return
+    fell by more than ``drop`` from the round before, with the learned reward's
+    correlation with the true return on that round's segments (the policy before the
+    round's PPO) and the reward model's validation accuracy. A high correlation in a
+    round whose PPO lost the return points at policy optimisation; a low one at the
+    reward model."""
+    falls: list[list[Any]] = []
+    by_cell: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in data.rows:
+        if METHODS.get(r["method"], ("",))[0] in ("bc_pref", "pref_only") and _row_complete(data, r):
+            by_cell[(r["method"], r["regime"], r["teacher"], r["label_budget"], r["seed"])].append(r)
+    for key, rows in sorted(by_cell.items(), key=lambda kv: (str(kv[0][0]), str(kv[0]))):
+        rows.sort(key=lambda r: int(r["round"]))
+        for prev, cur in zip(rows, rows[1:]):
+            a, b = _f(prev["normalized_return"]), _f(cur["normalized_return"])
+            if a is not None and b is not None and a - b > drop:
+                falls.append([METHOD_LABELS.get(key[0], key[0]), key[1], key[2], key[3], key[4], cur["round"], a, b,
+                              _f(cur.get("return_corr")), _f(cur.get("reward_val_acc"))])  # fmt: skip
+    if not falls:
+        return [f"No finished preference run lost more than {drop} of normalised return from one round to the next."]
+    corr = [f[8] for f in falls if f[8] is not None]
+    high = sum(1 for c in corr if c >= 0.8)
+    lines = [
+        f"Rounds in which the normalised return fell by more than {drop} (corr: the learned reward's Pearson "
+        "correlation with the true return on the segments the round was labelled on, i.e. the policy before the "
+        "fall; val acc: the reward model's held-out accuracy after the round's fit).",
+        "",
+        _table(["method", "demos", "teacher", "labels", "seed", "round", "before", "after", "corr", "val acc"], falls),
+        "",
+    ]
+    if corr:
+        lines.append(
+            f"In {high} of these {len(corr)} falls the learned reward still ranked the policy's own segments well "
+            f"(corr ≥ 0.8): " + ("most falls happened while the reward model was right about the policy it was "
+                                 "fitted on, so they come from PPO moving the policy, not from a wrong reward on it."
+                                 if high * 2 > len(corr) else
+                                 "most falls came with a reward model that ranked the policy's segments poorly.")
+        )  # fmt: skip
+    return lines
 
 
 def _round_table(data: GridData) -> str:

@@ -66,6 +66,9 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
 
     summary = _rows(out / "summary.csv")
     assert {(s["method"], s["seeds"]) for s in summary} == {("bc_only", "1"), ("bc_pref", "1"), ("pref_only", "1")}
+    timing = json.loads((cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "timing.json").read_text())
+    assert 0 < timing["cpu_s"] and timing["starts"] == 1  # the run's own CPU time, for "25 min of one core"
+    assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
     doc = (out / "results.md").read_text()
     assert "| normalised return ≥ 0.9 (final round) |" in doc
