@@ -65,6 +65,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+vwarm": ("bc_pref", {"value_rewarmup_timesteps": 20_480}),
     # Continue from the previous policy when the learned reward scores the new one clearly worse:
     "bc_pref+rollback": ("bc_pref", {"rollback": True}),
+    # The policy's frozen observation statistics from the demos and 4,000 random-action states:
+    "bc_pref+widenorm": ("bc_pref", {"norm_random_steps": 4000}),
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -76,6 +78,7 @@ METHOD_LABELS = {
     "bc_pref+anneal": "BC + preferences, PPO lr annealed",
     "bc_pref+vwarm": "BC + preferences, longer critic re-warm-up",
     "bc_pref+rollback": "BC + preferences, learned-reward rollback",
+    "bc_pref+widenorm": "BC + preferences, wider observation statistics",
 }
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {

@@ -53,7 +53,7 @@ STATE_FILE = "state.json"
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
-LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False, "rollback": False}
+LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False, "rollback": False, "norm_random_steps": 0}
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
@@ -105,6 +105,10 @@ class RunConfig:
     ppo_lr_anneal: bool = False
     """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
     (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
+    norm_random_steps: int = 0
+    """Random-action training-env steps whose states join the demos' in the policy's frozen
+    observation statistics (0: the demos alone). A handful of demo windows give a very
+    narrow normaliser: off-demo states (a fall) then reach the policy as huge inputs."""
     rollback: bool = False
     """Before a round's PPO, score this round's segments and the previous round's under the
     freshly refitted reward model; if this round's policy is clearly worse (by more than two
@@ -450,6 +454,11 @@ class Run:
         else:
             _, bc_demos, _ = load_demos(cfg)
             self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
+            extra = None
+            if cfg.norm_random_steps > 0:
+                from trainer.rollout import random_action_states
+
+                extra = random_action_states(cfg.env_id, cfg.norm_random_steps, seed=cfg.seed)
             bundle, report = clone(
                 bc_demos,
                 cfg.env_id,
@@ -457,6 +466,7 @@ class Run:
                 seed=cfg.seed,
                 config=BCConfig(n_updates=cfg.bc_updates),
                 ppo_config=self._ppo_config(),
+                extra_obs=extra,
             )
             bc_demos.save(self.out / "bc_demos.npz")
             self.log(f"BC done: train loss {report.train_loss:.4g} in {report.seconds:.1f}s")
