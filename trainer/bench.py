@@ -857,8 +857,11 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
             checks.append((f"≥ 1.3× {label}", "not run", "–"))
             continue
         base = peer["final_norm_mean"]
-        ratio = final / base if base and base > 0 else math.inf
-        checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} ({_fmt(ratio)}×)", _verdict(ratio >= 1.3)))
+        if base > 0:
+            ratio = final / base
+            checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} ({_fmt(ratio)}×)", _verdict(ratio >= 1.3)))
+        else:  # a ratio to a return at or below a random policy's means nothing
+            checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} (at or below random)", _verdict(final > 0.1)))
     bc = _find(data.summary, "bc_only", regime, "none", 0)
     if bc is not None:
         checks.append(("above BC only", f"{_fmt(final)} vs {_fmt(bc['final_norm_mean'])}", _verdict(final > bc["final_norm_mean"])))
