@@ -89,9 +89,13 @@ TEACHERS: dict[str, tuple[str, dict[str, float]]] = {
     "oracle": ("oracle", {}),
     "mistake": ("mistake", {"eps_mistake": 0.1}),
 }
-NO_DEMOS = {"pref_only", "imitation"}
-NO_TEACHER = {"bc_only", "true_reward"}
-NO_LABELS = NO_TEACHER
+def uses_demos(method: str) -> bool:
+    return METHODS[method][0] not in ("pref_only", "imitation")
+
+
+def uses_labels(method: str) -> bool:
+    """Methods with a teacher and a label budget (the others are one cell per demo regime)."""
+    return METHODS[method][0] not in ("bc_only", "true_reward")
 
 
 @dataclass(frozen=True)
@@ -102,10 +106,6 @@ class Cell:
     teacher: str  # "oracle" | "mistake" | "none" (no labels)
     labels: int  # 0 for methods without labels
     seed: int
-
-    @property
-    def group(self) -> tuple[str, str, str, str, int]:
-        return (self.env_id, self.method, self.regime, self.teacher, self.labels)
 
 
 @dataclass
@@ -142,8 +142,9 @@ class GridSpec:
         bad = [k for k in self.overrides if k not in names or k in _CELL_FIELDS]
         if bad:
             raise ValueError(f"cannot set {', '.join(bad)}: not a run setting, or one the grid sets per cell")
-        if self.labels < self.rounds:
-            raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
+        for budget in (self.labels, *self.sweep):
+            if budget < self.rounds:
+                raise ValueError(f"a budget of {budget} labels is fewer than one per round (--rounds {self.rounds})")
 
     def cells(self) -> list[Cell]:
         """Every cell, in the order they run: the headline comparison (first teacher, first
@@ -154,9 +155,9 @@ class GridSpec:
             for regime in self.regimes:
                 for seed in self.seeds:
                     for method in self.methods:
-                        t = "none" if method in NO_TEACHER else teacher
-                        r = "none" if method in NO_DEMOS else regime
-                        labels = 0 if method in NO_LABELS else self.labels
+                        t = teacher if uses_labels(method) else "none"
+                        r = regime if uses_demos(method) else "none"
+                        labels = self.labels if uses_labels(method) else 0
                         cell = Cell(self.env_id, method, r, t, labels, seed)
                         if cell not in out:
                             out.append(cell)
@@ -165,9 +166,9 @@ class GridSpec:
                 if budget == self.labels:
                     continue
                 for method in self.methods:
-                    if method not in self.sweep_methods:
+                    if method not in self.sweep_methods or not uses_labels(method):
                         continue
-                    regime = "none" if method in NO_DEMOS else self.regimes[0]
+                    regime = self.regimes[0] if uses_demos(method) else "none"
                     out.append(Cell(self.env_id, method, regime, self.teachers[0], budget, seed))
         return out
 
