@@ -40,7 +40,15 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from trainer.run import EVAL_SEED, METRIC_FIELDS, STATE_FILE, RunConfig, config_identity, normalized_return
+from trainer.run import (
+    EVAL_SEED,
+    METRIC_FIELDS,
+    SELECTION_FILE,
+    STATE_FILE,
+    RunConfig,
+    config_identity,
+    normalized_return,
+)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PEER_DIR = REPO_ROOT / "benchmarks" / "imitation_peer"
@@ -272,6 +280,16 @@ def is_complete(directory: Path, rounds: int, method: str) -> bool:
     return int(state.get("completed_round", -1)) >= want
 
 
+def needs_selection(directory: Path, method: str, rounds: int) -> bool:
+    """A finished preference run without its learned-reward policy choice, whose
+    checkpoints are here to make it (results from git have none: they stay without)."""
+    if method == "imitation" or METHODS[method][0] not in ("bc_pref", "pref_only"):
+        return False
+    if (directory / SELECTION_FILE).exists():
+        return False
+    return (directory / "checkpoints" / f"round_{rounds:03d}" / "reward_model" / "reward_model.json").exists()
+
+
 def peer_available() -> bool:
     """The imitation peer's venv is built (``benchmarks/imitation_peer/setup.sh`` finished)."""
     return PEER_PYTHON.exists() and PEER_SCRIPT.exists() and (PEER_PYTHON.parent.parent / ".preflab-peer-installed").exists()
@@ -340,7 +358,7 @@ def run_grid(
     results: list[CellResult] = []
     for cell in spec.cells():
         directory = cell_dir(root, spec, cell)
-        if is_complete(directory, spec.rounds, cell.method):
+        if is_complete(directory, spec.rounds, cell.method) and not needs_selection(directory, cell.method, spec.rounds):
             results.append(CellResult(cell, directory, "done"))
         elif cell.method == "imitation" and not peer_available():
             results.append(
@@ -381,16 +399,17 @@ def run_grid(
             lock_file.close()
 
     def _execute_locked(cell: Cell, directory: Path, settings: dict[str, Any]) -> CellResult:
-        if is_complete(directory, spec.rounds, cell.method):
+        complete = is_complete(directory, spec.rounds, cell.method)
+        if complete and not needs_selection(directory, cell.method, spec.rounds):
             return CellResult(cell, directory, "done")
         (directory / "cell.json").write_text(json.dumps({"cell": asdict(cell), **settings}, indent=2))
-        if settings["kind"] == "imitation" or not _resumable(directory):
+        if not complete and (settings["kind"] == "imitation" or not _resumable(directory)):
             # The peer restarts an interrupted run from scratch, and so does a run whose
             # checkpoints are gone (results are kept in git without their binaries).
             if (directory / STATE_FILE).exists():
                 log(f"restart {_describe(cell)}: its partial run cannot be resumed here")
             _clear_run_files(directory)
-        untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists()
+        untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists() and not complete
         cmd = _cell_command(settings, directory)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env.setdefault("MUJOCO_GL", "egl")
@@ -405,7 +424,9 @@ def run_grid(
                 procs.pop(proc.pid, None)
         seconds = time.perf_counter() - start
         _add_timing(directory, wall=seconds, cpu=cpu, partial=untimed)
-        if code == 0 and is_complete(directory, spec.rounds, cell.method):
+        if code == 0 and is_complete(directory, spec.rounds, cell.method) and not needs_selection(
+            directory, cell.method, spec.rounds
+        ):
             log(f"done  {_describe(cell)} in {seconds:.0f}s")
             return CellResult(cell, directory, "ran", seconds)
         tail = _tail(directory / "run.log")
@@ -527,7 +548,7 @@ SUMMARY_FIELDS = [
     "env_id", "method", "regime", "teacher", "label_budget", "seeds", "rounds_done",
     "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
     "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
-    "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean",
+    "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean", "selected_norm_mean", "selected_rounds",
 ]  # fmt: skip
 
 
@@ -626,6 +647,7 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
             continue
         per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
         cpu = [_cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)]) for s in finished]
+        chosen = [_selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand) for s in finished]
         reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None]
         summary.append(
             {
@@ -643,6 +665,8 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
                 "final_corr_mean": _mean(p["final_corr"] for p in per_seed),
                 "wall_time_s_mean": _mean(p["wall"] for p in per_seed),
                 "cpu_time_s_mean": _mean(cpu),
+                "selected_norm_mean": _mean(c[0] for c in chosen if c),
+                "selected_rounds": " ".join(str(c[1]) for c in chosen if c),
             }
         )  # fmt: skip
     order = {m: i for i, m in enumerate(spec.methods)}
@@ -652,6 +676,16 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
         w.writeheader()
         w.writerows([{k: ("" if v is None else v) for k, v in s.items()} for s in summary])
     return GridData(spec, ref, rows, summary, cells, complete)
+
+
+def _selection(directory: Path, expert: float | None, rand: float | None) -> tuple[float, int] | None:
+    """(normalised true return, round) of the policy the learned reward chose, if chosen."""
+    path = directory / SELECTION_FILE
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    norm = normalized_return(float(data["true_return_mean"]), expert, rand)
+    return (norm, int(data["round"])) if norm != "" else None
 
 
 def _seed_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -852,6 +886,12 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
     final = ours["final_norm_mean"]
     checks.append(("normalised return ≥ 0.9 (final round)", _fmt(final), _verdict(final is not None and final >= 0.9)))
     checks.append(("… and > 1.0 (outdo the demonstrator)", _fmt(final), _verdict(final is not None and final > 1.0)))
+    chosen = ours["selected_norm_mean"]
+    if chosen is not None:
+        checks.append(
+            ("normalised return ≥ 0.9, the round's policy the learned reward picks (no true reward used)",
+             f"{_fmt(chosen)} (rounds {ours['selected_rounds']})", _verdict(chosen >= 0.9)),
+        )  # fmt: skip
     for other, label in (("pref_only", "preferences only"), ("imitation", "the imitation peer")):
         peer = _find(data.summary, other, regime, teacher, spec.labels)
         if peer is None or peer["final_norm_mean"] is None:
@@ -942,15 +982,16 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
         "seed's best round; worst ÷ start = the worst round's return after PPO starts divided by round 0's "
         "(BC, or the random policy); labels to 0.8 = the median over seeds that reached 0.8 of the labels used by "
         "the first round at 0.8; corr = Pearson correlation of the learned reward with the true return on the "
-        "last round's segments."
+        "last round's segments; picked = the normalised return of the round's policy that the final reward "
+        "model scores best on deterministic roll-outs (the true reward plays no part in the choice)."
     )
     lines.append("")
     headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "best", "worst ÷ start",
-               "labels to 0.8", "corr", "CPU-min/run"]  # fmt: skip
+               "labels to 0.8", "corr", "picked", "CPU-min/run"]  # fmt: skip
     rows = [
         [METHOD_LABELS.get(s["method"], s["method"]), s["regime"], s["teacher"], s["label_budget"] or "–", s["seeds"],
          s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s["best_norm_mean"], s["worst_vs_start_mean"],
-         f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"],
+         f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"], s["selected_norm_mean"],
          s["cpu_time_s_mean"] / 60 if s["cpu_time_s_mean"] else None]
         for s in data.summary
     ]  # fmt: skip

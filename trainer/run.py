@@ -50,6 +50,9 @@ METRIC_FIELDS = [
     "wall_time_s",
 ]
 STATE_FILE = "state.json"
+SELECTION_FILE = "selection.json"
+# Roll-outs that pick a run's policy by the learned reward use their own episode seeds.
+SELECT_SEED = 20_000
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
@@ -417,6 +420,8 @@ class Run:
             for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
                 bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)
         bundle.close()
+        if cfg.method in ("bc_pref", "pref_only") and not (self.out / SELECTION_FILE).exists():
+            select_by_learned_reward(self.out, cfg, log=self.log)
         return self.out / "metrics.csv"
 
     def _ppo_config(self) -> Any:
@@ -733,6 +738,52 @@ class LabelledData:
                 }
             )
         return rows
+
+
+def select_by_learned_reward(
+    out: str | Path, config: RunConfig, *, n_episodes: int = 5, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Pick the run's policy without the true reward: every round's checkpoint plays
+    ``n_episodes`` deterministic training-env episodes (the fixed horizon, falls
+    included), the final reward model scores them, and the best-scoring checkpoint is
+    evaluated on the true env like the rounds were. Writes ``selection.json``."""
+    from trainer.ppo import load_bundle
+    from trainer.reward_model import RewardModel
+    from trainer.rollout import collect_segments
+
+    out = Path(out)
+    ckpts = out / "checkpoints"
+    state = json.loads((out / STATE_FILE).read_text())
+    last = int(state["completed_round"])
+    model = RewardModel.load(ckpts / f"round_{last:03d}" / "reward_model")
+    scores: list[float] = []
+    for r in range(last + 1):
+        bundle = load_bundle(ckpts / f"round_{r:03d}", config.env_id, seed=SELECT_SEED)
+        horizon = bundle.config.horizon
+        episodes = collect_segments(
+            bundle.model, config.env_id, n_episodes, seed=SELECT_SEED + r, obs_normalizer=bundle.vecnorm,
+            deterministic=True, seg_len=horizon, horizon=horizon,
+        )  # fmt: skip
+        bundle.close()
+        scores.append(float(np.mean(model.predicted_returns(episodes))))
+    best = int(np.argmax(scores))
+    bundle = load_bundle(ckpts / f"round_{best:03d}", config.env_id, seed=SELECT_SEED)
+    mean, std = evaluate_bundle(bundle, config.env_id, config.eval_episodes, seed=EVAL_SEED)
+    bundle.close()
+    result = {
+        "round": best,
+        "scores": scores,
+        "true_return_mean": mean,
+        "true_return_std": std,
+        "normalized_return": normalized_return(mean, state.get("expert_return"), state.get("random_return")),
+        "reward_model_round": last,
+        "episodes_per_round": n_episodes,
+    }
+    tmp = out / (SELECTION_FILE + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out / SELECTION_FILE)
+    log(f"selected round {best}'s policy by the learned reward: true return {mean:.1f} ± {std:.1f}")
+    return result
 
 
 def demo_comparisons(

@@ -66,6 +66,11 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
 
     summary = _rows(out / "summary.csv")
     assert {(s["method"], s["seeds"]) for s in summary} == {("bc_only", "1"), ("bc_pref", "1"), ("pref_only", "1")}
+    # The preference runs pick a policy with the learned reward; the pick is evaluated like a round.
+    for method in ("bc_pref", "pref_only"):
+        sel = json.loads((cell_dir(out, load_spec(out), _cell(out, method)) / "selection.json").read_text())
+        assert 0 <= sel["round"] <= 2 and len(sel["scores"]) == 3 and sel["round"] == max(range(3), key=sel["scores"].__getitem__)
+        assert [s for s in summary if s["method"] == method][0]["selected_rounds"] == str(sel["round"])
     timing = json.loads((cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "timing.json").read_text())
     assert 0 < timing["cpu_s"] and timing["starts"] == 1  # the run's own CPU time, for "25 min of one core"
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
