@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import datetime as dt
 import json
 import os
@@ -430,6 +431,17 @@ def check(url: str, base: str, admin: str, exp_id: int, rec: Record) -> tuple[di
 
 
 # --------------------------------------------------------------------------- one run
+
+def _run_async(coro: Any) -> Any:
+    """``asyncio.run`` here, or in a helper thread when this thread already runs an event
+    loop (a caller inside async code, or a test after Playwright's sync API)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(asyncio.run, coro).result()
+
 def run(url: str, work: Path, cfg: LoadConfig) -> dict[str, Any]:
     """One load run on the database at ``url`` (migrated here); ``work`` holds the data dir and logs."""
     data_dir = work / "data"
@@ -448,7 +460,7 @@ def run(url: str, work: Path, cfg: LoadConfig) -> dict[str, Any]:
             time.sleep(0.1)
         calib, load_at_start = calibrate(), os.getloadavg()[0]
         server_cpu0, client_cpu0 = cpu_seconds(proc.pid), client_cpu()
-        rec, window = asyncio.run(run_labellers(base, labellers, exp_id, cfg))
+        rec, window = _run_async(run_labellers(base, labellers, exp_id, cfg))
         server_cpu, loadgen_cpu = cpu_seconds(proc.pid) - server_cpu0, client_cpu() - client_cpu0
         (work / "worker.stop").write_text("stop\n")
         inserter.wait(60)

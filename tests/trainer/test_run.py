@@ -50,12 +50,14 @@ def _config(demos_file, **kw):
     return RunConfig(**base)
 
 
+def stop_in_round_2(line: str) -> None:
+    """A run's log callback that interrupts it as round 2 starts (round 1 is complete)."""
+    if line.startswith("round 2:"):
+        raise KeyboardInterrupt
+
+
 def test_an_interrupted_run_resumes_from_its_last_round(demos_file, tmp_path):
     out = tmp_path / "run"
-
-    def stop_in_round_2(line: str) -> None:
-        if line.startswith("round 2:"):
-            raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         run(_config(demos_file), out, log=stop_in_round_2)
@@ -96,10 +98,6 @@ def test_labels_are_spread_over_rounds():
 def test_demo_pairs_are_added_each_round_without_counting_as_labels(demos_file, tmp_path):
     out = tmp_path / "demo-pairs"
 
-    def stop_in_round_2(line: str) -> None:
-        if line.startswith("round 2:"):
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
         run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out, log=stop_in_round_2)
     run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out)
@@ -123,10 +121,6 @@ def test_a_run_from_before_a_setting_existed_still_resumes(demos_file, tmp_path)
     import json
 
     out = tmp_path / "old"
-
-    def stop_in_round_2(line: str) -> None:
-        if line.startswith("round 2:"):
-            raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         run(_config(demos_file), out, log=stop_in_round_2)
