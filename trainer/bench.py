@@ -409,7 +409,8 @@ def run_grid(
             if (directory / STATE_FILE).exists():
                 log(f"restart {_describe(cell)}: its partial run cannot be resumed here")
             _clear_run_files(directory)
-        untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists() and not complete
+        # A cell that ran before without being timed: its total CPU time stays unknown.
+        untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists()
         cmd = _cell_command(settings, directory)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env.setdefault("MUJOCO_GL", "egl")
