@@ -88,6 +88,19 @@ METHOD_LABELS = {
     "bc_pref+rollback": "BC + preferences, learned-reward rollback",
     "bc_pref+widenorm": "BC + preferences, wider observation statistics",
 }
+# One colour per method in every figure (Okabe-Ito first, then two more).
+METHOD_COLORS = {
+    "bc_pref": "#0072B2",
+    "pref_only": "#D55E00",
+    "imitation": "#000000",
+    "true_reward": "#009E73",
+    "bc_pref+demo": "#CC79A7",
+    "bc_pref+anneal": "#E69F00",
+    "bc_pref+rollback": "#56B4E9",
+    "bc_pref+widenorm": "#8C564B",
+    "bc_pref+vwarm": "#7F7F7F",
+}
+BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
     "few": {"demo_episodes": 0, "n_demo_segments": 5, "demo_segment_len": 60},  # 5 windows of 60 steps
@@ -758,10 +771,10 @@ def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
                 if method == "bc_only":
                     bc = _mean(_f(r["normalized_return"]) for r in rows)
                     if bc is not None:
-                        refs.append(RefLine("BC only", bc, "#D55E00", "2 3"))
+                        refs.append(RefLine("BC only", bc, BC_COLOR, "2 3"))
                     continue
                 points, spread = _curve(rows, "env_steps")
-                series.append(Series(METHOD_LABELS.get(method, method), points, spread))
+                series.append(Series(METHOD_LABELS.get(method, method), points, spread, METHOD_COLORS.get(method)))
             write(
                 f"fig4_{regime}_{teacher}",
                 line_chart(
@@ -831,7 +844,8 @@ def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
                         spread.append(s["final_norm_std"] or 0.0)
             if pts:
                 order = np.argsort([p[0] for p in pts])
-                series.append(Series(METHOD_LABELS.get(method, method), [pts[i] for i in order], [spread[i] for i in order]))
+                series.append(Series(METHOD_LABELS.get(method, method), [pts[i] for i in order],
+                                     [spread[i] for i in order], METHOD_COLORS.get(method)))
         write(
             "labels_sweep",
             line_chart(series, title="Final normalised return against the number of labels", x_label="labels",
