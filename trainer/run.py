@@ -281,6 +281,17 @@ def anneal_learning_rate(model: Any, lr: float, total_steps: int) -> None:
     model.lr_schedule = lambda _progress: lr * max(0.0, 1.0 - model.num_timesteps / total)
 
 
+def append_csv(path: Path, fields: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
+    """Append ``rows`` to a CSV, writing the header first when the file is new; missing
+    keys are written empty."""
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields))
+        if new:
+            w.writeheader()
+        w.writerows({k: row.get(k, "") for k in fields} for row in rows)
+
+
 def normalized_return(mean: float, expert: float | None, random: float | None) -> float | str:
     """(R − R_random) / (R_expert − R_random): 0 is a random policy, 1 the demonstrator.
     Empty when the expert's return is unknown."""
@@ -375,23 +386,11 @@ class Run:
         tmp.replace(self.out / STATE_FILE)
 
     def _append_metrics(self, row: dict[str, Any]) -> None:
-        path = self.out / "metrics.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
-            if new:
-                w.writeheader()
-            w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+        append_csv(self.out / "metrics.csv", METRIC_FIELDS, [row])
 
     def _append_labels(self, rows: list[dict[str, Any]], name: str = "labels.csv") -> None:
-        path = self.out / name
-        new = not path.exists()
         fields = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            if new:
-                w.writeheader()
-            w.writerows(rows)
+        append_csv(self.out / name, fields, rows)
 
     def _load_labelled(self) -> "LabelledData":
         """Labelled segments and preferences saved by finished rounds."""
@@ -637,13 +636,12 @@ class Run:
         a, b = reward_model.predicted_returns(new), reward_model.predicted_returns(old)
         se = math.sqrt(float(np.var(a, ddof=1)) / len(a) + float(np.var(b, ddof=1)) / len(b))
         worse = float(np.mean(a)) < float(np.mean(b)) - 2.0 * se
-        path = self.out / "rollbacks.csv"
-        new_file = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.writer(f)
-            if new_file:
-                w.writerow(["round", "score_new", "score_old", "stderr", "rolled_back"])
-            w.writerow([r, float(np.mean(a)), float(np.mean(b)), se, int(worse)])
+        append_csv(
+            self.out / "rollbacks.csv",
+            ["round", "score_new", "score_old", "stderr", "rolled_back"],
+            [{"round": r, "score_new": float(np.mean(a)), "score_old": float(np.mean(b)), "stderr": se,
+              "rolled_back": int(worse)}],
+        )  # fmt: skip
         if not worse:
             return bundle
         steps = int(bundle.model.num_timesteps)
