@@ -75,6 +75,12 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+rollback": ("bc_pref", {"rollback": True}),
     # The policy's frozen observation statistics from the demos and 4,000 random-action states:
     "bc_pref+widenorm": ("bc_pref", {"norm_random_steps": 4000}),
+    # PPO stops an update's epochs once its KL to the policy it started from passes 0.03:
+    "bc_pref+kl": ("bc_pref", {"ppo_target_kl": 0.02}),
+    # The BC term on the demos never decays below 0.3 of its starting weight:
+    "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
+    # The true-reward ceiling with the same KL limit:
+    "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -87,6 +93,9 @@ METHOD_LABELS = {
     "bc_pref+vwarm": "BC + preferences, longer critic re-warm-up",
     "bc_pref+rollback": "BC + preferences, learned-reward rollback",
     "bc_pref+widenorm": "BC + preferences, wider observation statistics",
+    "bc_pref+kl": "BC + preferences, PPO KL limit",
+    "bc_pref+bcfloor": "BC + preferences, BC term kept",
+    "true_reward+kl": "PPO on true reward, KL limit",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -99,6 +108,9 @@ METHOD_COLORS = {
     "bc_pref+rollback": "#56B4E9",
     "bc_pref+widenorm": "#8C564B",
     "bc_pref+vwarm": "#7F7F7F",
+    "bc_pref+kl": "#6A3D9A",
+    "bc_pref+bcfloor": "#B15928",
+    "true_reward+kl": "#33A02C",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.

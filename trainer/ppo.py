@@ -173,6 +173,7 @@ class BCRegularizedPPO(PPO):
     value_warmup_timesteps: int = 0
     bc_coef: float = 0.0
     bc_decay_timesteps: int = 1
+    bc_floor: float = 0.0
     bc_steps: int = 10
     bc_batch_size: int = 1024
 
@@ -184,14 +185,21 @@ class BCRegularizedPPO(PPO):
         bc_actions: np.ndarray | None = None,
         bc_coef: float = 0.0,
         bc_decay_timesteps: int = 200_000,
+        bc_floor: float = 0.0,
         bc_steps: int = 10,
         bc_batch_size: int = 1024,
         bc_seed: int = 0,
     ) -> "BCRegularizedPPO":
-        """Set the warm-up and the BC term. ``bc_obs`` must already be normalised."""
+        """Set the warm-up and the BC term. ``bc_obs`` must already be normalised.
+
+        The BC weight falls linearly from ``bc_coef`` to ``bc_floor × bc_coef`` over
+        ``bc_decay_timesteps`` and stays there."""
+        if not 0.0 <= bc_floor <= 1.0:
+            raise ValueError(f"bc_floor must be between 0 and 1, not {bc_floor}")
         self.value_warmup_timesteps = int(value_warmup_timesteps)
         self.bc_coef = float(bc_coef)
         self.bc_decay_timesteps = max(1, int(bc_decay_timesteps))
+        self.bc_floor = float(bc_floor)
         self.bc_steps = int(bc_steps)
         self.bc_batch_size = int(bc_batch_size)
         self._bc_obs = None if bc_obs is None else torch.as_tensor(bc_obs, dtype=torch.float32)
@@ -222,7 +230,7 @@ class BCRegularizedPPO(PPO):
     def bc_weight(self) -> float:
         if self.bc_coef <= 0 or getattr(self, "_bc_obs", None) is None:
             return 0.0
-        return self.bc_coef * max(0.0, 1.0 - self.num_timesteps / self.bc_decay_timesteps)
+        return self.bc_coef * max(self.bc_floor, 1.0 - self.num_timesteps / self.bc_decay_timesteps)
 
     def train(self) -> None:
         if self.in_value_warmup():
@@ -448,6 +456,7 @@ def finetune(
     bc_actions: np.ndarray | None = None,
     bc_coef: float = 0.0,
     bc_decay_timesteps: int = 200_000,
+    bc_floor: float = 0.0,
     out_dir: str | Path | None = None,
 ) -> PolicyBundle:
     """Run PPO for ``total_timesteps`` on ``reward_model``'s normalised reward.
@@ -474,6 +483,7 @@ def finetune(
         bc_actions=bc_actions,
         bc_coef=bc_coef,
         bc_decay_timesteps=bc_decay_timesteps,
+        bc_floor=bc_floor,
         bc_seed=seed,
     )
     bundle.model.learn(total_timesteps=int(total_timesteps), reset_num_timesteps=False)

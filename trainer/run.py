@@ -50,13 +50,33 @@ METRIC_FIELDS = [
     "wall_time_s",
 ]
 STATE_FILE = "state.json"
+PPO_STATS_FILE = "ppo_stats.csv"
+PPO_STAT_FIELDS = [
+    "round",
+    "env_steps",
+    "approx_kl",
+    "clip_fraction",
+    "std",
+    "explained_variance",
+    "value_loss",
+    "learning_rate",
+    "bc_weight",
+    "bc_loss",
+]
 SELECTION_FILE = "selection.json"
 # Roll-outs that pick a run's policy by the learned reward use their own episode seeds.
 SELECT_SEED = 20_000
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
-LATER_SETTINGS: dict[str, Any] = {"demo_prefs": 0, "ppo_lr_anneal": False, "rollback": False, "norm_random_steps": 0}
+LATER_SETTINGS: dict[str, Any] = {
+    "demo_prefs": 0,
+    "ppo_lr_anneal": False,
+    "rollback": False,
+    "norm_random_steps": 0,
+    "ppo_target_kl": 0.0,
+    "bc_floor": 0.0,
+}
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
@@ -108,6 +128,12 @@ class RunConfig:
     ppo_lr_anneal: bool = False
     """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
     (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
+    ppo_target_kl: float = 0.0
+    """PPO stops an update's epochs early once the approximate KL between the old and new
+    policy passes 1.5 × this (SB3's ``target_kl``; 0: no limit)."""
+    bc_floor: float = 0.0
+    """The BC term's weight during PPO never decays below ``bc_floor × bc_coef`` (0: it
+    decays to nothing over ``bc_decay_fraction`` of the steps, as before)."""
     norm_random_steps: int = 0
     """Random-action training-env steps whose states join the demos' in the policy's frozen
     observation statistics (0: the demos alone). A handful of demo windows give a very
@@ -252,6 +278,7 @@ def ppo_round(
     bc_demos: Demos | None = None,
     bc_coef: float = 0.0,
     bc_decay_timesteps: int = 1,
+    bc_floor: float = 0.0,
     out_dir: str | Path | None = None,
 ) -> Any:
     """``steps`` more PPO steps of ``bundle`` on ``reward_model`` (None: the true reward)."""
@@ -268,6 +295,7 @@ def ppo_round(
         bc_actions=None if bc_demos is None else bc_demos.actions,
         bc_coef=bc_coef if bc_demos is not None else 0.0,
         bc_decay_timesteps=bc_decay_timesteps,
+        bc_floor=bc_floor,
         out_dir=out_dir,
     )
 
@@ -366,7 +394,7 @@ class Run:
 
     def _drop_rows_after(self, completed_round: int) -> None:
         """Forget metrics/labels a round wrote before it was interrupted (it reruns)."""
-        for name in ("metrics.csv", "labels.csv", "auto_labels.csv", "reward_fit.csv"):
+        for name in ("metrics.csv", "labels.csv", "auto_labels.csv", "reward_fit.csv", PPO_STATS_FILE):
             path = self.out / name
             if not path.exists():
                 continue
@@ -387,6 +415,14 @@ class Run:
 
     def _append_metrics(self, row: dict[str, Any]) -> None:
         append_csv(self.out / "metrics.csv", METRIC_FIELDS, [row])
+
+    def _append_ppo_stats(self, r: int, bundle: Any) -> None:
+        """The last PPO update's statistics of round ``r`` (SB3's logger keeps them until
+        its next dump): how far updates move the policy, and what it has become."""
+        logged = dict(bundle.model.logger.name_to_value)
+        row = {"round": r, "env_steps": int(bundle.model.num_timesteps)}
+        row.update({key: logged.get(f"train/{key}", "") for key in PPO_STAT_FIELDS[2:]})
+        append_csv(self.out / PPO_STATS_FILE, PPO_STAT_FIELDS, [row])
 
     def _append_labels(self, rows: list[dict[str, Any]], name: str = "labels.csv") -> None:
         fields = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
@@ -428,7 +464,9 @@ class Run:
 
         cfg = self.config
         n_steps = cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs)
-        return PPOConfig(n_envs=cfg.n_envs, n_steps=n_steps, learning_rate=cfg.ppo_lr)
+        return PPOConfig(
+            n_envs=cfg.n_envs, n_steps=n_steps, learning_rate=cfg.ppo_lr, target_kl=cfg.ppo_target_kl or None
+        )
 
     def _start(self, state: dict[str, Any] | None) -> tuple[Any, Any, Demos | None, dict[str, Any]]:
         """Round 0 (BC or a random policy, evaluated) or the state of the last finished round."""
@@ -597,8 +635,10 @@ class Run:
             bc_demos=bc_demos if cfg.method == "bc_pref" else None,
             bc_coef=cfg.bc_coef,
             bc_decay_timesteps=int(cfg.bc_decay_fraction * cfg.steps),
+            bc_floor=cfg.bc_floor,
             out_dir=ckpt,
         )
+        self._append_ppo_stats(r, bundle)
         if reward_model is not None:
             reward_model.save(ckpt / "reward_model")
         mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)

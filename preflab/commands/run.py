@@ -69,6 +69,14 @@ def register(app: typer.Typer) -> None:
             int, typer.Option("--ppo-n-steps", min=0, help="Steps per env per PPO update (0: 2048 / --n-envs).")
         ] = 0,
         ppo_lr: Annotated[float, typer.Option("--ppo-lr", min=0.0, help="PPO learning rate.")] = 3e-4,
+        target_kl: Annotated[
+            float,
+            typer.Option("--target-kl", min=0.0, help="Stop a PPO update's epochs once its KL passes 1.5x this (0: no limit)."),
+        ] = 0.0,
+        bc_floor: Annotated[
+            float,
+            typer.Option("--bc-floor", min=0.0, max=1.0, help="The BC term's weight never decays below this share of --bc-coef."),
+        ] = 0.0,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -108,6 +116,8 @@ def register(app: typer.Typer) -> None:
                 n_envs=n_envs,
                 ppo_n_steps=ppo_n_steps,
                 ppo_lr=ppo_lr,
+                ppo_target_kl=target_kl,
+                bc_floor=bc_floor,
             )
             config.check()
         except ValueError as exc:
