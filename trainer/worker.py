@@ -11,7 +11,9 @@ the last complete step when started again:
              the ensemble's disagreement once a reward model exists
 ``wait``     until ≥ ``labels_per_round`` new usable labels (or the timeout with at least
              ``min_labels``), topping the queue up from the current clips meanwhile
-``fit``      refit the reward ensemble on every usable label up to a frozen label id
+``fit``      refit the reward ensemble on every usable label up to a frozen label id, then
+             score policies 0..r by it on their saved segments → ``best_policy.json``
+             (the policy to ship: ``preflab policy export --best``)
 ``ppo``      PPO from policy r on the normalised learned reward → policy r+1, evaluate it
 
 Labels are read by id cursor: a poll is one indexed ``COUNT`` over ``label.id > cursor``.
@@ -48,6 +50,19 @@ log = logging.getLogger("preflab.worker")
 
 USABLE = ("left", "right", "equal")
 STAGES = ("bc", "publish", "wait", "fit", "ppo")
+BEST_POLICY_FILE = "best_policy.json"
+PICK_METHOD = "learned reward on round segments"
+
+
+def experiment_dir(data_dir: Path | str, experiment_id: int) -> Path:
+    """Where the worker keeps one experiment's state, policies, reward models and segments
+    (``<data>/experiments/<id>``); ``preflab policy export`` finds policies through it."""
+    return Path(data_dir).resolve() / "experiments" / str(experiment_id)
+
+
+def round_policy_dir(root: Path, r: int) -> Path:
+    """Round r's policy directory under an experiment directory (policy 0 is the BC clone)."""
+    return root / "policies" / f"round_{r:03d}"
 
 
 class WorkerLockedError(RuntimeError):
@@ -196,7 +211,7 @@ class ExperimentWorker:
             self.env_id = exp.env_id
             self.name = exp.name
             self.config = WorkerConfig.from_experiment(dict(exp.config or {}))
-        self.root = self.data_dir / "experiments" / str(experiment_id)
+        self.root = experiment_dir(self.data_dir, experiment_id)
         self.state_path = self.root / "state.json"
         self.stop_event = threading.Event()
         self.lost_lease = threading.Event()
@@ -211,7 +226,7 @@ class ExperimentWorker:
 
     # ------------------------------------------------------------------ paths
     def policy_dir(self, r: int) -> Path:
-        return self.root / "policies" / f"round_{r:03d}"
+        return round_policy_dir(self.root, r)
 
     def reward_dir(self, r: int) -> Path:
         return self.root / "reward" / f"round_{r:03d}"
@@ -767,7 +782,69 @@ class ExperimentWorker:
                     "usable_labels": float(n_prefs),
                 },
             )
+        self.pick_policy(r, reward_round=r)
         state.update(stage="ppo", label_cursor=upto)
+
+    def pick_policy(self, upto: int, *, reward_round: int) -> dict[str, Any]:
+        """Score policies 0..upto with round ``reward_round``'s reward model and record the
+        one it prefers in ``best_policy.json`` (and the ``learned_score`` / ``best_round``
+        metrics).
+
+        PPO on a learned reward can walk off after reaching expert level, so the last
+        policy is not always the one to ship, and the true reward is not available to
+        choose with. Each policy is scored by the mean predicted return of its own saved
+        round segments (the roll-outs its clips were cut from): no new roll-out, so this
+        costs a reward-model forward pass per round. The file is rewritten whole each time;
+        a crash before it is written just redoes the scoring on restart.
+        """
+        from trainer.reward_model import RewardModel
+
+        self.set_phase(f"round {reward_round}: scoring policies 0..{upto} by the learned reward")
+        model = RewardModel.load(self.reward_dir(reward_round))
+        scores: list[float | None] = []
+        n_segments: list[int] = []
+        for i in range(upto + 1):
+            segments = self.round_segments(i)
+            n_segments.append(len(segments))
+            # A round without segments (deleted by hand) cannot be scored; it is never picked.
+            scores.append(float(np.mean(model.predicted_returns(segments))) if segments else None)
+        scored = {i: v for i, v in enumerate(scores) if v is not None}
+        if not scored:
+            raise RuntimeError(f"no round segments under {self.root / 'segments'} to score the policies on")
+        best = max(scored, key=scored.__getitem__)
+        result = {
+            "round": best,
+            "scores": scores,
+            "reward_model_round": reward_round,
+            "method": PICK_METHOD,
+            "segments_per_round": n_segments,
+            "experiment_id": self.experiment_id,
+            "env_id": self.env_id,
+        }
+        atomic_write_json(self.root / BEST_POLICY_FILE, result)
+        for i, score in scored.items():
+            self.put_metrics(i, {"learned_score": score})
+        self.put_metrics(None, {"best_round": float(best)})
+        log.info(
+            "[%s] the round-%d reward model prefers policy %d (%s)",
+            self.name, reward_round, best, ", ".join("-" if v is None else f"{v:.2f}" for v in scores),
+        )  # fmt: skip
+        return result
+
+    def _pick_at_finish(self, r: int) -> None:
+        """The last policy (round r) is published but never followed by a fit: score it
+        with the newest reward model, so a finished run's pick covers every policy."""
+        if r < 1 or not self.reward_dir(r - 1).exists():
+            return
+        path = self.root / BEST_POLICY_FILE
+        if path.exists():
+            try:
+                done = json.loads(path.read_text())
+                if len(done.get("scores", [])) == r + 1 and done.get("reward_model_round") == r - 1:
+                    return
+            except (OSError, ValueError):
+                pass  # unreadable: write it again
+        self.pick_policy(r, reward_round=r - 1)
 
     def _refit_during_ppo(self, r: int, reward: Any, cursor: int) -> int:
         """Between PPO chunks: if enough labels landed, refit the reward PPO is using.
@@ -895,6 +972,7 @@ class ExperimentWorker:
         # The last policy's clips are still published (operators want to see it), but the
         # worker does not wait for labels it will never train on.
         if cfg.max_rounds and int(state.get("round", 0)) >= cfg.max_rounds and stage == "wait":
+            self._pick_at_finish(int(state["round"]))
             self.set_phase(f"finished: {cfg.max_rounds} rounds done")
             return False
         if stage == "bc":

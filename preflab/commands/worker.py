@@ -150,6 +150,12 @@ def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Expe
                     r, v = latest[name]
                     where = f" (round {r})" if r is not None else ""
                     typer.echo(f"  {name}: {v:.3f}{where}")
+            if "best_round" in latest:  # the worker's pick after its newest reward fit
+                best = int(latest["best_round"][1])
+                typer.echo(
+                    f"  best policy by learned reward: round {best} "
+                    f"(get it: preflab policy export --experiment {e.name} --out DIR)"
+                )
 
 
 def teach(

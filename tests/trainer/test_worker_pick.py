@@ -1,0 +1,228 @@
+"""The worker's policy pick and getting a policy out: a real worker (tiny budget, an oracle
+teacher labelling over HTTP through a real uvicorn, a SQLite file) trains 2 rounds; after
+each reward fit it scores every policy so far by the learned reward on that policy's saved
+segments (``best_policy.json``); ``preflab status`` names the pick, ``preflab policy
+export`` copies a round's policy out and ``preflab policy eval`` prints its true return."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+from typer.testing import CliRunner
+
+from app.db import Database
+from app.models import Experiment, Metric, WorkerState
+from app.settings import Settings, get_settings
+from tests.conftest import start_server
+from tests.e2e.test_worker_e2e import _setup, _teacher_thread
+
+runner = CliRunner()
+ROUNDS = 2
+
+
+@dataclass
+class Trained:
+    url: str
+    data_dir: Path
+    exp_id: int
+    root: Path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, tiny_demos) -> Trained:
+    """One worker run of ROUNDS rounds (policies 0..ROUNDS), shared by this module's tests."""
+    import torch
+
+    from trainer.worker import ExperimentWorker
+
+    torch.set_num_threads(1)
+    tmp = tmp_path_factory.mktemp("pick")
+    url, data_dir = f"sqlite:///{tmp / 'preflab.db'}", tmp / "data"
+    server = start_server(url, data_dir, tmp / "uvicorn.log")
+    exp_id, admin, teacher = _setup(url, data_dir, tiny_demos, max_rounds=ROUNDS)
+    _, stop, thread = _teacher_thread(server.url, exp_id, teacher, admin, data_dir)
+    db = Database(Settings(data_dir=data_dir), url=url)
+    try:
+        ExperimentWorker(db, exp_id, data_dir=data_dir, heartbeat_seconds=1.0).run(max_seconds=240)
+        with db.read_session() as s:
+            phase = s.get(WorkerState, exp_id).phase
+        assert phase.startswith("finished"), f"the worker did not finish its rounds: {phase}"
+    finally:
+        stop.set()
+        thread.join(10)
+        server.stop()
+        db.dispose()
+    return Trained(url, data_dir, exp_id, data_dir / "experiments" / str(exp_id))
+
+
+@pytest.fixture
+def cli(trained, monkeypatch):
+    """Run ``preflab ...`` in-process against the trained experiment's database and data dir."""
+    monkeypatch.setenv("PREFLAB_DATABASE_URL", trained.url)
+    monkeypatch.setenv("PREFLAB_DATA_DIR", str(trained.data_dir))
+    get_settings.cache_clear()
+
+    def preflab(*args: str):  # type: ignore[no-untyped-def]
+        from preflab.cli import app
+
+        return runner.invoke(app, list(args))
+
+    yield preflab
+    get_settings.cache_clear()
+
+
+def metrics(trained: Trained, name: str) -> dict[int | None, float]:
+    db = Database(Settings(), url=trained.url)
+    try:
+        with db.read_session() as s:
+            rows = s.execute(
+                select(Metric.round_index, Metric.value).where(
+                    Metric.experiment_id == trained.exp_id, Metric.name == name
+                )
+            ).all()
+    finally:
+        db.dispose()
+    return dict(rows)
+
+
+def clean_failure(result, code: int = 1) -> str:  # type: ignore[no-untyped-def]
+    """The command failed with a message and ``code``, not with a traceback."""
+    assert result.exit_code == code, result.output
+    assert isinstance(result.exception, SystemExit), f"crashed: {result.exception!r}\n{result.output}"
+    return " ".join(result.output.split())
+
+
+@pytest.mark.slow
+def test_worker_picks_the_policy_its_newest_reward_model_prefers(trained):
+    from trainer.reward_model import RewardModel
+    from trainer.types import Segment
+    from trainer.worker import ExperimentWorker
+
+    pick = json.loads((trained.root / "best_policy.json").read_text())
+    # Policies 0..ROUNDS all scored (the last one, never followed by a fit, by the newest model).
+    assert len(pick["scores"]) == ROUNDS + 1 and all(np.isfinite(pick["scores"]))
+    assert pick["reward_model_round"] == ROUNDS - 1
+    assert pick["method"] == "learned reward on round segments"
+    assert pick["round"] == int(np.argmax(pick["scores"]))
+    # The scores are that reward model's mean predicted return on each round's own segments.
+    model = RewardModel.load(trained.root / "reward" / f"round_{ROUNDS - 1:03d}")
+    for r, score in enumerate(pick["scores"]):
+        segs = [Segment.load(p) for p in sorted((trained.root / "segments" / f"round_{r:03d}").glob("*.npz"))]
+        assert len(segs) == pick["segments_per_round"][r] > 0
+        assert score == pytest.approx(float(np.mean(model.predicted_returns(segs))), rel=1e-5)
+    # The dashboard and API see the same numbers.
+    assert metrics(trained, "learned_score") == pytest.approx({r: v for r, v in enumerate(pick["scores"])})
+    assert metrics(trained, "best_round") == {None: float(pick["round"])}
+
+    # Lost (a crash before it was written): a restarted worker writes it again, the same.
+    (trained.root / "best_policy.json").unlink()
+    db = Database(Settings(data_dir=trained.data_dir), url=trained.url)
+    try:
+        ExperimentWorker(db, trained.exp_id, data_dir=trained.data_dir, heartbeat_seconds=1.0).run(max_seconds=60)
+    finally:
+        db.dispose()
+    assert json.loads((trained.root / "best_policy.json").read_text()) == pick
+
+
+@pytest.mark.slow
+def test_status_names_the_pick(trained, cli):
+    best = json.loads((trained.root / "best_policy.json").read_text())["round"]
+    result = cli("status", "-e", "hop")
+    assert result.exit_code == 0, result.output
+    assert f"best policy by learned reward: round {best}" in result.output
+
+
+@pytest.mark.slow
+def test_export_the_best_policy_then_evaluate_it(trained, cli, tmp_path):
+    from trainer.ppo import load_bundle
+    from trainer.run import evaluate_bundle
+
+    best = json.loads((trained.root / "best_policy.json").read_text())["round"]
+    out = tmp_path / "shipped"
+    result = cli("policy", "export", "--experiment", "hop", "--out", str(out))
+    assert result.exit_code == 0, result.output
+    assert f"exported round {best} of 'hop'" in result.output
+    source = trained.root / "policies" / f"round_{best:03d}"
+    assert sorted(p.name for p in out.iterdir()) == ["policy.json", "policy.zip", "ppo_config.json", "vecnormalize.pkl"]
+    assert (out / "policy.zip").read_bytes() == (source / "policy.zip").read_bytes()
+    info = json.loads((out / "policy.json").read_text())
+    assert info["experiment"] == "hop" and info["env_id"] == "Hopper-v5" and info["round"] == best
+    assert "learned reward on round segments" in info["chosen_by"]
+    assert info["env_steps"] == int(metrics(trained, "env_steps")[best])
+
+    result = cli("policy", "eval", "--dir", str(out), "--episodes", "2")
+    assert result.exit_code == 0, result.output
+    m = re.search(r"true return over 2 episodes of Hopper-v5 \(round (\d+) of 'hop'\): (-?[\d.]+) ± ([\d.]+)", result.output)
+    assert m, result.output
+    # The printed number is the exported policy's true return (same seeds, deterministic).
+    bundle = load_bundle(source, "Hopper-v5", seed=0)
+    mean, std = evaluate_bundle(bundle, "Hopper-v5", 2, seed=0)
+    bundle.close()
+    assert int(m[1]) == best and float(m[2]) == pytest.approx(mean, abs=0.06) and float(m[3]) == pytest.approx(std, abs=0.06)
+
+    # --last and --round N pick those rounds.
+    last = cli("policy", "export", "-e", "hop", "--out", str(tmp_path / "last"), "--last")
+    assert last.exit_code == 0, last.output
+    info = json.loads((tmp_path / "last" / "policy.json").read_text())
+    assert info["round"] == ROUNDS and info["env_steps"] == int(metrics(trained, "env_steps")[ROUNDS]) > 0
+    bc = cli("policy", "export", "-e", str(trained.exp_id), "--out", str(tmp_path / "bc"), "--round", "0")
+    assert bc.exit_code == 0, bc.output
+    info = json.loads((tmp_path / "bc" / "policy.json").read_text())
+    assert info["round"] == 0 and info["env_steps"] == 0
+    load_bundle(tmp_path / "bc", "Hopper-v5", seed=0).close()
+
+
+@pytest.mark.slow
+def test_export_without_a_pick_falls_back_to_the_last_round(trained, cli, tmp_path):
+    pick = trained.root / "best_policy.json"
+    aside = tmp_path / "best_policy.json"
+    shutil.copy2(pick, aside)
+    pick.unlink()
+    try:
+        result = cli("policy", "export", "-e", "hop", "--out", str(tmp_path / "out"))
+    finally:
+        shutil.copy2(aside, pick)
+    assert result.exit_code == 0, result.output
+    assert "No learned-reward pick yet" in result.output and f"last trained round, {ROUNDS}" in result.output
+    info = json.loads((tmp_path / "out" / "policy.json").read_text())
+    assert info["round"] == ROUNDS and "no learned-reward pick yet" in info["chosen_by"]
+
+
+@pytest.mark.slow
+def test_bad_input_says_what_to_do_and_writes_nothing(trained, cli, tmp_path):
+    out = tmp_path / "out"
+    text = clean_failure(cli("policy", "export", "-e", "nope", "--out", str(out)))
+    assert "No experiment 'nope'" in text and "hop" in text
+    text = clean_failure(cli("policy", "export", "-e", "hop", "--out", str(out), "--round", "7"))
+    assert f"Round 7 of 'hop' has no policy yet; trained rounds: 0..{ROUNDS}" in text
+    assert not out.exists()
+
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    text = clean_failure(cli("policy", "export", "-e", "hop", "--out", str(out)))
+    assert "exists and is not an empty directory" in text
+    assert [p.name for p in out.iterdir()] == ["notes.txt"] and (out / "notes.txt").read_text() == "mine"
+
+    text = clean_failure(cli("policy", "export", "-e", "hop", "--out", str(tmp_path / "x"), "--best", "--last"), 2)
+    assert "at most one of --round N, --best, --last" in text and not (tmp_path / "x").exists()
+
+    # An experiment whose worker has not cloned policy 0 yet.
+    db = Database(Settings(), url=trained.url)
+    with db.session() as s:
+        s.add(Experiment(name="fresh", env_id="Hopper-v5", description="", config={}))
+    db.dispose()
+    text = clean_failure(cli("policy", "export", "-e", "fresh", "--out", str(tmp_path / "y")))
+    assert "'fresh' has no trained policy yet" in text and "preflab worker --experiment fresh" in text
+    assert not (tmp_path / "y").exists()
+
+    text = clean_failure(cli("policy", "eval", "--dir", str(out)))
+    assert "is not an exported policy" in text and "preflab policy export" in text
+    text = clean_failure(cli("policy", "eval", "--dir", str(tmp_path / "missing")))
+    assert "is not an exported policy" in text
