@@ -79,6 +79,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+kl": ("bc_pref", {"ppo_target_kl": 0.02}),
     # The BC term on the demos never decays below 0.3 of its starting weight:
     "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
+    # After the env would have ended the episode, PPO sees a fixed low reward (−3 in the
+    # learned reward's normalised units), as the true reward pays 0 there:
+    "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
     # The true-reward ceiling with the same KL limit:
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
 }
@@ -95,6 +98,7 @@ METHOD_LABELS = {
     "bc_pref+widenorm": "BC + preferences, wider observation statistics",
     "bc_pref+kl": "BC + preferences, PPO KL limit",
     "bc_pref+bcfloor": "BC + preferences, BC term kept",
+    "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
@@ -110,6 +114,7 @@ METHOD_COLORS = {
     "bc_pref+vwarm": "#7F7F7F",
     "bc_pref+kl": "#6A3D9A",
     "bc_pref+bcfloor": "#B15928",
+    "bc_pref+fall": "#1F78B4",
     "true_reward+kl": "#33A02C",
 }
 BC_COLOR = "#B22222"

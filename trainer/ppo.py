@@ -71,6 +71,13 @@ class PPOConfig:
     log_std_init: float = 0.0
     """SB3's default, for a policy that starts random; BC overwrites it (``BCConfig.log_std``)."""
     horizon: int = TRAINING_HORIZON
+    fallen_reward: float | None = None
+    """The reward PPO sees on every step after the env would have terminated (the training
+    env runs on: ``trainer.envs.IgnoreTermination``), in the learned reward's normalised
+    units; None: the learned reward of those steps as it is. The true reward already pays
+    0 there; a reward model, being a function of one step, cannot know the episode ended
+    and keeps paying a hopper that tipped over the limits and recovered. Has no effect on
+    the true-reward baseline."""
 
     def policy_kwargs(self) -> dict[str, Any]:
         return {
@@ -104,9 +111,12 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     and still recorded the same way.
     """
 
-    def __init__(self, venv: VecEnv, reward_fn: RewardFn | None, history: int = 100) -> None:
+    def __init__(
+        self, venv: VecEnv, reward_fn: RewardFn | None, history: int = 100, fallen_reward: float | None = None
+    ) -> None:
         super().__init__(venv)
         self.reward_fn = reward_fn
+        self.fallen_reward = fallen_reward
         self.true_episode_returns: deque[float] = deque(maxlen=history)
         self._true_running = np.zeros(self.num_envs)
         self._last_obs: np.ndarray | None = None
@@ -137,6 +147,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             if isinstance(self.action_space, spaces.Box):
                 actions = np.clip(actions, self.action_space.low, self.action_space.high)
             rewards = np.asarray(self.reward_fn(self._last_obs, actions), dtype=np.float32).reshape(self.num_envs)
+            if self.fallen_reward is not None:
+                ended = np.array([bool(info.get("env_terminated")) for info in infos])
+                rewards[ended] = self.fallen_reward
         self._true_running += true_rewards
         for i, info in enumerate(infos):
             info["true_reward"] = float(true_rewards[i])
@@ -350,12 +363,13 @@ class PolicyBundle:
 
 
 class _DropStepInfo(gym.Wrapper):
-    """Empties the per-step info dict: SB3 deep-copies every info on every step, and the
-    MuJoCo envs' reward-term entries cost ~10 % of PPO's CPU time that way."""
+    """Empties the per-step info dict but for ``env_terminated``: SB3 deep-copies every info
+    on every step, and the MuJoCo envs' reward-term entries cost ~10 % of PPO's CPU time
+    that way."""
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, _ = self.env.step(action)
-        return obs, reward, terminated, truncated, {}
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, ({"env_terminated": True} if info.get("env_terminated") else {})
 
 
 def make_vec_env(
@@ -365,6 +379,7 @@ def make_vec_env(
     seed: int,
     reward_fn: RewardFn | None = None,
     horizon: int = TRAINING_HORIZON,
+    fallen_reward: float | None = None,
 ) -> LearnedRewardVecEnv:
     """``n_envs`` fixed-horizon training envs (Monitor records true episodes) + reward wrapper."""
 
@@ -373,7 +388,7 @@ def make_vec_env(
 
     venv = DummyVecEnv([factory(i) for i in range(n_envs)])
     venv.seed(seed)
-    return LearnedRewardVecEnv(venv, reward_fn)
+    return LearnedRewardVecEnv(venv, reward_fn, fallen_reward=fallen_reward)
 
 
 def new_bundle(
@@ -388,7 +403,14 @@ def new_bundle(
     """A fresh PPO (random actor). With ``obs_mean``/``obs_var`` the normaliser is fixed
     to them (``training=False``: BC's statistics); without, it tracks running stats."""
     config = config or PPOConfig()
-    venv = make_vec_env(env_id, n_envs=config.n_envs, seed=seed, reward_fn=reward_fn, horizon=config.horizon)
+    venv = make_vec_env(
+        env_id,
+        n_envs=config.n_envs,
+        seed=seed,
+        reward_fn=reward_fn,
+        horizon=config.horizon,
+        fallen_reward=config.fallen_reward,
+    )
     frozen = obs_mean is not None
     vecnorm = VecNormalize(venv, training=not frozen, norm_obs=True, norm_reward=False)
     if frozen:
@@ -427,7 +449,14 @@ def load_bundle(
             config = PPOConfig(**raw)
         else:
             config = PPOConfig()
-    venv = make_vec_env(env_id, n_envs=config.n_envs, seed=seed, reward_fn=reward_fn, horizon=config.horizon)
+    venv = make_vec_env(
+        env_id,
+        n_envs=config.n_envs,
+        seed=seed,
+        reward_fn=reward_fn,
+        horizon=config.horizon,
+        fallen_reward=config.fallen_reward,
+    )
     vecnorm = VecNormalize.load(str(norm_path), venv)
     vecnorm.norm_reward = False
     model = BCRegularizedPPO.load(zip_path, env=vecnorm, device="cpu", **config.ppo_kwargs())

@@ -76,6 +76,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "norm_random_steps": 0,
     "ppo_target_kl": 0.0,
     "bc_floor": 0.0,
+    "fallen_learned_reward": None,
 }
 
 
@@ -134,6 +135,10 @@ class RunConfig:
     bc_floor: float = 0.0
     """The BC term's weight during PPO never decays below ``bc_floor × bc_coef`` (0: it
     decays to nothing over ``bc_decay_fraction`` of the steps, as before)."""
+    fallen_learned_reward: float | None = None
+    """PPO's reward on the steps after the training env would have terminated, in the
+    learned reward's normalised units (None: the learned reward as it is); see
+    ``trainer.ppo.PPOConfig.fallen_reward``."""
     norm_random_steps: int = 0
     """Random-action training-env steps whose states join the demos' in the policy's frozen
     observation statistics (0: the demos alone). A handful of demo windows give a very
@@ -465,7 +470,11 @@ class Run:
         cfg = self.config
         n_steps = cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs)
         return PPOConfig(
-            n_envs=cfg.n_envs, n_steps=n_steps, learning_rate=cfg.ppo_lr, target_kl=cfg.ppo_target_kl or None
+            n_envs=cfg.n_envs,
+            n_steps=n_steps,
+            learning_rate=cfg.ppo_lr,
+            target_kl=cfg.ppo_target_kl or None,
+            fallen_reward=cfg.fallen_learned_reward,
         )
 
     def _start(self, state: dict[str, Any] | None) -> tuple[Any, Any, Demos | None, dict[str, Any]]:

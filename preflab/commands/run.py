@@ -77,6 +77,13 @@ def register(app: typer.Typer) -> None:
             float,
             typer.Option("--bc-floor", min=0.0, max=1.0, help="The BC term's weight never decays below this share of --bc-coef."),
         ] = 0.0,
+        fallen_reward: Annotated[
+            Optional[float],
+            typer.Option(
+                "--fallen-reward",
+                help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode (default: the learned reward as it is).",
+            ),
+        ] = None,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -118,6 +125,7 @@ def register(app: typer.Typer) -> None:
                 ppo_lr=ppo_lr,
                 ppo_target_kl=target_kl,
                 bc_floor=bc_floor,
+                fallen_learned_reward=fallen_reward,
             )
             config.check()
         except ValueError as exc:

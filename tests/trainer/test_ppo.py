@@ -10,6 +10,7 @@ from trainer.ppo import (
     PPOConfig,
     actor_parameters,
     finetune,
+    make_vec_env,
     mean_actions,
     new_bundle,
     value_parameters,
@@ -59,6 +60,35 @@ def test_wrapper_scores_the_observation_the_action_was_taken_in():
     venv.step(np.zeros((1, 3), dtype=np.float32))
     np.testing.assert_array_equal(seen[0], first)
     np.testing.assert_array_equal(seen[1], second)
+
+
+def test_fallen_reward_replaces_the_learned_reward_once_the_env_would_have_ended():
+    """A hopper driven by full-torque actions tips over within ~100 steps; from that step
+    on (the true env would have ended the episode there) PPO sees the fallen reward, not
+    the reward model's, and the true reward of those steps is 0."""
+
+    def always_five(obs, actions):
+        return np.full(len(obs), 5.0)
+
+    runs = {}
+    for fallen in (None, -3.0):
+        venv = make_vec_env("Hopper-v5", n_envs=1, seed=3, reward_fn=always_five, horizon=200, fallen_reward=fallen)
+        venv.reset()
+        seen, true = [], []
+        for _ in range(200):
+            _, rewards, _, infos = venv.step(np.ones((1, 3), dtype=np.float32))
+            seen.append(float(rewards[0]))
+            true.append(infos[0]["true_reward"])
+        runs[fallen] = (np.array(seen), np.array(true))
+        venv.close()
+    seen, true = runs[-3.0]
+    first = int(np.argmax(seen == -3.0))
+    assert 0 < first < 200, "the hopper should fall within the 200 steps"
+    assert (seen[:first] == 5.0).all() and (seen[first:] == -3.0).all()
+    assert (true[first:] == 0.0).all() and (true[:first] != 0.0).all()
+    # Without a fallen reward the learned reward is paid throughout (the same episode).
+    assert (runs[None][0] == 5.0).all()
+    np.testing.assert_array_equal(runs[None][1], true)
 
 
 @pytest.fixture(scope="module")
