@@ -7,6 +7,8 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from preflab.commands._common import parse_key_values
+
 bench_app = typer.Typer(help="Benchmarks: the paper's comparison grid and its report.", no_args_is_help=True)
 
 DEFAULT_OUT = Path("benchmarks/results/paper")
@@ -28,29 +30,23 @@ def _split(value: Optional[str], cast: Any = str) -> tuple[Any, ...] | None:
 
 
 def _parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set`` items as RunConfig overrides, each VALUE cast to its field's type."""
     from dataclasses import fields
 
     from trainer.run import RunConfig
 
-    types = {f.name: f.type for f in fields(RunConfig)}
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in types:
-            known = ", ".join(sorted(types))
-            raise typer.BadParameter(f"{item!r}: expected KEY=VALUE with KEY one of {known}", param_hint="--set")
-        kind = str(types[key])
+    types = {f.name: str(f.type) for f in fields(RunConfig)}
+
+    def typed(key: str, raw: str) -> Any:
+        kind = types[key]
         try:
             if "int" in kind and "float" not in kind:
-                out[key] = int(raw)
-            elif "float" in kind:
-                out[key] = float(raw)
-            else:
-                out[key] = raw
+                return int(raw)
+            return float(raw) if "float" in kind else raw
         except ValueError:
-            raise typer.BadParameter(f"{item!r}: {raw!r} is not a valid {kind}", param_hint="--set") from None
-    return out
+            raise ValueError(f"{raw!r} is not a valid {kind}") from None
+
+    return parse_key_values(items, "--set", keys=types, value=typed, dashes=True)
 
 
 @bench_app.command("paper")

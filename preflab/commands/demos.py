@@ -69,7 +69,8 @@ def collect(
 ) -> None:
     """Roll out an expert and save its demonstrations (raw obs, true rewards)."""
     _check_out(out)
-    from trainer.demos import collect_demos, read_expert_meta
+    from trainer.demos import collect_demos
+    from trainer.experts import read_expert_meta
 
     try:
         read_expert_meta(expert)

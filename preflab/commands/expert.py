@@ -1,18 +1,20 @@
 """``preflab expert``: train an expert (PPO, SAC or TD3) on an env's true reward and evaluate it.
 
-The expert exists to produce demonstrations for behavioural cloning; see
-``trainer.demos``. Heavy imports (torch, SB3, MuJoCo) happen inside the commands.
+The expert exists to produce demonstrations for behavioural cloning: ``trainer.experts``
+trains it, ``trainer.demos`` collects them. Heavy imports (torch, SB3, MuJoCo) happen
+inside the commands.
 """
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
+
+from preflab.commands._common import parse_key_values
 
 expert_app = typer.Typer(help="Train and evaluate the experts (PPO, SAC, TD3) that demonstrations come from.", no_args_is_help=True)
 
@@ -28,20 +30,6 @@ def _check_env_id(env_id: str) -> None:
         near = sorted(k for k in gym.registry if k.split("-")[0].lower() == env_id.split("-")[0].lower())
         hint = f" Did you mean {', '.join(near)}?" if near else " Use a gymnasium id such as Hopper-v5."
         raise typer.BadParameter(f"unknown gymnasium env id {env_id!r}.{hint}", param_hint="--env")
-
-
-def _parse_params(items: list[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs; each value is read as JSON (numbers, lists, objects), else a string."""
-    params: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(f"{item!r} is not KEY=VALUE (e.g. learning_starts=1000)", param_hint="--param")
-        try:
-            params[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            params[key.strip()] = value
-    return params
 
 
 @expert_app.command("train")
@@ -89,7 +77,7 @@ def train(
     SIGTERM or Ctrl-C writes a checkpoint and exits (code 130); continue with --resume.
     """
     _check_env_id(env)
-    from trainer.demos import ALGOS, check_algo, latest_checkpoint, train_expert
+    from trainer.experts import ALGOS, check_algo, latest_checkpoint, train_expert
 
     if algo is not None:
         try:
@@ -98,7 +86,7 @@ def train(
             raise typer.BadParameter(f"unknown algorithm {algo!r}; use one of {', '.join(ALGOS)}", param_hint="--algo") from None
     if final_model is not None and final_model not in ("best", "last"):
         raise typer.BadParameter(f"{final_model!r}: use best or last", param_hint="--final-model")
-    hyperparams = _parse_params(param)
+    hyperparams = parse_key_values(param, "--param", example="learning_starts=1000")  # unknown keys: check_settings
     ckpt_dir = checkpoints if checkpoints is not None else out / "checkpoints"
     latest = latest_checkpoint(ckpt_dir)
     if resume and latest is None:
@@ -166,7 +154,7 @@ def evaluate(
     """Run the expert and print its true return (mean ± std)."""
     import numpy as np
 
-    from trainer.demos import evaluate_expert, read_expert_meta
+    from trainer.experts import evaluate_expert, read_expert_meta
 
     try:
         meta = read_expert_meta(expert)

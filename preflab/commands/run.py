@@ -8,18 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-
-def _parse_params(items: list[str]) -> dict[str, float]:
-    params: dict[str, float] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise typer.BadParameter(f"{item!r} is not KEY=VALUE (e.g. eps_mistake=0.2)", param_hint="--teacher-param")
-        try:
-            params[key.strip()] = float(value)
-        except ValueError:
-            raise typer.BadParameter(f"{item!r}: {value!r} is not a number", param_hint="--teacher-param") from None
-    return params
+from preflab.commands._common import number, parse_key_values
 
 
 def register(app: typer.Typer) -> None:
@@ -96,7 +85,7 @@ def register(app: typer.Typer) -> None:
         from trainer.teachers import make_teacher
         from trainer.types import DemoFormatError
 
-        params = _parse_params(teacher_param)
+        params = parse_key_values(teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True)
         try:
             make_teacher(teacher, **params)
             config = RunConfig(

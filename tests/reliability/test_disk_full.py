@@ -222,7 +222,7 @@ def test_a_full_disk_while_checkpointing_an_expert_keeps_the_previous_checkpoint
     (space back) continues from it to the total."""
     from stable_baselines3 import PPO
 
-    from trainer.demos import latest_checkpoint, train_expert
+    from trainer.experts import latest_checkpoint, train_expert
 
     tiny = {"n_steps": 256, "batch_size": 128, "n_epochs": 1, "policy_kwargs": {"net_arch": [16, 16]}}
     ckpt = tmp_path / "ckpt"

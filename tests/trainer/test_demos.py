@@ -18,18 +18,8 @@ import torch
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.demos import (
-    bundled_demos_path,
-    bundled_expert_dir,
-    collect_demos,
-    evaluate_expert,
-    import_imitation,
-    import_minari,
-    latest_checkpoint,
-    load_expert,
-    slice_demos,
-    train_expert,
-)
+from trainer.demos import bundled_demos_path, collect_demos, import_imitation, import_minari, slice_demos
+from trainer.experts import bundled_expert_dir, evaluate_expert, latest_checkpoint, load_expert, train_expert
 from trainer.types import DemoFormatError, Demos
 
 torch.set_num_threads(1)
@@ -122,7 +112,7 @@ def test_sigterm_leaves_a_checkpoint_to_resume_from(tmp_path: Path) -> None:
     """A killed training run (``kill``, a container stop) must not lose its progress."""
     ckpt = tmp_path / "ckpt"
     code = (
-        "from trainer.demos import train_expert\n"
+        "from trainer.experts import train_expert\n"
         f"train_expert('Hopper-v5', {str(tmp_path / 'out')!r}, 10_000_000, seed=0, checkpoint_dir={str(ckpt)!r},"
         f" checkpoint_every=10_000_000, hyperparams={TINY_PPO!r}, log=lambda s: print(s, flush=True))\n"
     )

@@ -21,10 +21,10 @@ from stable_baselines3.common.save_util import load_from_pkl
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.demos import (
+from trainer.demos import collect_demos
+from trainer.experts import (
     IdentityObsNormalizer,
     bundled_expert_dir,
-    collect_demos,
     evaluate_expert,
     latest_checkpoint,
     load_expert,
@@ -176,7 +176,7 @@ def test_td3_expert_trains_and_loads(tmp_path: Path) -> None:
 
 
 def test_default_algorithm_and_settings_per_env() -> None:
-    from trainer.demos import default_algo, default_hyperparams
+    from trainer.experts import default_algo, default_hyperparams
 
     assert default_algo("Hopper-v5") == "ppo" and default_algo("Humanoid-v5") == "sac"
     sac = default_hyperparams("Humanoid-v5")
