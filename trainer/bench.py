@@ -77,6 +77,11 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+widenorm": ("bc_pref", {"norm_random_steps": 4000}),
     # PPO stops an update's epochs once its KL to the policy it started from passes 0.03:
     "bc_pref+kl": ("bc_pref", {"ppo_target_kl": 0.02}),
+    # A looser KL limit (stop an update's epochs past 0.15): the 0.02 limit stopped learning,
+    # while without one single updates reached KL 0.5-5:
+    "bc_pref+kl0.1": ("bc_pref", {"ppo_target_kl": 0.1}),
+    # A third of PPO's learning rate (1e-4):
+    "bc_pref+lowlr": ("bc_pref", {"ppo_lr": 1e-4}),
     # The BC term on the demos never decays below 0.3 of its starting weight:
     "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
     # After the env would have ended the episode, PPO sees a fixed low reward (−3 in the
@@ -98,6 +103,8 @@ METHOD_LABELS = {
     "bc_pref+widenorm": "BC + preferences, wider observation statistics",
     "bc_pref+kl": "BC + preferences, PPO KL limit",
     "bc_pref+bcfloor": "BC + preferences, BC term kept",
+    "bc_pref+kl0.1": "BC + preferences, PPO KL limit 0.1",
+    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4",
     "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
 }
@@ -114,6 +121,8 @@ METHOD_COLORS = {
     "bc_pref+vwarm": "#7F7F7F",
     "bc_pref+kl": "#6A3D9A",
     "bc_pref+bcfloor": "#B15928",
+    "bc_pref+kl0.1": "#CAB2D6",
+    "bc_pref+lowlr": "#FB9A99",
     "bc_pref+fall": "#1F78B4",
     "true_reward+kl": "#33A02C",
 }

@@ -124,8 +124,8 @@ class RunConfig:
     """Critic-only steps at the start of later rounds (the reward was refitted)."""
     n_envs: int = 8
     ppo_n_steps: int = 0
-    ppo_lr: float = 3e-4
     """Steps per env per PPO update (0: 2048 / n_envs)."""
+    ppo_lr: float = 3e-4
     ppo_lr_anneal: bool = False
     """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
     (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
