@@ -43,6 +43,7 @@ import numpy as np
 from trainer.run import (
     EVAL_SEED,
     METRIC_FIELDS,
+    PPO_STATS_FILE,
     SELECTION_FILE,
     STATE_FILE,
     RunConfig,
@@ -1054,6 +1055,8 @@ def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's co
         lines += [f"![{caption}]({rel}/{file})", "", f"*{caption}*", ""]
     lines += ["## Where the return fell, and what the reward model said", ""]
     lines += diagnostics(data) + [""]
+    lines += ["## How far PPO moves the policy per update", ""]
+    lines += ppo_update_table(data) + [""]
     lines += ["## Per round (mean over finished seeds)", ""]
     lines.append(_round_table(data))
     missing = [c for c, ok in data.complete.items() if not ok]
@@ -1084,8 +1087,9 @@ def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
         for prev, cur in zip(rows, rows[1:]):
             a, b = _f(prev["normalized_return"]), _f(cur["normalized_return"])
             if a is not None and b is not None and a - b > drop:
+                kl = _ppo_stats(data, cur).get(int(cur["round"]), {}).get("approx_kl")
                 falls.append([METHOD_LABELS.get(key[0], key[0]), key[1], key[2], key[3], key[4], cur["round"], a, b,
-                              _f(cur.get("return_corr")), _f(cur.get("reward_val_acc"))])  # fmt: skip
+                              _f(cur.get("return_corr")), _f(cur.get("reward_val_acc")), _f(kl)])  # fmt: skip
     if not falls:
         return [f"No finished preference run lost more than {drop} of normalised return from one round to the next."]
     corr = [f[8] for f in falls if f[8] is not None]
@@ -1093,9 +1097,10 @@ def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
     lines = [
         f"Rounds in which the normalised return fell by more than {drop} (corr: the learned reward's Pearson "
         "correlation with the true return on the segments the round was labelled on, i.e. the policy before the "
-        "fall; val acc: the reward model's held-out accuracy after the round's fit).",
+        "fall; val acc: the reward model's held-out accuracy after the round's fit; KL: the approximate KL "
+        "divergence of the round's last PPO update, where recorded).",
         "",
-        _table(["method", "demos", "teacher", "labels", "seed", "round", "before", "after", "corr", "val acc"], falls),
+        _table(["method", "demos", "teacher", "labels", "seed", "round", "before", "after", "corr", "val acc", "KL"], falls),
         "",
     ]
     if corr:
@@ -1107,6 +1112,59 @@ def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
                                  "most falls came with a reward model that ranked the policy's segments poorly.")
         )  # fmt: skip
     return lines
+
+
+def _ppo_stats(data: GridData, row: dict[str, Any]) -> dict[int, dict[str, str]]:
+    """Round → the last PPO update's statistics (``ppo_stats.csv``; runs made before it
+    was recorded have none)."""
+    directory = data.cells.get(
+        Cell(row["env_id"], row["method"], row["regime"], row["teacher"], int(row["label_budget"]), int(row["seed"]))
+    )
+    if directory is None:
+        return {}
+    return {int(r["round"]): r for r in _read_csv(directory / PPO_STATS_FILE)}
+
+
+def ppo_update_table(data: GridData) -> list[str]:
+    """Per method: how large the PPO updates were (``ppo_stats.csv`` of finished cells).
+
+    SB3's approximate KL and clip fraction of each round's last update; healthy PPO runs
+    keep the KL near 0.01-0.02 and clip 10-20 % of samples."""
+    groups: dict[tuple, list[dict[int, dict[str, str]]]] = defaultdict(list)
+    for cell, directory in data.cells.items():
+        if data.complete.get(cell) and (directory / PPO_STATS_FILE).exists():
+            stats = {int(r["round"]): r for r in _read_csv(directory / PPO_STATS_FILE)}
+            groups[(cell.method, cell.regime, cell.teacher, cell.labels)].append(stats)
+    if not groups:
+        return ["No finished cell recorded PPO statistics (`ppo_stats.csv`, recorded since 2026-12-13)."]
+    order = {m: i for i, m in enumerate(data.spec.methods)}
+    rows = []
+    for key in sorted(groups, key=lambda k: (order.get(k[0], 99), str(k))):
+        runs = groups[key]
+
+        def per_run(name: str, how: Callable[[list[float]], float]) -> float | None:
+            values = []
+            for stats in runs:
+                xs = [v for v in (_f(r.get(name)) for r in stats.values()) if v is not None]
+                if xs:
+                    values.append(how(xs))
+            return _mean(values)
+
+        final_std = _mean(_f(stats[max(stats)].get("std")) for stats in runs if stats)
+        rows.append([
+            METHOD_LABELS.get(key[0], key[0]), key[1], key[2], key[3] or "–", len(runs),
+            per_run("approx_kl", lambda xs: float(np.median(xs))), per_run("approx_kl", max),
+            per_run("clip_fraction", lambda xs: float(np.mean(xs))), final_std,
+        ])  # fmt: skip
+    return [
+        "SB3's statistics of each round's last PPO update (`ppo_stats.csv`): approximate KL divergence between the "
+        "policy that collected the roll-out and the updated one (median and maximum over rounds, mean over seeds), "
+        "the share of samples whose probability ratio was clipped, and the action noise (std) after the last round. "
+        "Healthy PPO runs keep the KL near 0.01-0.02 and clip 10-20 % of samples.",
+        "",
+        _table(["method", "demos", "teacher", "labels", "seeds", "median KL", "max KL", "clip fraction", "final std"],
+               rows),  # fmt: skip
+    ]
 
 
 def _round_table(data: GridData) -> str:

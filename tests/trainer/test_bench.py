@@ -81,6 +81,12 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     for link in re.findall(r"\]\(([^)]+\.svg)\)", doc):
         svg = (out / link).read_text()
         assert svg.startswith("<svg")
+    # Every preference and PPO run records its update statistics, and the report tabulates them.
+    ppo_section = doc.split("## How far PPO moves the policy per update")[1].split("## ")[0]
+    stats = _rows(cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "ppo_stats.csv")
+    assert [r["round"] for r in stats] == ["1", "2"]
+    assert "| BC + preferences | few | oracle | 8 | 1 |" in ppo_section
+    assert "| preferences only | none | oracle | 8 | 1 |" in ppo_section
     fig4 = (out / "results-figures" / "fig4_few_oracle.svg").read_text()
     assert fig4.count('class="point"') == 6  # two methods with curves × three rounds; BC only is a line
 
