@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import platform
-import socket
 import subprocess
 import sys
 import time
@@ -17,44 +16,24 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import httpx
-
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from preflab.serverproc import start_uvicorn  # noqa: E402
+
 PG_ADMIN_URL = os.environ.get("PREFLAB_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(
     url: str, data_dir: Path, log: Path, workers: int = 1, **env_extra: str
 ) -> tuple[subprocess.Popen, str]:
-    """uvicorn (``app.main:app_factory``, as tests/conftest.py starts it) on ``url``; waits for /healthz."""
+    """uvicorn on ``url`` (``preflab.serverproc.start_uvicorn``, as tests/conftest.py starts it,
+    without access logs); waits for /healthz. Returns (process, base URL)."""
     data_dir.mkdir(parents=True, exist_ok=True)
-    port = free_port()
     env = dict(os.environ, PREFLAB_DATABASE_URL=url, PREFLAB_DATA_DIR=str(data_dir), PREFLAB_DEV="1",
                PREFLAB_SECRET="bench-secret", **env_extra)
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "app.main:app_factory", "--host", "127.0.0.1",
-           "--port", str(port), "--log-level", "warning", "--no-access-log", "--workers", str(workers)]
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=open(log, "ab"), stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"uvicorn exited: {log.read_text()[-2000:]}")
-        try:
-            if httpx.get(base + "/healthz", timeout=1).status_code == 200:
-                return proc, base
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError("uvicorn did not start in 30 s")
+    return start_uvicorn(env, log, workers=workers, access_log=False, cwd=ROOT)
 
 
 def stop_server(proc: subprocess.Popen) -> None:

@@ -75,8 +75,6 @@ def migrated_url(db_url) -> str:
 
 import socket
 import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,29 +120,13 @@ def server_env(database_url: str, data_dir: Path, **extra: str) -> dict[str, str
 
 def start_server(database_url: str, data_dir: Path, log_path: Path, *, workers: int = 1, **extra: str) -> LiveServer:
     """Migrate the database, start uvicorn in a subprocess, wait until it answers."""
-    import httpx
-
     from app.db import upgrade
+    from preflab.serverproc import start_uvicorn
 
     upgrade(database_url)
     data_dir.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    log = open(log_path, "ab")
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "app.main:app_factory",
-           "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning", "--workers", str(workers)]
-    proc = subprocess.Popen(cmd, env=server_env(database_url, data_dir, **extra), stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"uvicorn exited with {proc.returncode}; log: {log_path.read_text()[-2000:]}")
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return LiveServer(url, database_url, data_dir, proc, log_path)
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError(f"uvicorn did not answer within 30 s; log: {log_path.read_text()[-2000:]}")
+    proc, url = start_uvicorn(server_env(database_url, data_dir, **extra), log_path, workers=workers)
+    return LiveServer(url, database_url, data_dir, proc, log_path)
 
 
 @pytest.fixture

@@ -596,30 +596,23 @@ class ExperimentWorker:
     def _publish_pairs(
         self, r: int, round_id: int, clip_ids: list[int], segments: list[Segment], n_pairs: int
     ) -> int:
+        # The new pairs are committed before the stale ones are retired, in a separate
+        # transaction: retiring first left labellers with "nothing to label" until the
+        # insert landed (8-61 of ~1,450 asks around round changes on PostgreSQL, found by
+        # benchmarks/bench_load.py). Between the two commits both rounds' pairs are open,
+        # newest first by priority, so the backlog may briefly exceed ``max_backlog`` by
+        # the pairs about to be retired; the room is planned as if they were gone already.
+        # A worker killed between the commits inserts no pair twice when it publishes
+        # again (this round's pairs are excluded, and inserts skip existing clip pairs),
+        # and the retirement it then does deletes only pairs nobody has touched.
         from trainer.reward_model import RewardModel, pair_disagreement, select_pairs
 
         cfg = self.config
-        with self.db.session() as s:
-            # Pairs of earlier rounds that nobody has started are a stale policy's: retire them.
-            unstarted = (
-                Comparison.experiment_id == self.experiment_id,
-                Comparison.round_id != round_id,
-                Comparison.is_gold == False,  # noqa: E712  (gold pairs stay until labelled)
-                Comparison.labels_done == 0,
-                ~exists().where(Assignment.comparison_id == Comparison.id),
-                ~exists().where(Label.comparison_id == Comparison.id),
-            )
-            # On PostgreSQL a labeller may be claiming one of these pairs right now (its
-            # row locked, its assignment not yet committed): a plain DELETE waited for that
-            # lock, deleted the pair anyway, and the cascade took the new assignment with it
-            # (the labeller's answer then got a 404; found by benchmarks/bench_load.py). So
-            # lock the pairs nobody is claiming (SKIP LOCKED, as app/assignment.py claims),
-            # then delete them with the conditions re-checked in a new statement, which sees
-            # every claim committed before our locks. SQLite holds the write lock already.
-            ids = s.scalars(select(Comparison.id).where(*unstarted).with_for_update(skip_locked=True)).all()
-            if ids:
-                s.execute(delete(Comparison).where(Comparison.id.in_(ids), *unstarted))
-            room = cfg.max_backlog - self.open_pairs(s)
+        with self.db.read_session() as s:
+            # Open first, then retirable: a label or claim landing in between only shrinks the room.
+            open_now = self.open_pairs(s)
+            retirable = int(s.scalar(select(func.count()).select_from(Comparison).where(*self._stale(round_id))) or 0)
+            room = cfg.max_backlog - (open_now - retirable)
             index = {cid: i for i, cid in enumerate(clip_ids)}
             taken = {
                 (index[a], index[b])
@@ -629,20 +622,74 @@ class ExperimentWorker:
                 if a in index and b in index
             }
         n = min(n_pairs, room)
-        if n <= 0:
-            return 0
-        model = None
-        if r > 0 and (self.reward_dir(r - 1) / "reward_model.json").exists():
-            model = RewardModel.load(self.reward_dir(r - 1))
-        rng = np.random.default_rng([cfg.seed, r, len(taken)])
-        strategy = cfg.query_strategy if model is not None else "uniform"
-        pairs = select_pairs(
-            model, segments, n, rng=rng, candidates_factor=cfg.candidates_factor, strategy=strategy, exclude=taken
+        added = 0
+        if n > 0:
+            model = None
+            if r > 0 and (self.reward_dir(r - 1) / "reward_model.json").exists():
+                model = RewardModel.load(self.reward_dir(r - 1))
+            rng = np.random.default_rng([cfg.seed, r, len(taken)])
+            strategy = cfg.query_strategy if model is not None else "uniform"
+            pairs = select_pairs(
+                model, segments, n, rng=rng, candidates_factor=cfg.candidates_factor, strategy=strategy, exclude=taken
+            )
+            prio = pair_disagreement(model, segments, pairs) if model is not None else np.zeros(len(pairs))
+            # Newer rounds first; within a round, most-disagreed first.
+            rows = [(clip_ids[i], clip_ids[j], r * 10.0 + float(p)) for (i, j), p in zip(pairs, prio)]
+            added = self.insert_comparisons(round_id, rows)
+        if retirable:  # else nothing is stale, and nothing can push the backlog past its bound
+            self.retire_stale_pairs(round_id, trim=added)
+        return added
+
+    def _unstarted(self) -> tuple[Any, ...]:
+        """Pairs nobody has touched (no lease, no label, not gold): safe to delete."""
+        return (
+            Comparison.experiment_id == self.experiment_id,
+            Comparison.is_gold == False,  # noqa: E712  (gold pairs stay until labelled)
+            Comparison.labels_done == 0,
+            ~exists().where(Assignment.comparison_id == Comparison.id),
+            ~exists().where(Label.comparison_id == Comparison.id),
         )
-        prio = pair_disagreement(model, segments, pairs) if model is not None else np.zeros(len(pairs))
-        # Newer rounds first; within a round, most-disagreed first.
-        rows = [(clip_ids[i], clip_ids[j], r * 10.0 + float(p)) for (i, j), p in zip(pairs, prio)]
-        return self.insert_comparisons(round_id, rows)
+
+    def _stale(self, round_id: int) -> tuple[Any, ...]:
+        """Unstarted pairs of rounds other than ``round_id``: a stale policy's, to retire."""
+        return (*self._unstarted(), Comparison.round_id != round_id)
+
+    def _delete_unclaimed(self, s: Any, where: tuple[Any, ...], limit: int | None = None, order: Any = ()) -> int:
+        """Delete the pairs matching ``where`` that no labeller is claiming; returns how many.
+
+        On PostgreSQL a labeller may be claiming one of these pairs right now (its row
+        locked, its assignment not yet committed): a plain DELETE waited for that lock,
+        deleted the pair anyway, and the cascade took the new assignment with it (the
+        labeller's answer then got a 404; found by benchmarks/bench_load.py). So lock the
+        pairs nobody is claiming (SKIP LOCKED, as app/assignment.py claims), then delete
+        them with the conditions re-checked in a new statement, which sees every claim
+        committed before our locks. SQLite holds the write lock already."""
+        query = select(Comparison.id).where(*where).order_by(*order)
+        if limit is not None:
+            query = query.limit(limit)
+        ids = s.scalars(query.with_for_update(skip_locked=True)).all()
+        if not ids:
+            return 0
+        return int(s.execute(delete(Comparison).where(Comparison.id.in_(ids), *where)).rowcount or 0)
+
+    def retire_stale_pairs(self, round_id: int, trim: int = 0) -> int:
+        """Delete earlier rounds' unstarted pairs (called after this round's pairs are in).
+
+        A stale pair a labeller claimed after the publish planned its room survives (a
+        claimed pair is never deleted) and would push the backlog past ``max_backlog``;
+        up to ``trim`` of this round's unstarted pairs, the lowest-priority ones, then go
+        instead, so the bound holds once the stale pairs are gone. ``trim`` is the number
+        just inserted: only they can have caused the excess. Returns the pairs retired."""
+        with self.db.session() as s:
+            retired = self._delete_unclaimed(s, self._stale(round_id))
+            excess = min(trim, self.open_pairs(s) - self.config.max_backlog)
+            if excess > 0:
+                fresh = (*self._unstarted(), Comparison.round_id == round_id)
+                order = (Comparison.priority.asc(), Comparison.id.desc())
+                dropped = self._delete_unclaimed(s, fresh, limit=excess, order=order)
+                log.info("[%s] stale pairs claimed during the publish; dropped %d new pairs to keep the backlog bound",
+                         self.name, dropped)
+        return retired
 
     def top_up(self) -> int:
         """Keep labellers busy while the worker trains: add pairs from the newest clips."""

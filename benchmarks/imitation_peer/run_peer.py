@@ -46,7 +46,6 @@ left alone.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -81,7 +80,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper  # noqa:
 from trainer.envs import TRAINING_HORIZON, segment_steps, training_env  # noqa: E402
 from trainer.labels import EQUAL, LEFT, RIGHT, SKIP  # noqa: E402
 from trainer.rollout import evaluate  # noqa: E402
-from trainer.run import EVAL_SEED, METRIC_FIELDS  # noqa: E402  (preflab's columns and eval seeds)
+from trainer.run import EVAL_SEED, METRIC_FIELDS, append_csv  # noqa: E402  (preflab's columns, eval seeds, CSV append)
 from trainer.teachers import PRESETS, make_teacher  # noqa: E402
 
 METHOD = "imitation"
@@ -261,15 +260,6 @@ def write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(path)
-
-
-def append_row(path: Path, fields: list[str], row: dict[str, Any]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        if new:
-            w.writeheader()
-        w.writerow({k: row.get(k, "") for k in fields})
 
 
 def prepare_out(out: Path, settings: dict[str, Any]) -> bool:
@@ -488,7 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         }
 
     row = evaluate_row(0) | {"wall_time_s": time.perf_counter() - clock}
-    append_row(out / "metrics.csv", METRIC_FIELDS, row)
+    append_csv(out / "metrics.csv", METRIC_FIELDS, [row])
     write_json_atomic(out / "state.json", {"completed_round": 0, "done": False})
     print(f"round 0: true return {row['true_return_mean']:.1f} ± {row['true_return_std']:.1f}", flush=True)
     before = {"ppo": 0, "sampling": 0}  # counters at the end of the previous pass
@@ -503,12 +493,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             segment_true_return_mean=float(np.mean([np.sum(f.rews) for pair in fragments for f in pair])),
             wall_time_s=time.perf_counter() - clock,
         )
-        append_row(out / "metrics.csv", METRIC_FIELDS, row)
+        append_csv(out / "metrics.csv", METRIC_FIELDS, [row])
         counts = {c: choices.count(c) for c in (LEFT, RIGHT, EQUAL, SKIP)}
-        append_row(
+        append_csv(
             out / "peer_rounds.csv",
             PEER_FIELDS,
-            {
+            [{
                 "round": r,
                 "iteration": iteration,
                 "comparisons": len(choices),
@@ -516,7 +506,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "reward_train_accuracy": last_dump.values.get("reward/final/train/accuracy", ""),
                 "ppo_steps": agent.num_timesteps - before["ppo"],
                 "sampling_env_steps": venv.steps - agent.num_timesteps - before["sampling"],
-            },
+            }],
         )
         before.update(ppo=agent.num_timesteps, sampling=venv.steps - agent.num_timesteps)
         write_json_atomic(out / "state.json", {"completed_round": r, "done": False})
