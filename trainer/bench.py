@@ -90,6 +90,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
     # The true-reward ceiling with the same KL limit:
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
+    # The true-reward ceiling with PPO's learning rate at 1e-4:
+    "true_reward+lowlr": ("true_reward", {"ppo_lr": 1e-4}),
 }
 METHOD_LABELS = {
     "bc_only": "BC only",
@@ -108,6 +110,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4",
     "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
+    "true_reward+lowlr": "PPO on true reward, lr 1e-4",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -126,6 +129,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr": "#FB9A99",
     "bc_pref+fall": "#1F78B4",
     "true_reward+kl": "#33A02C",
+    "true_reward+lowlr": "#B2DF8A",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
