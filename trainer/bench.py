@@ -81,7 +81,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # A looser KL limit (stop an update's epochs past 0.15): the 0.02 limit stopped learning,
     # while without one single updates reached KL 0.5-5:
     "bc_pref+kl0.1": ("bc_pref", {"ppo_target_kl": 0.1}),
-    # A third of PPO's learning rate (1e-4):
+    # A third of PPO's learning rate (1e-4): what `preflab run` and the worker use
+    # (trainer.defaults.PRODUCT_PPO_LR); "bc_pref" keeps RunConfig's SB3 default 3e-4:
     "bc_pref+lowlr": ("bc_pref", {"ppo_lr": 1e-4}),
     # The BC term on the demos never decays below 0.3 of its starting weight:
     "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
@@ -96,7 +97,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
 METHOD_LABELS = {
     "bc_only": "BC only",
     "pref_only": "preferences only",
-    "bc_pref": "BC + preferences",
+    "bc_pref": "BC + preferences (SB3's PPO lr 3e-4)",
     "true_reward": "PPO on true reward",
     "imitation": "imitation (peer)",
     "bc_pref+demo": "BC + preferences + demo pairs",
@@ -107,7 +108,7 @@ METHOD_LABELS = {
     "bc_pref+kl": "BC + preferences, PPO KL limit",
     "bc_pref+bcfloor": "BC + preferences, BC term kept",
     "bc_pref+kl0.1": "BC + preferences, PPO KL limit 0.1",
-    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4",
+    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4 (preflab's default)",
     "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
@@ -891,10 +892,16 @@ def _row_complete(data: GridData, row: dict[str, Any]) -> bool:
 
 
 # --------------------------------------------------------------------------- the report
-def load_spec(root: Path) -> GridSpec:
+def load_spec(root: Path, *, known_methods_only: bool = False) -> GridSpec:
+    """The grid saved in ``root``. With ``known_methods_only`` (the report), methods this
+    version of preflab does not define are left out: a ``bench paper`` started before
+    another one added a method to the same directory still writes its report."""
     saved = json.loads((root / "grid.json").read_text())
     for key in ("methods", "regimes", "teachers", "seeds", "sweep", "sweep_methods"):
         saved[key] = tuple(saved[key])
+    if known_methods_only:
+        for key in ("methods", "sweep_methods"):
+            saved[key] = tuple(m for m in saved[key] if m in METHODS)
     return GridSpec(**saved)
 
 
@@ -983,7 +990,7 @@ def _verdict(ok: bool) -> str:
 
 def write_report(root: Path, doc: Path, *, title: str = "Results: the paper's comparison") -> Path:
     """Aggregate ``root`` and write the Markdown report ``doc`` (plots beside it)."""
-    spec = load_spec(root)
+    spec = load_spec(root, known_methods_only=True)
     data = aggregate(spec, root)
     fig_dir = doc.parent / (doc.stem + "-figures")
     figures = write_plots(data, fig_dir)

@@ -126,6 +126,9 @@ class RunConfig:
     ppo_n_steps: int = 0
     """Steps per env per PPO update (0: 2048 / n_envs)."""
     ppo_lr: float = 3e-4
+    """SB3's default, kept here as the benchmark grid's baseline (its cells are named by
+    these settings); ``preflab run`` and the worker use ``trainer.defaults.PRODUCT_PPO_LR``
+    (1e-4), the grid's ``bc_pref+lowlr``."""
     ppo_lr_anneal: bool = False
     """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
     (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""

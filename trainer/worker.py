@@ -43,6 +43,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
+from trainer.defaults import PRODUCT_PPO_LR
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
 
@@ -132,6 +133,8 @@ class WorkerConfig:
     refit_epochs: int = 8
     """A refit during PPO continues from the current weights, so it needs few epochs."""
     n_envs: int = 4
+    ppo_lr: float = PRODUCT_PPO_LR
+    """PPO's learning rate (``trainer.defaults.PRODUCT_PPO_LR``; see docs/trainer.md)."""
     value_warmup_timesteps: int = 20_000
     value_rewarmup_timesteps: int = 2048
     bc_coef: float = 1.0
@@ -470,7 +473,7 @@ class ExperimentWorker:
                     tmp,
                     seed=cfg.seed,
                     config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size),
-                    ppo_config=PPOConfig(n_envs=cfg.n_envs),
+                    ppo_config=PPOConfig(n_envs=cfg.n_envs, learning_rate=cfg.ppo_lr),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")
                 bundle.close()

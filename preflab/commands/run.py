@@ -8,6 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from trainer.defaults import PRODUCT_PPO_LR
+
 from preflab.commands._common import number, parse_key_values
 
 
@@ -57,7 +59,14 @@ def register(app: typer.Typer) -> None:
         ppo_n_steps: Annotated[
             int, typer.Option("--ppo-n-steps", min=0, help="Steps per env per PPO update (0: 2048 / --n-envs).")
         ] = 0,
-        ppo_lr: Annotated[float, typer.Option("--ppo-lr", min=0.0, help="PPO learning rate.")] = 3e-4,
+        ppo_lr: Annotated[
+            float,
+            typer.Option(
+                "--ppo-lr",
+                min=0.0,
+                help="PPO learning rate (1e-4: SB3's 3e-4 made updates reach KL 0.5-13 and lose the policy; docs/results.md).",
+            ),
+        ] = PRODUCT_PPO_LR,
         target_kl: Annotated[
             float,
             typer.Option("--target-kl", min=0.0, help="Stop a PPO update's epochs once its KL passes 1.5x this (0: no limit)."),

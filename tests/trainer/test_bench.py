@@ -85,7 +85,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     ppo_section = doc.split("## How far PPO moves the policy per update")[1].split("## ")[0]
     stats = _rows(cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "ppo_stats.csv")
     assert [r["round"] for r in stats] == ["1", "2"]
-    assert "| BC + preferences | few | oracle | 8 | 1 |" in ppo_section
+    assert "| BC + preferences (SB3's PPO lr 3e-4) | few | oracle | 8 | 1 |" in ppo_section
     assert "| preferences only | none | oracle | 8 | 1 |" in ppo_section
     fig4 = (out / "results-figures" / "fig4_few_oracle.svg").read_text()
     assert fig4.count('class="point"') == 6  # two methods with curves × three rounds; BC only is a line
@@ -178,3 +178,21 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     assert (out / "grid.json").read_text() == grid
     missing = CliRunner().invoke(app, ["bench", "report", "--out", str(tmp_path / "nothing")])
     assert missing.exit_code == 2 and "no grid.json" in _text(missing)
+
+
+def test_the_report_leaves_out_methods_this_version_does_not_know(tmp_path):
+    """A `bench paper` started before another one added a method to the same directory
+    writes its report at the end: the method it does not know is left out, not a crash."""
+    from dataclasses import asdict
+
+    from trainer.bench import GridSpec, write_report
+
+    out = tmp_path / "grid"
+    out.mkdir()
+    spec = asdict(GridSpec(methods=("bc_only", "bc_pref+from-a-newer-preflab"), regimes=("few",), teachers=("oracle",),
+                           seeds=(0,), sweep=(), steps=2048, rounds=2, eval_episodes=1))  # fmt: skip
+    (out / "grid.json").write_text(json.dumps(spec))
+    doc = write_report(out, out / "results.md").read_text()
+    assert "Cells finished: 0 of 1" in doc
+    assert "from-a-newer-preflab" not in doc
+    assert json.loads((out / "grid.json").read_text())["methods"] == ["bc_only", "bc_pref+from-a-newer-preflab"]

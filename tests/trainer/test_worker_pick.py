@@ -226,3 +226,21 @@ def test_bad_input_says_what_to_do_and_writes_nothing(trained, cli, tmp_path):
     assert "is not an exported policy" in text and "preflab policy export" in text
     text = clean_failure(cli("policy", "eval", "--dir", str(tmp_path / "missing")))
     assert "is not an exported policy" in text
+
+
+@pytest.mark.slow
+def test_the_worker_fine_tunes_at_the_product_learning_rate(trained):
+    """SB3's 3e-4 lost the policy in the benchmark grid; the worker trains at 1e-4, every
+    round, as the grid's measured default (trainer.defaults)."""
+    from trainer.defaults import PRODUCT_PPO_LR
+    from trainer.ppo import load_bundle
+
+    assert PRODUCT_PPO_LR == 1e-4
+    for r in range(ROUNDS + 1):
+        saved = json.loads((trained.root / "policies" / f"round_{r:03d}" / "ppo_config.json").read_text())
+        assert saved["learning_rate"] == PRODUCT_PPO_LR
+    bundle = load_bundle(trained.root / "policies" / f"round_{ROUNDS:03d}", "Hopper-v5", seed=0)
+    try:
+        assert bundle.model.learning_rate == PRODUCT_PPO_LR
+    finally:
+        bundle.close()
