@@ -91,6 +91,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
     # The true-reward ceiling with the same KL limit:
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
+    # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
+    # comparison with the product's default:
+    "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
     # The true-reward ceiling with PPO's learning rate at 1e-4:
     "true_reward+lowlr": ("true_reward", {"ppo_lr": 1e-4}),
 }
@@ -112,6 +115,7 @@ METHOD_LABELS = {
     "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
+    "pref_only+lowlr": "preferences only, lr 1e-4",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -131,6 +135,7 @@ METHOD_COLORS = {
     "bc_pref+fall": "#1F78B4",
     "true_reward+kl": "#33A02C",
     "true_reward+lowlr": "#B2DF8A",
+    "pref_only+lowlr": "#FDBF6F",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
