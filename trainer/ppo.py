@@ -391,6 +391,17 @@ def make_vec_env(
     return LearnedRewardVecEnv(venv, reward_fn, fallen_reward=fallen_reward)
 
 
+def _config_vec_env(env_id: str, config: PPOConfig, *, seed: int, reward_fn: RewardFn | None) -> LearnedRewardVecEnv:
+    return make_vec_env(
+        env_id,
+        n_envs=config.n_envs,
+        seed=seed,
+        reward_fn=reward_fn,
+        horizon=config.horizon,
+        fallen_reward=config.fallen_reward,
+    )
+
+
 def new_bundle(
     env_id: str,
     *,
@@ -403,14 +414,7 @@ def new_bundle(
     """A fresh PPO (random actor). With ``obs_mean``/``obs_var`` the normaliser is fixed
     to them (``training=False``: BC's statistics); without, it tracks running stats."""
     config = config or PPOConfig()
-    venv = make_vec_env(
-        env_id,
-        n_envs=config.n_envs,
-        seed=seed,
-        reward_fn=reward_fn,
-        horizon=config.horizon,
-        fallen_reward=config.fallen_reward,
-    )
+    venv = _config_vec_env(env_id, config, seed=seed, reward_fn=reward_fn)
     frozen = obs_mean is not None
     vecnorm = VecNormalize(venv, training=not frozen, norm_obs=True, norm_reward=False)
     if frozen:
@@ -449,14 +453,7 @@ def load_bundle(
             config = PPOConfig(**raw)
         else:
             config = PPOConfig()
-    venv = make_vec_env(
-        env_id,
-        n_envs=config.n_envs,
-        seed=seed,
-        reward_fn=reward_fn,
-        horizon=config.horizon,
-        fallen_reward=config.fallen_reward,
-    )
+    venv = _config_vec_env(env_id, config, seed=seed, reward_fn=reward_fn)
     vecnorm = VecNormalize.load(str(norm_path), venv)
     vecnorm.norm_reward = False
     model = BCRegularizedPPO.load(zip_path, env=vecnorm, device="cpu", **config.ppo_kwargs())
