@@ -699,7 +699,8 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
         per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
         cpu = [_cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)]) for s in finished]
         chosen = [_selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand) for s in finished]
-        reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None]
+        # Labels to 0.8 means nothing for a method without labels (it would read "0").
+        reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None] if uses_labels(key[1]) else []
         summary.append(
             {
                 "env_id": key[0], "method": key[1], "regime": key[2], "teacher": key[3], "label_budget": key[4],
