@@ -76,9 +76,16 @@ def test_sigkill_during_a_burst_of_submissions_loses_no_acknowledged_label(db_ur
                             errors.append(f"{r.status_code} {r.text[:200]}")
 
         threads = [threading.Thread(target=work, args=(i, t, 1000 * round_no + i)) for i, t in labellers]
+        before = len(acked)
         for t in threads:
             t.start()
-        time.sleep(1.0 + 0.5 * round_no)
+        # Kill once the burst is well under way: a fixed sleep gave a busy CI machine only
+        # 20 labels. Wait for a number of acknowledged labels (varied by round), then a
+        # little more so the kill lands mid-request rather than between bursts.
+        deadline = time.monotonic() + 60
+        while len(acked) - before < 40 + 20 * round_no and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.1 * round_no)
         server.process.kill()  # SIGKILL: no shutdown, no flush, mid-request
         server.process.wait()
         stop.set()
