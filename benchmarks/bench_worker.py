@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import threading
@@ -41,17 +42,15 @@ def main() -> None:
     from app.db import Database
     from app.models import Experiment, Metric
     from app.settings import Settings
-    from tests.conftest import server_env, start_server
+    from benchmarks._loadgen import start_server, stop_server
+    from preflab.commands._common import parse_key_values
     from trainer.teacher_client import TeacherClient
 
-    overrides = {}
-    for item in args.set:
-        k, _, v = item.partition("=")
-        overrides[k] = json.loads(v)
+    overrides = parse_key_values(args.set, "--set", example="--set clip_seconds=1.5")
     tmp = Path(tempfile.mkdtemp(prefix="preflab-bench-worker-"))
     url = f"sqlite:///{tmp / 'preflab.db'}"
     data = tmp / "data"
-    server = start_server(url, data, tmp / "uvicorn.log")
+    server_proc, server_url = start_server(url, data, tmp / "uvicorn.log")
     db = Database(Settings(), url=url)
     with db.session() as s:
         exp = Experiment(name="hopper", env_id="Hopper-v5", description="hop", config=dict(max_rounds=args.rounds, **overrides))
@@ -63,12 +62,12 @@ def main() -> None:
     started = time.perf_counter()
     worker = subprocess.Popen(
         [sys.executable, "-m", "preflab", "worker", "--experiment", "hopper"],
-        env=server_env(url, data),
+        env=dict(os.environ, PREFLAB_DATABASE_URL=url, PREFLAB_DATA_DIR=str(data)),
         stdout=open(tmp / "worker.log", "wb"),
         stderr=subprocess.STDOUT,
     )
     client = TeacherClient(
-        server.url, exp_id, labeller_token=teacher, admin_token=admin, data_dir=data, think_seconds=args.think_seconds
+        server_url, exp_id, labeller_token=teacher, admin_token=admin, data_dir=data, think_seconds=args.think_seconds
     )
     stop = threading.Event()
     thread = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.2}, daemon=True)
@@ -78,7 +77,7 @@ def main() -> None:
     finally:
         stop.set()
         thread.join(10)
-        server.stop()
+        stop_server(server_proc)
     wall = time.perf_counter() - started
     if worker.returncode != 0:
         print((tmp / "worker.log").read_text()[-3000:])

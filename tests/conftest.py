@@ -73,16 +73,11 @@ def migrated_url(db_url) -> str:
 
 # --- a real uvicorn server over HTTP -------------------------------------------------
 
-import socket
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from preflab.serverproc import free_port  # noqa: F401  (the tests' free port, re-exported)
 
 
 @dataclass

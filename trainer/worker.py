@@ -424,15 +424,16 @@ class ExperimentWorker:
         cfg = self.config
         ids = sorted({p[0] for p in pairs} | {p[1] for p in pairs})
         with self.db.session() as s:
-            existing = set(
-                s.execute(
+            existing = {
+                tuple(row)
+                for row in s.execute(
                     select(Comparison.clip_a_id, Comparison.clip_b_id).where(
                         Comparison.experiment_id == self.experiment_id,
                         Comparison.clip_a_id.in_(ids),
                         Comparison.clip_b_id.in_(ids),
                     )
-                ).tuples()
-            )
+                )
+            }
             new = [
                 Comparison(
                     experiment_id=self.experiment_id,
