@@ -15,6 +15,17 @@ DEFAULT_OUT = Path("benchmarks/results/paper")
 QUICK_OUT = Path("benchmarks/out/paper-quick")
 
 
+def default_out(env_id: str, quick: bool = False) -> Path:
+    """Where a grid's results go: Hopper's (the headline) in benchmarks/results/paper, any
+    other env's beside it (benchmarks/results/paper-humanoid-v5)."""
+    base = QUICK_OUT if quick else DEFAULT_OUT
+    return base if env_id == "Hopper-v5" else base.with_name(f"{base.name}-{env_id.lower()}")
+
+
+def default_doc(env_id: str) -> Path:
+    return Path("docs/results.md") if env_id == "Hopper-v5" else Path(f"docs/results-{env_id.lower()}.md")
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")
 
@@ -52,6 +63,10 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 @bench_app.command("paper")
 def paper(
     out: Annotated[Optional[Path], typer.Option("--out", help="Results directory (resumes if it exists).")] = None,
+    env: Annotated[
+        Optional[str],
+        typer.Option("--env", help="Environment, e.g. Humanoid-v5 (default Hopper-v5; its demos must be bundled)."),
+    ] = None,
     quick: Annotated[bool, typer.Option("--quick", help="A small grid that finishes in a few minutes.")] = False,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Cells run side by side (one core each).")] = 1,
     methods: Annotated[
@@ -91,6 +106,7 @@ def paper(
     spec = quick_spec() if quick else GridSpec()
     changes: dict[str, Any] = {}
     for name, value in (
+        ("env_id", env),
         ("methods", _split(methods)),
         ("regimes", _split(regimes)),
         ("teachers", _split(teachers)),
@@ -110,7 +126,14 @@ def paper(
         spec.check()
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
-    root = out if out is not None else (QUICK_OUT if quick else DEFAULT_OUT)
+    if env is not None:
+        from trainer.demos import bundled_demos_path
+
+        try:
+            bundled_demos_path(env)
+        except FileNotFoundError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--env") from None
+    root = out if out is not None else default_out(spec.env_id, quick)
     if setup_peer and "imitation" in spec.methods and not peer_available() and not dry_run:
         try:
             build_peer(log=typer.echo)
@@ -125,7 +148,7 @@ def paper(
         raise typer.Exit(130) from None
     if dry_run:
         return
-    report = doc if doc is not None else (root / "results.md" if quick else Path("docs/results.md"))
+    report = doc if doc is not None else (root / "results.md" if quick else default_doc(spec.env_id))
     path = write_report(root, report)
     failed = [r for r in results if r.status == "failed"]
     typer.echo(f"report: {path}")

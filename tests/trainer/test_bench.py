@@ -168,6 +168,9 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     assert bad.exit_code == 2 and "cannot set seed" in _text(bad)
     bad = _bench(out, "--set", "n_envs=many")
     assert bad.exit_code == 2 and "not a valid" in _text(bad)
+    bad = _bench(out, "--env", "Walker2d-v5")  # no bundled demos: said so, with how to get some
+    assert bad.exit_code == 2 and "bundles no demos for 'Walker2d-v5'" in _text(bad) and "demos collect" in _text(bad)
+    assert not out.exists()
     # A directory keeps one budget: another --steps is refused, nothing there changes.
     (out).mkdir()
     first = _bench(out, "--methods", "bc_only")
