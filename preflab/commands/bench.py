@@ -160,13 +160,36 @@ def paper(
 
 @bench_app.command("report")
 def report(
-    out: Annotated[Path, typer.Option("--out", help="Results directory of `preflab bench paper`.")] = DEFAULT_OUT,
-    doc: Annotated[Path, typer.Option("--doc", help="Markdown file to write (plots go beside it).")] = Path("docs/results.md"),
+    out: Annotated[
+        Optional[Path],
+        typer.Option("--out", help="Results directory of `preflab bench paper` (default: every grid under benchmarks/results)."),
+    ] = None,
+    doc: Annotated[
+        Optional[Path], typer.Option("--doc", help="Markdown file to write (plots go beside it; default per env).")
+    ] = None,
 ) -> None:
-    """Rewrite the report from the CSV files of a grid (finished cells only)."""
-    from trainer.bench import write_report
+    """Rewrite the report from the CSV files of a grid (finished cells only).
 
-    if not (out / "grid.json").exists():
-        raise typer.BadParameter(f"{out} holds no grid (no grid.json); run `preflab bench paper --out {out}` first",
+    Without --out: Hopper's grid (benchmarks/results/paper) goes to docs/results.md, each
+    other env's grid beside it (benchmarks/results/paper-humanoid-v5) to its own report
+    (docs/results-humanoid-v5.md), and docs/results.md gets a section for each of them."""
+    from trainer.bench import load_spec, write_report
+
+    if out is not None:
+        if not (out / "grid.json").exists():
+            raise typer.BadParameter(f"{out} holds no grid (no grid.json); run `preflab bench paper --out {out}` first",
+                                     param_hint="--out")  # fmt: skip
+        env_id = load_spec(out).env_id
+        typer.echo(f"report: {write_report(out, doc if doc is not None else default_doc(env_id))}")
+        return
+    others = []
+    for other in sorted(DEFAULT_OUT.parent.glob(f"{DEFAULT_OUT.name}-*")):
+        if (other / "grid.json").exists():
+            other_doc = default_doc(load_spec(other).env_id)
+            typer.echo(f"report: {write_report(other, other_doc)}")
+            others.append((other, other_doc))
+    if not (DEFAULT_OUT / "grid.json").exists():
+        raise typer.BadParameter(f"{DEFAULT_OUT} holds no grid (no grid.json); run `preflab bench paper` first",
                                  param_hint="--out")  # fmt: skip
-    typer.echo(f"report: {write_report(out, doc)}")
+    main_doc = doc if doc is not None else default_doc("Hopper-v5")
+    typer.echo(f"report: {write_report(DEFAULT_OUT, main_doc, others=others)}")

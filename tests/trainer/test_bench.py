@@ -199,3 +199,32 @@ def test_the_report_leaves_out_methods_this_version_does_not_know(tmp_path):
     assert "Cells finished: 0 of 1" in doc
     assert "from-a-newer-preflab" not in doc
     assert json.loads((out / "grid.json").read_text())["methods"] == ["bc_only", "bc_pref+from-a-newer-preflab"]
+
+
+def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one(tmp_path, monkeypatch):
+    """`preflab bench report` with no --out: Hopper's grid to docs/results.md, a Humanoid grid
+    beside it to docs/results-humanoid-v5.md, and a Humanoid section in docs/results.md."""
+    from dataclasses import asdict
+
+    from trainer.bench import GridSpec
+
+    monkeypatch.chdir(tmp_path)
+    for env_id, name, expert in (("Hopper-v5", "paper", 3000.0), ("Humanoid-v5", "paper-humanoid-v5", 5100.0)):
+        root = tmp_path / "benchmarks" / "results" / name
+        root.mkdir(parents=True)
+        spec = GridSpec(env_id=env_id, methods=("bc_only",), regimes=("few",), teachers=("oracle",), seeds=(0,),
+                        sweep=(), steps=2048, rounds=2, eval_episodes=1)  # fmt: skip
+        (root / "grid.json").write_text(json.dumps(asdict(spec)))
+        (root / "reference.json").write_text(json.dumps(
+            {"env_id": env_id, "eval_episodes": 1, "expert_return": expert, "random_return": 10.0}))  # fmt: skip
+    result = CliRunner().invoke(app, ["bench", "report"])
+    assert result.exit_code == 0, result.output
+    hopper = (tmp_path / "docs" / "results.md").read_text()
+    humanoid = (tmp_path / "docs" / "results-humanoid-v5.md").read_text()
+    assert "Env Hopper-v5" in hopper and "R_expert = 3000.0" in hopper
+    assert "Env Humanoid-v5" in humanoid and "R_expert = 5100.0" in humanoid and "Env Hopper-v5" not in humanoid
+    section = hopper[hopper.index("## Humanoid-v5"):]
+    assert "[results-humanoid-v5.md](results-humanoid-v5.md)" in section and "R_expert = 5100.0" in section
+    # One grid asked for by --out gets its env's report.
+    one = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5"])
+    assert one.exit_code == 0 and "results-humanoid-v5.md" in one.output
