@@ -94,19 +94,9 @@ class LoadConfig:
 
 # --------------------------------------------------------------------------- the worker side
 def _fake_segment(rng: Any, r: int, i: int) -> Any:
-    import numpy as np
-
     from trainer.types import Segment
 
-    return Segment(
-        obs=rng.standard_normal((SEG_STEPS, 11)).astype(np.float32),
-        actions=rng.uniform(-1, 1, (SEG_STEPS, 3)).astype(np.float32),
-        true_rewards=rng.uniform(0, 1, SEG_STEPS).astype(np.float32),
-        qpos=rng.standard_normal((SEG_STEPS, 6)),
-        qvel=rng.standard_normal((SEG_STEPS, 6)),
-        env_id="Hopper-v5",
-        meta={"round": r, "start": i * SEG_STEPS},
-    )
+    return Segment.synthetic(rng, SEG_STEPS, round=r, start=i * SEG_STEPS)
 
 
 def publish_round(worker: Any, r: int, n_clips: int, n_pairs: int, mp4: Path) -> tuple[int, list[int], list[Any], int]:

@@ -178,6 +178,20 @@ class Segment:
         return path
 
     @classmethod
+    def synthetic(cls, rng: np.random.Generator, n_steps: int, **meta: Any) -> "Segment":
+        """Random contents with Hopper-v5's shapes (11-d observations, 3-d actions), for
+        tests and load benchmarks that store and pair segments without simulating any."""
+        return cls(
+            obs=rng.standard_normal((n_steps, 11)).astype(np.float32),
+            actions=rng.uniform(-1, 1, (n_steps, 3)).astype(np.float32),
+            true_rewards=rng.uniform(0, 1, n_steps).astype(np.float32),
+            qpos=rng.standard_normal((n_steps, 6)),
+            qvel=rng.standard_normal((n_steps, 6)),
+            env_id="Hopper-v5",
+            meta=meta,
+        )
+
+    @classmethod
     def load(cls, path: str | Path) -> "Segment":
         data = np.load(Path(path), allow_pickle=False)
         meta = json.loads(str(data["meta"]))

@@ -58,19 +58,7 @@ class Setup:
 
 def _segments(r: int) -> list[Segment]:
     rng = np.random.default_rng([r, 3])
-    n = 20
-    return [
-        Segment(
-            obs=rng.standard_normal((n, 11)).astype(np.float32),
-            actions=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-            true_rewards=rng.uniform(0, 1, n).astype(np.float32),
-            qpos=rng.standard_normal((n, 6)),
-            qvel=rng.standard_normal((n, 6)),
-            env_id="Hopper-v5",
-            meta={"round": r, "start": i * n},
-        )
-        for i in range(CLIPS)
-    ]
+    return [Segment.synthetic(rng, 20, round=r, start=i * 20) for i in range(CLIPS)]
 
 
 def publish_round(worker: ExperimentWorker, r: int) -> tuple[int, list[int], list[Segment], int]:
