@@ -951,7 +951,17 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
             ("normalised return ≥ 0.9, the round's policy the learned reward picks (no true reward used)",
              f"{_fmt(chosen)} (rounds {ours['selected_rounds']})", _verdict(chosen >= 0.9)),
         )  # fmt: skip
+    # A variant (bc_pref+lowlr) is held against its baselines' same variant (pref_only+lowlr:
+    # the same PPO) where the grid has it, and against the plain baselines.
+    suffix = method.partition("+")[2]
+    peers: list[tuple[str, str]] = []
     for other, label in (("pref_only", "preferences only"), ("imitation", "the imitation peer")):
+        variant = f"{other}+{suffix}"
+        if suffix and variant in METHODS and _find(data.summary, variant, regime, teacher, spec.labels) is not None:
+            peers.append((variant, METHOD_LABELS.get(variant, variant)))
+            label += " (its own PPO settings)" if other == "imitation" else " (SB3's PPO lr 3e-4)"
+        peers.append((other, label))
+    for other, label in peers:
         peer = _find(data.summary, other, regime, teacher, spec.labels)
         if peer is None or peer["final_norm_mean"] is None:
             checks.append((f"≥ 1.3× {label}", "not run", "–"))
@@ -965,7 +975,8 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
     bc = _find(data.summary, "bc_only", regime, "none", 0)
     if bc is not None:
         checks.append(("above BC only", f"{_fmt(final)} vs {_fmt(bc['final_norm_mean'])}", _verdict(final > bc["final_norm_mean"])))
-    pref = _find(data.summary, "pref_only", regime, teacher, spec.labels)
+    pref_method = peers[0][0]  # preferences only, the same variant where the grid has it
+    pref = _find(data.summary, pref_method, regime, teacher, spec.labels)
     ours_l, pref_l = ours["labels_to_0.8"], (pref or {}).get("labels_to_0.8")
     measured = f"{_fmt(ours_l, 0)} ({ours['reached_0.8']} seeds) vs {_fmt(pref_l, 0)} ({(pref or {}).get('reached_0.8', '–')})"
     if ours_l is None:
@@ -974,7 +985,7 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
         verdict = "met (preferences only never reached 0.8)" if pref else "–"
     else:
         verdict = _verdict(pref_l >= 2 * ours_l)
-    checks.append(("labels to reach 0.8: ≥ 2× fewer than preferences only", measured, verdict))
+    checks.append((f"labels to reach 0.8: ≥ 2× fewer than {peers[0][1]}", measured, verdict))
     dip = ours["worst_vs_start_mean"]
     checks.append(
         ("dip after PPO starts (worst round ÷ BC's return; rounds below BC)",

@@ -228,3 +228,27 @@ def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one
     # One grid asked for by --out gets its env's report.
     one = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5"])
     assert one.exit_code == 0 and "results-humanoid-v5.md" in one.output
+
+
+def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones():
+    """bc_pref+lowlr's targets compare it with pref_only+lowlr (the same PPO) where the grid
+    has it, as well as with plain pref_only; labels-to-0.8 uses the same-PPO baseline."""
+    from trainer.bench import GridData, GridSpec, target_checks
+
+    def row(method, final, labels_to=None, reached="0/3"):
+        uses = method.startswith(("bc_pref", "pref_only"))
+        return {"method": method, "regime": "none" if method.startswith("pref_only") else "few",
+                "teacher": "oracle" if uses else "none", "label_budget": 500 if uses else 0,
+                "final_norm_mean": final, "selected_norm_mean": None, "labels_to_0.8": labels_to,
+                "reached_0.8": reached, "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0,
+                "rounds_done": 10, "cpu_time_s_mean": 600.0, "wall_time_s_mean": 900.0}  # fmt: skip
+
+    spec = GridSpec(methods=("bc_pref+lowlr", "pref_only", "pref_only+lowlr"), regimes=("few",), teachers=("oracle",))
+    summary = [row("bc_pref+lowlr", 0.9, 150, "3/3"), row("pref_only", 0.05, None), row("pref_only+lowlr", 0.6, 400, "1/3")]
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], summary, {}, {}), "bc_pref+lowlr")}
+    assert checks["≥ 1.3× preferences only, lr 1e-4"] == ("0.90 vs 0.60 (1.50×)", "**met**")
+    assert checks["≥ 1.3× preferences only (SB3's PPO lr 3e-4)"][1] == "**met**"
+    assert checks["labels to reach 0.8: ≥ 2× fewer than preferences only, lr 1e-4"][1] == "**met**"  # 400 vs 150
+    # Without the variant in the grid, the plain baseline is the one.
+    plain = {t for t, _, _ in target_checks(GridData(spec, {}, [], summary[:2], {}, {}), "bc_pref+lowlr")}
+    assert "≥ 1.3× preferences only" in plain and "≥ 1.3× preferences only, lr 1e-4" not in plain
