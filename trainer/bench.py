@@ -1087,9 +1087,31 @@ def write_report(
 ) -> Path:
     """Aggregate ``root`` and write the Markdown report ``doc`` (plots beside it).
 
-    ``others``: (results dir, its own report) of grids on other envs, whose reports must
-    already be written; each gets a section here with its settings, summary table and
-    learning curves, and a link to its full report."""
+    ``others``: (results dir, its report) of grids on other envs. Each of their reports is
+    written too, and ``doc`` gets a section for each with its settings, summary table and
+    learning curves, and a link to its full report (each grid is aggregated once)."""
+    lines = _report_lines(root, doc, title)[0]
+    for other_root, other_doc in others:
+        other_lines, spec, data, figures = _report_lines(other_root, other_doc, title)
+        _write_doc(other_doc, other_lines)
+        rel = os.path.relpath(other_doc.parent / (other_doc.stem + "-figures"), doc.parent)
+        link = os.path.relpath(other_doc, doc.parent)
+        lines += ["", f"## {spec.env_id}", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
+        lines += _settings_lines(spec, data, _commands(other_root))
+        lines += ["", _summary_table(data), ""]
+        lines += _figure_lines(figures, rel, only=lambda name: name.startswith("fig4_"))
+    _write_doc(doc, lines)
+    return doc
+
+
+def _write_doc(doc: Path, lines: list[str]) -> None:
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text("\n".join(lines) + "\n")
+
+
+def _report_lines(root: Path, doc: Path, title: str) -> tuple[list[str], GridSpec, GridData, dict[str, str]]:
+    """The report of the grid in ``root`` as ``doc``'s lines (its plots written beside
+    ``doc``), with what they were made from."""
     spec = load_spec(root, known_methods_only=True)
     data = aggregate(spec, root)
     fig_dir = doc.parent / (doc.stem + "-figures")
@@ -1124,25 +1146,7 @@ def write_report(
         lines += [f"- {_describe(c)}" for c in missing[:60]]
         if len(missing) > 60:
             lines.append(f"- … and {len(missing) - 60} more")
-    for other_root, other_doc in others:
-        lines += ["", *_other_grid_lines(other_root, other_doc, doc)]
-    doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text("\n".join(lines) + "\n")
-    return doc
-
-
-def _other_grid_lines(root: Path, its_doc: Path, doc: Path) -> list[str]:
-    """A section of ``doc`` for the grid in ``root`` (another env), whose full report is ``its_doc``."""
-    spec = load_spec(root, known_methods_only=True)
-    data = aggregate(spec, root)
-    fig_dir = its_doc.parent / (its_doc.stem + "-figures")
-    figures = write_plots(data, fig_dir)
-    rel = os.path.relpath(fig_dir, doc.parent)
-    link = os.path.relpath(its_doc, doc.parent)
-    lines = [f"## {spec.env_id}", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
-    lines += _settings_lines(spec, data, _commands(root))
-    lines += ["", _summary_table(data), ""]
-    return lines + _figure_lines(figures, rel, only=lambda name: name.startswith("fig4_"))
+    return lines, spec, data, figures
 
 
 def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:

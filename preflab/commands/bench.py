@@ -185,11 +185,11 @@ def report(
     others = []
     for other in sorted(DEFAULT_OUT.parent.glob(f"{DEFAULT_OUT.name}-*")):
         if (other / "grid.json").exists():
-            other_doc = default_doc(load_spec(other).env_id)
-            typer.echo(f"report: {write_report(other, other_doc)}")
-            others.append((other, other_doc))
+            others.append((other, default_doc(load_spec(other).env_id)))
     if not (DEFAULT_OUT / "grid.json").exists():
         raise typer.BadParameter(f"{DEFAULT_OUT} holds no grid (no grid.json); run `preflab bench paper` first",
                                  param_hint="--out")  # fmt: skip
     main_doc = doc if doc is not None else default_doc("Hopper-v5")
-    typer.echo(f"report: {write_report(DEFAULT_OUT, main_doc, others=others)}")
+    write_report(DEFAULT_OUT, main_doc, others=others)  # writes the others' reports too
+    for path in [*(d for _, d in others), main_doc]:
+        typer.echo(f"report: {path}")
