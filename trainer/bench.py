@@ -26,6 +26,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import sys
@@ -91,6 +92,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
     # The true-reward ceiling with the same KL limit:
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
+    # The default with no segment to label starting after a fall (the one the fall is in
+    # is kept): fewer ties of two lying bodies for the teacher:
+    "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
@@ -116,6 +120,7 @@ METHOD_LABELS = {
     "true_reward+kl": "PPO on true reward, KL limit",
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
+    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -136,6 +141,7 @@ METHOD_COLORS = {
     "true_reward+kl": "#33A02C",
     "true_reward+lowlr": "#B2DF8A",
     "pref_only+lowlr": "#FDBF6F",
+    "bc_pref+lowlr+alive": "#E31A1C",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
@@ -572,7 +578,8 @@ def _tail(path: Path, lines: int = 8) -> str:
 def _record_command(root: Path) -> None:
     path = root / "commands.json"
     history = json.loads(path.read_text()) if path.exists() else []
-    argv = " ".join(["preflab", *sys.argv[1:]]) if Path(sys.argv[0]).name == "preflab" else " ".join(sys.argv)
+    # Quoted as a shell would need it, so that the command pastes back as it ran (--sweep '').
+    argv = shlex.join(["preflab", *sys.argv[1:]] if Path(sys.argv[0]).name == "preflab" else sys.argv)
     history.append({"at": _now(), "command": argv, "machine": machine_description()})
     path.write_text(json.dumps(history, indent=2))
 
@@ -952,14 +959,17 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
              f"{_fmt(chosen)} (rounds {ours['selected_rounds']})", _verdict(chosen >= 0.9)),
         )  # fmt: skip
     # A variant (bc_pref+lowlr) is held against its baselines' same variant (pref_only+lowlr:
-    # the same PPO) where the grid has it, and against the plain baselines.
-    suffix = method.partition("+")[2]
+    # the same PPO) where the grid has it, and against the plain baselines. For a variant of
+    # a variant (bc_pref+lowlr+alive) the longest shared part counts (pref_only+lowlr).
+    parts = method.split("+")[1:]
     peers: list[tuple[str, str]] = []
     for other, label in (("pref_only", "preferences only"), ("imitation", "the imitation peer")):
-        variant = f"{other}+{suffix}"
-        if suffix and variant in METHODS and _find(data.summary, variant, regime, teacher, spec.labels) is not None:
-            peers.append((variant, METHOD_LABELS.get(variant, variant)))
-            label += " (its own PPO settings)" if other == "imitation" else " (SB3's PPO lr 3e-4)"
+        for k in range(len(parts), 0, -1):
+            variant = "+".join([other, *parts[:k]])
+            if variant in METHODS and _find(data.summary, variant, regime, teacher, spec.labels) is not None:
+                peers.append((variant, METHOD_LABELS.get(variant, variant)))
+                label += " (its own PPO settings)" if other == "imitation" else " (SB3's PPO lr 3e-4)"
+                break
         peers.append((other, label))
     for other, label in peers:
         peer = _find(data.summary, other, regime, teacher, spec.labels)

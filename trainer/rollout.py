@@ -58,6 +58,7 @@ def collect_segments(
     horizon: int | None = None,
     meta: dict[str, Any] | None = None,
     env: Any = None,
+    skip_fallen: bool = False,
 ) -> list[Segment]:
     """Roll ``policy`` in the training env and cut ``n_segments`` non-overlapping segments.
 
@@ -69,6 +70,12 @@ def collect_segments(
 
     Actions are sampled (``deterministic=False``) by default: these are the behaviours
     the agent is currently trying, which is what labels should be about.
+
+    ``skip_fallen``: no segment starts after the step the true env would have ended the
+    episode on (``info["env_terminated"]``): the segment the fall happens in is finished
+    (it shows the fall), then the next episode begins. Without it, a policy that falls
+    early fills most segments with a body lying still, which the training env pays 0 for,
+    so pairs of them are ties to a synthetic teacher and nothing to a person.
     """
     if n_segments <= 0:
         return []
@@ -82,7 +89,7 @@ def collect_segments(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         try:
-            return _cut_segments(env, env_id, act, n_segments, seg_len, rng, seed, meta)
+            return _cut_segments(env, env_id, act, n_segments, seg_len, rng, seed, meta, skip_fallen)
         finally:
             if own_env:
                 env.close()
@@ -97,6 +104,7 @@ def _cut_segments(
     rng: np.random.Generator,
     seed: int,
     meta: dict[str, Any] | None,
+    skip_fallen: bool = False,
 ) -> list[Segment]:
     segments: list[Segment] = []
     episode = 0
@@ -110,11 +118,14 @@ def _cut_segments(
         buf: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "rewards", "qpos", "qvel")}
         seg_start = offset
         t = 0
-        done = False
+        done = fallen = False
         while not done and len(segments) < n_segments:
+            if skip_fallen and fallen and t >= offset and not buf["actions"]:
+                break  # the next segment would start after the fall
             qpos, qvel = get_state(env)
             action = np.clip(act(obs[None])[0], low, high)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            fallen = fallen or bool(info.get("env_terminated"))
             if t >= offset:
                 buf["obs"].append(np.asarray(obs, dtype=np.float32))
                 buf["actions"].append(np.asarray(action, dtype=np.float32))

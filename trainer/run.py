@@ -77,6 +77,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "ppo_target_kl": 0.0,
     "bc_floor": 0.0,
     "fallen_learned_reward": None,
+    "skip_fallen_windows": False,
 }
 
 
@@ -142,6 +143,11 @@ class RunConfig:
     """PPO's reward on the steps after the training env would have terminated, in the
     learned reward's normalised units (None: the learned reward as it is); see
     ``trainer.ppo.PPOConfig.fallen_reward``."""
+    skip_fallen_windows: bool = False
+    """No segment to label starts after the step the true env would have ended the
+    episode on (the one the fall happens in is kept): on Humanoid, a policy that falls
+    within 50-100 of the 400 training steps otherwise gives mostly segments of a body
+    lying still, which the true reward pays 0, and the oracle labels their pairs ties."""
     norm_random_steps: int = 0
     """Random-action training-env steps whose states join the demos' in the policy's frozen
     observation statistics (0: the demos alone). A handful of demo windows give a very
@@ -200,8 +206,10 @@ def make_round_segments(
     seed: int,
     round_index: int,
     checkpoint: str | None = None,
+    skip_fallen: bool = False,
 ) -> list[Segment]:
-    """Roll the bundle's current policy (sampled actions) and cut 1.5 s segments."""
+    """Roll the bundle's current policy (sampled actions) and cut 1.5 s segments
+    (``skip_fallen``: none that starts after a fall; ``trainer.rollout.collect_segments``)."""
     from trainer.rollout import collect_segments
 
     return collect_segments(
@@ -213,6 +221,7 @@ def make_round_segments(
         deterministic=False,
         horizon=bundle.config.horizon,
         meta={"round": round_index, "checkpoint": checkpoint},
+        skip_fallen=skip_fallen,
     )
 
 
@@ -564,6 +573,7 @@ class Run:
             seed=int(rng.integers(2**31 - 1)),
             round_index=r,
             checkpoint=f"round_{r - 1:03d}",
+            skip_fallen=cfg.skip_fallen_windows,
         )
         strategy = cfg.query_strategy if reward_model is not None else "uniform"
         pairs = choose_pairs(

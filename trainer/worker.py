@@ -108,6 +108,8 @@ class WorkerConfig:
     bundled Hopper demos) in a fifth of the time, so clips appear within a minute."""
     segment_seconds: float = 1.5
     segments_per_round: int = 24
+    skip_fallen_windows: bool = False
+    """No clip starts after the policy has fallen (``trainer.run.RunConfig.skip_fallen_windows``)."""
     pairs_per_round: int = 40
     labels_per_pair: int = 1
     labels_per_round: int = 30
@@ -559,6 +561,7 @@ class ExperimentWorker:
                 seg_len=segment_steps(self.env_id, cfg.segment_seconds),
                 horizon=bundle.config.horizon,
                 meta={"round": r, "checkpoint": f"round_{r:03d}"},
+                skip_fallen=cfg.skip_fallen_windows,
             )
         finally:
             bundle.close()

@@ -50,6 +50,12 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 
     def typed(key: str, raw: str) -> Any:
         kind = types[key]
+        if kind == "bool":
+            if raw.lower() in ("true", "1", "yes", "on"):
+                return True
+            if raw.lower() in ("false", "0", "no", "off"):
+                return False
+            raise ValueError(f"{raw!r} is not true or false")
         try:
             if "int" in kind and "float" not in kind:
                 return int(raw)

@@ -82,6 +82,13 @@ def register(app: typer.Typer) -> None:
                 help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode (default: the learned reward as it is).",
             ),
         ] = None,
+        skip_fallen: Annotated[
+            bool,
+            typer.Option(
+                "--skip-fallen/--keep-fallen",
+                help="No segment to label starts after the policy has fallen (the one the fall is in is kept).",
+            ),
+        ] = False,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -124,6 +131,7 @@ def register(app: typer.Typer) -> None:
                 ppo_target_kl=target_kl,
                 bc_floor=bc_floor,
                 fallen_learned_reward=fallen_reward,
+                skip_fallen_windows=skip_fallen,
             )
             config.check()
         except ValueError as exc:

@@ -168,6 +168,8 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     assert bad.exit_code == 2 and "cannot set seed" in _text(bad)
     bad = _bench(out, "--set", "n_envs=many")
     assert bad.exit_code == 2 and "not a valid" in _text(bad)
+    bad = _bench(out, "--set", "skip_fallen_windows=maybe")
+    assert bad.exit_code == 2 and "'maybe' is not true or false" in _text(bad)
     bad = _bench(out, "--env", "Walker2d-v5")  # no bundled demos: said so, with how to get some
     assert bad.exit_code == 2 and "bundles no demos for 'Walker2d-v5'" in _text(bad) and "demos collect" in _text(bad)
     assert not out.exists()
@@ -252,3 +254,27 @@ def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones
     # Without the variant in the grid, the plain baseline is the one.
     plain = {t for t, _, _ in target_checks(GridData(spec, {}, [], summary[:2], {}, {}), "bc_pref+lowlr")}
     assert "≥ 1.3× preferences only" in plain and "≥ 1.3× preferences only, lr 1e-4" not in plain
+    # A variant of the variant (bc_pref+lowlr+alive) meets the longest shared one (pref_only+lowlr).
+    alive = [dict(summary[0], method="bc_pref+lowlr+alive"), *summary[1:]]
+    deeper = {t for t, _, _ in target_checks(GridData(spec, {}, [], alive, {}, {}), "bc_pref+lowlr+alive")}
+    assert "≥ 1.3× preferences only, lr 1e-4" in deeper and "≥ 1.3× preferences only (SB3's PPO lr 3e-4)" in deeper
+
+
+def test_set_casts_true_and_false_for_switches():
+    from preflab.commands.bench import _parse_set
+
+    got = _parse_set(["skip_fallen_windows=true", "ppo_lr_anneal=False", "rollback=0", "n_envs=4"])
+    assert got == {"skip_fallen_windows": True, "ppo_lr_anneal": False, "rollback": False, "n_envs": 4}
+
+
+def test_the_recorded_command_pastes_back_as_it_ran(tmp_path, monkeypatch):
+    import shlex
+
+    from trainer.bench import _record_command
+
+    argv = ["/venv/bin/preflab", "bench", "paper", "--sweep", "", "--methods", "bc_pref+lowlr", "--doc", "my doc.md"]
+    monkeypatch.setattr("sys.argv", argv)
+    _record_command(tmp_path)
+    command = json.loads((tmp_path / "commands.json").read_text())[-1]["command"]
+    assert command.startswith("preflab bench paper --sweep '' ")
+    assert shlex.split(command) == ["preflab", *argv[1:]]

@@ -63,3 +63,38 @@ def test_random_policy_falls_fast_on_the_true_env():
     rand = lambda obs: rng.uniform(-1, 1, size=(len(obs), 3))  # noqa: E731
     mean, _ = evaluate(rand, "Hopper-v5", n_episodes=5, seed=0)
     assert mean < 100  # ~30 steps of ~1 reward each; a full episode would be ~1000
+
+
+
+def _stand_still(obs: np.ndarray) -> np.ndarray:
+    """No torque: Hopper topples after ~150 steps, inside its first 188-step segment."""
+    return np.zeros((len(obs), 3), dtype=np.float32)
+
+
+def test_skip_fallen_starts_no_segment_after_the_fall():
+    kept = collect_segments(_stand_still, "Hopper-v5", 4, seed=3)
+    # Without the option, the second segment of each 400-step episode is a body lying
+    # still after the fall: the training env pays it exactly 0, so its pairs are ties.
+    assert [s.meta["episode"] for s in kept] == [0, 0, 1, 1]
+    assert all(np.all(s.true_rewards == 0.0) for s in kept[1::2])
+    skipped = collect_segments(_stand_still, "Hopper-v5", 4, seed=3, skip_fallen=True)
+    assert [s.meta["episode"] for s in skipped] == [0, 1, 2, 3]
+    for seg in skipped:
+        # Each holds the fall: alive (paid) steps first, then the absorbed zeros.
+        assert seg.true_rewards[0] > 0 and seg.true_rewards[-1] == 0.0
+    # The same episode seeds give the same first segment either way.
+    np.testing.assert_array_equal(skipped[0].obs, kept[0].obs)
+    np.testing.assert_array_equal(skipped[1].obs, kept[2].obs)
+
+
+def test_skip_fallen_changes_nothing_for_a_policy_that_stays_up():
+    from trainer.experts import bundled_expert_dir, load_expert
+
+    model, normalizer = load_expert(bundled_expert_dir("Hopper-v5"))
+    kw = dict(seed=8, obs_normalizer=normalizer, deterministic=True)
+    a = collect_segments(model, "Hopper-v5", 4, **kw)
+    b = collect_segments(model, "Hopper-v5", 4, skip_fallen=True, **kw)
+    assert [s.meta["episode"] for s in a] == [s.meta["episode"] for s in b] == [0, 0, 1, 1]
+    assert all(s.true_rewards.min() > 0 for s in a)  # the expert hops through both segments
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.obs, y.obs)
