@@ -13,6 +13,8 @@ the way). Choices, and why (also in docs/trainer.md):
   MSE is the NLL with a fixed std.
 - **log_std after BC**: set to ``log_std`` (default −1, std ≈ 0.37 on actions in [−1, 1]):
   PPO then samples near the demos. A cloned policy left at log_std 0 acts nearly randomly.
+  With ``log_std_scaled`` the std is 0.37 × each action's half range (Humanoid's actions
+  lie in [−0.4, 0.4]).
 - **Batch size**: 10 000 (the paper's), or the whole dataset when smaller; the number of
   gradient steps is fixed (``n_updates``) so five 60-step segments train as long as
   fifty episodes do.
@@ -48,9 +50,27 @@ class BCConfig:
     lr: float = 1e-3
     log_std: float = -1.0
     """The actor's log std after BC (the exploration PPO starts with)."""
+    log_std_scaled: bool = False
+    """Add the log of each action's half range to ``log_std``: std 0.37 × half range. The
+    same on Hopper (actions in [−1, 1]); on Humanoid (actions in [−0.4, 0.4]) a std of 0.37
+    is nearly uniform noise: the cloned policy scored 565 with its mean action but 158
+    sampled (random actions: 118), and 365 at this scaling (std 0.15)."""
     val_fraction: float = 0.0
     """Transitions held out to report a validation loss (0: none)."""
     min_obs_std: float = 0.05
+
+
+def exploration_log_std(action_space: Any, config: BCConfig) -> np.ndarray:
+    """Per-action log std BC leaves the policy with (``BCConfig.log_std``/``log_std_scaled``)."""
+    dims = int(np.prod(action_space.shape))
+    log_std = np.full(dims, config.log_std, dtype=np.float64)
+    if config.log_std_scaled:
+        half = (np.asarray(action_space.high, dtype=np.float64) - np.asarray(action_space.low, dtype=np.float64)) / 2
+        half = half.reshape(-1)
+        if not np.all(np.isfinite(half) & (half > 0)):
+            raise ValueError("log_std_scaled needs a bounded action space")
+        log_std += np.log(half)
+    return log_std
 
 
 @dataclass
@@ -134,7 +154,7 @@ def train_bc(
         report.rows.append({"epoch": epoch, "updates": updates, "train_loss": total / count, "val_loss": val_loss})
     policy.set_training_mode(False)
     with torch.no_grad():
-        policy.log_std.fill_(config.log_std)
+        policy.log_std.copy_(torch.as_tensor(exploration_log_std(policy.action_space, config), dtype=policy.log_std.dtype))
     policy.optimizer.zero_grad(set_to_none=True)
     report.seconds = time.perf_counter() - start_time
     if log_path is not None:

@@ -95,6 +95,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # The default with no segment to label starting after a fall (the one the fall is in
     # is kept): fewer ties of two lying bodies for the teacher:
     "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
+    # The default with the policy's std after BC scaled to each action's range (the same
+    # on Hopper; 0.15 on Humanoid, where 0.37 made the cloned policy act nearly at random):
+    "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
@@ -121,6 +124,7 @@ METHOD_LABELS = {
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall",
+    "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -142,6 +146,7 @@ METHOD_COLORS = {
     "true_reward+lowlr": "#B2DF8A",
     "pref_only+lowlr": "#FDBF6F",
     "bc_pref+lowlr+alive": "#E31A1C",
+    "bc_pref+lowlr+std": "#A6CEE3",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.

@@ -78,6 +78,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "bc_floor": 0.0,
     "fallen_learned_reward": None,
     "skip_fallen_windows": False,
+    "bc_std_scaled": False,
 }
 
 
@@ -143,6 +144,10 @@ class RunConfig:
     """PPO's reward on the steps after the training env would have terminated, in the
     learned reward's normalised units (None: the learned reward as it is); see
     ``trainer.ppo.PPOConfig.fallen_reward``."""
+    bc_std_scaled: bool = False
+    """The policy's std after BC is 0.37 × each action's half range, not 0.37
+    (``trainer.bc.BCConfig.log_std_scaled``): the same on Hopper, 0.15 on Humanoid, whose
+    cloned policy acted almost at random when sampled with a std of 0.37."""
     skip_fallen_windows: bool = False
     """No segment to label starts after the step the true env would have ended the
     episode on (the one the fall happens in is kept): on Humanoid, a policy that falls
@@ -527,7 +532,7 @@ class Run:
                 cfg.env_id,
                 self.ckpt_dir / "round_000",
                 seed=cfg.seed,
-                config=BCConfig(n_updates=cfg.bc_updates),
+                config=BCConfig(n_updates=cfg.bc_updates, log_std_scaled=cfg.bc_std_scaled),
                 ppo_config=self._ppo_config(),
                 extra_obs=extra,
             )

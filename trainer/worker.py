@@ -106,6 +106,9 @@ class WorkerConfig:
     bc_batch_size: int = 2000
     """The paper's BC used 10,000; 2,000 reached a better clone (3,254 vs 2,908 on the
     bundled Hopper demos) in a fifth of the time, so clips appear within a minute."""
+    bc_std_scaled: bool = True
+    """The policy's std after BC is 0.37 × each action's half range
+    (``trainer.run.RunConfig.bc_std_scaled``; the same on Hopper, 0.15 on Humanoid)."""
     segment_seconds: float = 1.5
     segments_per_round: int = 24
     skip_fallen_windows: bool = False
@@ -475,7 +478,7 @@ class ExperimentWorker:
                     self.env_id,
                     tmp,
                     seed=cfg.seed,
-                    config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size),
+                    config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled),
                     ppo_config=PPOConfig(n_envs=cfg.n_envs, learning_rate=cfg.ppo_lr),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")

@@ -89,6 +89,13 @@ def register(app: typer.Typer) -> None:
                 help="No segment to label starts after the policy has fallen (the one the fall is in is kept).",
             ),
         ] = False,
+        bc_std_scaled: Annotated[
+            bool,
+            typer.Option(
+                "--bc-std-scaled/--bc-std-absolute",
+                help="After BC the policy samples with std 0.37 x each action's half range (absolute: 0.37).",
+            ),
+        ] = True,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
@@ -132,6 +139,7 @@ def register(app: typer.Typer) -> None:
                 bc_floor=bc_floor,
                 fallen_learned_reward=fallen_reward,
                 skip_fallen_windows=skip_fallen,
+                bc_std_scaled=bc_std_scaled,
             )
             config.check()
         except ValueError as exc:

@@ -87,3 +87,17 @@ def test_clone_refuses_demos_of_another_env(scripted_demos):
     )
     with pytest.raises(ValueError, match="Walker2d-v5"):
         clone(other, "Hopper-v5")
+
+
+def test_scaled_exploration_std_follows_each_actions_range():
+    from gymnasium.spaces import Box
+
+    from trainer.bc import BCConfig, exploration_log_std
+
+    hopper = Box(-1.0, 1.0, (3,), np.float32)
+    np.testing.assert_allclose(exploration_log_std(hopper, BCConfig(log_std_scaled=True)), [-1.0] * 3)
+    mixed = Box(np.array([-0.4, -2.0], np.float32), np.array([0.4, 2.0], np.float32))
+    np.testing.assert_allclose(np.exp(exploration_log_std(mixed, BCConfig(log_std_scaled=True))), np.exp(-1.0) * np.array([0.4, 2.0]), rtol=1e-6)
+    np.testing.assert_allclose(exploration_log_std(mixed, BCConfig()), [-1.0, -1.0])
+    with pytest.raises(ValueError, match="bounded action space"):
+        exploration_log_std(Box(-np.inf, np.inf, (2,), np.float32), BCConfig(log_std_scaled=True))

@@ -43,10 +43,13 @@ def test_humanoid_bc_segments_reward_ppo_and_clip(tmp_path):
     torch.set_num_threads(1)
     demos = _random_demos()
     bundle, report = clone(
-        demos, ENV, tmp_path / "bc", seed=0, config=BCConfig(n_updates=30, batch_size=150),
+        demos, ENV, tmp_path / "bc", seed=0, config=BCConfig(n_updates=30, batch_size=150, log_std_scaled=True),
         ppo_config=PPOConfig(n_envs=1, n_steps=128, batch_size=64),
     )
     assert report.train_loss < report.rows[0]["train_loss"]  # BC learned something
+    # Humanoid's actions lie in [-0.4, 0.4]: the policy samples with std 0.37 × 0.4, not 0.37.
+    std = bundle.model.policy.log_std.detach().exp().numpy()
+    np.testing.assert_allclose(std, np.exp(-1.0) * 0.4, rtol=1e-5)
     seg_len = segment_steps(ENV)
     assert seg_len == 100
     segments = collect_segments(bundle.model, ENV, 4, seed=1, obs_normalizer=bundle.vecnorm, seg_len=seg_len)
