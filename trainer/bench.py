@@ -196,7 +196,7 @@ class GridSpec:
     """RunConfig settings applied to every run cell (e.g. smaller nets for a quick grid)."""
 
     def check(self) -> None:
-        unknown = [m for m in self.methods if m not in METHODS]
+        unknown = [m for m in (*self.methods, *self.sweep_methods) if m not in METHODS]
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
         unknown = [r for r in self.regimes if r not in REGIMES]

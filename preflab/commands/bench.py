@@ -85,6 +85,10 @@ def paper(
     sweep: Annotated[
         Optional[str], typer.Option("--sweep", help="Other label budgets for the sweep methods ('' for none).")
     ] = None,
+    sweep_methods: Annotated[
+        Optional[str],
+        typer.Option("--sweep-methods", help="Methods the label sweep runs (default pref_only,bc_pref,imitation)."),
+    ] = None,
     steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="PPO env steps per run.")] = None,
     rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds per run.")] = None,
     eval_episodes: Annotated[Optional[int], typer.Option("--eval-episodes", min=1, help="Evaluation episodes.")] = None,
@@ -118,6 +122,7 @@ def paper(
         ("teachers", _split(teachers)),
         ("seeds", _split(seeds, int)),
         ("sweep", _split(sweep, int)),
+        ("sweep_methods", _split(sweep_methods)),
         ("labels", labels),
         ("steps", steps),
         ("rounds", rounds),

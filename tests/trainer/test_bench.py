@@ -164,6 +164,8 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     out = tmp_path / "grid"
     bad = _bench(out, "--methods", "bc_pref,dagger")
     assert bad.exit_code == 2 and "unknown method(s) dagger" in _text(bad)
+    bad = _bench(out, "--sweep-methods", "pref_only,dagger")
+    assert bad.exit_code == 2 and "unknown method(s) dagger" in _text(bad)
     bad = _bench(out, "--set", "seed=3")
     assert bad.exit_code == 2 and "cannot set seed" in _text(bad)
     bad = _bench(out, "--set", "n_envs=many")
@@ -278,3 +280,14 @@ def test_the_recorded_command_pastes_back_as_it_ran(tmp_path, monkeypatch):
     command = json.loads((tmp_path / "commands.json").read_text())[-1]["command"]
     assert command.startswith("preflab bench paper --sweep '' ")
     assert shlex.split(command) == ["preflab", *argv[1:]]
+
+
+def test_the_label_sweep_runs_the_methods_asked_for(tmp_path):
+    out = tmp_path / "grid"
+    listed = _bench(out, "--methods", "bc_only,bc_pref+lowlr,pref_only", "--sweep", "40,80",
+                    "--sweep-methods", "bc_pref+lowlr", "--dry-run")  # fmt: skip
+    assert listed.exit_code == 0, listed.output
+    would = [line for line in listed.output.splitlines() if "would run" in line]
+    swept = [line for line in would if " 40 labels" in line or " 80 labels" in line]
+    assert len(swept) == 2 and all("bc_pref+lowlr few oracle" in line for line in swept)
+    assert not out.exists() or not (out / "grid.json").exists()  # a dry run writes nothing
