@@ -98,6 +98,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # The default with the policy's std after BC scaled to each action's range (the same
     # on Hopper; 0.15 on Humanoid, where 0.37 made the cloned policy act nearly at random):
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
+    # ... and after the env would have ended the episode PPO sees a fixed low reward (as
+    # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
+    "bc_pref+lowlr+std+fall": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "fallen_learned_reward": -3.0}),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
@@ -125,6 +128,7 @@ METHOD_LABELS = {
     "pref_only+lowlr": "preferences only, lr 1e-4",
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
+    "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -147,6 +151,7 @@ METHOD_COLORS = {
     "pref_only+lowlr": "#FDBF6F",
     "bc_pref+lowlr+alive": "#E31A1C",
     "bc_pref+lowlr+std": "#A6CEE3",
+    "bc_pref+lowlr+std+fall": "#FF7F00",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
