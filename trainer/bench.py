@@ -101,6 +101,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
     "bc_pref+lowlr+std+fall": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "fallen_learned_reward": -3.0}),
+    # Scaled std and PPO's learning rate at 3e-5: on Humanoid, 1e-4 still gave updates with
+    # an approximate KL of 0.4-0.7 and 40-75 % of samples clipped:
+    "bc_pref+lr3e-5+std": ("bc_pref", {"ppo_lr": 3e-5, "bc_std_scaled": True}),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
@@ -129,6 +132,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
+    "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -152,6 +156,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive": "#E31A1C",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
+    "bc_pref+lr3e-5+std": "#1B9E77",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
