@@ -111,8 +111,9 @@ class WorkerConfig:
     (``trainer.run.RunConfig.bc_std_scaled``; the same on Hopper, 0.15 on Humanoid)."""
     segment_seconds: float = 1.5
     segments_per_round: int = 24
-    skip_fallen_windows: bool = False
-    """No clip starts after the policy has fallen (``trainer.run.RunConfig.skip_fallen_windows``)."""
+    skip_fallen_windows: bool = True
+    """No clip starts after the policy has fallen (``trainer.run.RunConfig.skip_fallen_windows``):
+    a person has nothing to judge in two clips of a body lying still."""
     pairs_per_round: int = 40
     labels_per_pair: int = 1
     labels_per_round: int = 30

@@ -88,7 +88,7 @@ def register(app: typer.Typer) -> None:
                 "--skip-fallen/--keep-fallen",
                 help="No segment to label starts after the policy has fallen (the one the fall is in is kept).",
             ),
-        ] = False,
+        ] = True,
         bc_std_scaled: Annotated[
             bool,
             typer.Option(
