@@ -1089,7 +1089,7 @@ def _settings_lines(spec: GridSpec, data: GridData, commands: list[dict[str, Any
         f"- Teachers: " + "; ".join(f"`{t}` = {_teacher_text(t)}" for t in spec.teachers),
     ]
     if spec.overrides:
-        lines.append(f"- Run settings changed from `preflab run`'s defaults: `{json.dumps(spec.overrides)}`")
+        lines.append(f"- Settings every cell of this grid overrides (`--set`): `{json.dumps(spec.overrides)}`")
     lines += ["", "Commands that produced these results:", "", "```"]
     seen = []
     for c in commands:
