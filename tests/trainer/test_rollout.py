@@ -65,7 +65,6 @@ def test_random_policy_falls_fast_on_the_true_env():
     assert mean < 100  # ~30 steps of ~1 reward each; a full episode would be ~1000
 
 
-
 def _stand_still(obs: np.ndarray) -> np.ndarray:
     """No torque: Hopper topples after ~150 steps, inside its first 188-step segment."""
     return np.zeros((len(obs), 3), dtype=np.float32)
