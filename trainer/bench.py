@@ -92,8 +92,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
     # The true-reward ceiling with the same KL limit:
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
-    # The default with no segment to label starting after a fall (the one the fall is in
-    # is kept): fewer ties of two lying bodies for the teacher:
+    # No segment to label starting after a fall (the one the fall is in is kept): no ties
+    # of two lying bodies for the teacher. With lr 1e-4 this is what `preflab run` and the
+    # worker do on Hopper (on Humanoid they also scale the std: bc_pref+lowlr+std):
     "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
     # The default with the policy's std after BC scaled to each action's range (the same
     # on Hopper; 0.15 on Humanoid, where 0.37 made the cloned policy act nearly at random):
@@ -124,12 +125,12 @@ METHOD_LABELS = {
     "bc_pref+kl": "BC + preferences, PPO KL limit",
     "bc_pref+bcfloor": "BC + preferences, BC term kept",
     "bc_pref+kl0.1": "BC + preferences, PPO KL limit 0.1",
-    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4 (preflab's default)",
+    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4",
     "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
     "true_reward+kl": "PPO on true reward, KL limit",
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
-    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall",
+    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default)",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -421,10 +422,15 @@ def run_grid(
     """
     spec.check()
     root.mkdir(parents=True, exist_ok=True)
-    union = merge_specs(load_spec(root), spec) if (root / "grid.json").exists() else spec
-    if not dry_run:
-        (root / "grid.json").write_text(json.dumps(asdict(union), indent=2))
-        _record_command(root)
+    # Two `bench paper` started together on one directory: each merges its grid into the
+    # saved union under the lock, and the file is replaced whole, so neither reads half a
+    # file nor drops what the other added.
+    with (root / "grid.lock").open("a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        union = merge_specs(load_spec(root), spec) if (root / "grid.json").exists() else spec
+        if not dry_run:
+            _write_text(root / "grid.json", json.dumps(asdict(union), indent=2))
+            _record_command(root)
     todo: list[tuple[Cell, Path]] = []
     results: list[CellResult] = []
     for cell in spec.cells():
@@ -596,7 +602,14 @@ def _record_command(root: Path) -> None:
     # Quoted as a shell would need it, so that the command pastes back as it ran (--sweep '').
     argv = shlex.join(["preflab", *sys.argv[1:]] if Path(sys.argv[0]).name == "preflab" else sys.argv)
     history.append({"at": _now(), "command": argv, "machine": machine_description()})
-    path.write_text(json.dumps(history, indent=2))
+    _write_text(path, json.dumps(history, indent=2))
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Replace ``path`` whole (temp file, fsync, rename): a reader never sees half of it."""
+    from trainer.ppo import atomic_write_bytes
+
+    atomic_write_bytes(path, text.encode())
 
 
 def _now() -> str:

@@ -339,20 +339,19 @@ def test_a_labeller_token_or_cookie_on_every_admin_route_is_403(world):
               "PATCH": {"status": "done", "role": "admin", "active": True, "description": "pwned"}}
     before = snapshot(url)
     cookie = _session_cookie(server, world["lab"])
-    with _client(server) as c:
-        page = httpx.get(server.url + f"/label/{world['exp']}", cookies={"preflab_session": cookie})
-        csrf = meta_csrf(page.text)
+    with _client(server) as c, _client(server) as session:
+        session.cookies.set("preflab_session", cookie)  # the labeller's browser session
+        csrf = meta_csrf(session.get(f"/label/{world['exp']}").text)
         for method, path in routes:
             filled = path.format(**ids)
             body = bodies.get(method)
             r = c.request(method, filled, json=body, headers=bearer(world["lab"]))
             assert r.status_code == 403, (method, filled, r.status_code, r.text)
-            r = c.request(method, filled, json=body, cookies={"preflab_session": cookie},
-                          headers={"X-CSRF-Token": csrf})
+            r = session.request(method, filled, json=body, headers={"X-CSRF-Token": csrf})
             assert r.status_code == 403, ("cookie", method, filled, r.status_code)
             r = c.request(method, filled, json=body)
             assert r.status_code == 401, ("anonymous", method, filled)
         # The admin pages too.
         for path in ("/experiments", f"/experiments/{world['exp']}/dashboard"):
-            assert c.get(path, cookies={"preflab_session": cookie}).status_code == 403
+            assert session.get(path).status_code == 403
     assert snapshot(url) == before

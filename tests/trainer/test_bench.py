@@ -291,3 +291,24 @@ def test_the_label_sweep_runs_the_methods_asked_for(tmp_path):
     swept = [line for line in would if " 40 labels" in line or " 80 labels" in line]
     assert len(swept) == 2 and all("bc_pref+lowlr few oracle" in line for line in swept)
     assert not out.exists() or not (out / "grid.json").exists()  # a dry run writes nothing
+
+
+@pytest.mark.slow
+def test_bench_papers_started_together_on_one_directory_keep_every_grid(tmp_path):
+    """Four `bench paper` processes, started at once on one results directory, each with
+    its own seed: none fails on the shared grid.json, and the saved union has all four."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "grid"
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "preflab", "bench", "paper", "--out", str(out),
+                          "--doc", str(tmp_path / f"report{k}.md"), *TINY, "--methods", "bc_only", "--seeds", str(k)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for k in range(4)
+    ]  # fmt: skip
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outputs
+    saved = json.loads((out / "grid.json").read_text())
+    assert sorted(saved["seeds"]) == [0, 1, 2, 3]
+    assert len(json.loads((out / "commands.json").read_text())) == 4
