@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from trainer.files import atomic_write_bytes
 from trainer.run import (
     EVAL_SEED,
     METRIC_FIELDS,
@@ -607,8 +608,6 @@ def _record_command(root: Path) -> None:
 
 def _write_text(path: Path, text: str) -> None:
     """Replace ``path`` whole (temp file, fsync, rename): a reader never sees half of it."""
-    from trainer.ppo import atomic_write_bytes
-
     atomic_write_bytes(path, text.encode())
 
 

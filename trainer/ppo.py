@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import pickle
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -41,6 +40,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper,
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from trainer.envs import TRAINING_HORIZON, training_env
+from trainer.files import atomic_write_bytes
 
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -305,21 +305,6 @@ class BCRegularizedPPO(PPO):
 
 
 # --------------------------------------------------------------------------- bundles
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name beside ``path``, fsync, rename over ``path``.
-
-    On any failure (a full disk: ``OSError(ENOSPC)``) the temporary file is removed and
-    ``path`` is untouched."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 @dataclass

@@ -44,6 +44,7 @@ from sqlalchemy.exc import IntegrityError
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
 from trainer.defaults import PRODUCT_PPO_LR
+from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
 
@@ -166,16 +167,7 @@ class WorkerConfig:
 
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with tmp.open("w") as f:
-            json.dump(data, f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a full disk must not be left fuller by a partial file
-        raise
+    atomic_write_bytes(path, json.dumps(data, indent=2).encode())  # a full disk leaves no partial file
 
 
 def atomic_dir(final: Path, build: Callable[[Path], None]) -> Path:
