@@ -106,6 +106,22 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # Scaled std and PPO's learning rate at 3e-5: on Humanoid, 1e-4 still gave updates with
     # an approximate KL of 0.4-0.7 and 40-75 % of samples clipped:
     "bc_pref+lr3e-5+std": ("bc_pref", {"ppo_lr": 3e-5, "bc_std_scaled": True}),
+    # Scaled std, lr 1e-4, and PPO stops an update's epochs once its approximate KL passes
+    # 1.5 × 0.03: on Humanoid (17 action dimensions, std 0.15) 10 full epochs gave KLs of
+    # 0.9-15 per update. With the true reward, the same, to see whether PPO from BC can
+    # improve on Humanoid at all at this budget:
+    "bc_pref+lowlr+std+kl": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
+    "true_reward+lowlr+std+kl": ("true_reward", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
+    # ... with the BC term kept at half its weight for the whole run (bc_pref+lowlr+std+kl
+    # held BC's level while the term decayed in round 1 and fell to half of it after), or
+    # with a low learned reward after the fall (the reward model never sees a lying body
+    # once no segment starts after a fall, so its reward there is a guess):
+    "bc_pref+lowlr+std+kl+floor": (
+        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 0.5}
+    ),
+    "bc_pref+lowlr+std+kl+fall": (
+        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "fallen_learned_reward": -3.0}
+    ),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
@@ -135,6 +151,10 @@ METHOD_LABELS = {
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
+    "bc_pref+lowlr+std+kl": "BC + preferences, lr 1e-4, scaled std, KL limit 0.03",
+    "true_reward+lowlr+std+kl": "PPO on true reward, lr 1e-4, scaled std, KL limit 0.03",
+    "bc_pref+lowlr+std+kl+floor": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term kept at half",
+    "bc_pref+lowlr+std+kl+fall": "BC + preferences, lr 1e-4, scaled std, KL limit, fallen steps pay a low reward",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -159,6 +179,10 @@ METHOD_COLORS = {
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",
+    "bc_pref+lowlr+std+kl": "#7570B3",
+    "true_reward+lowlr+std+kl": "#66A61E",
+    "bc_pref+lowlr+std+kl+floor": "#E7298A",
+    "bc_pref+lowlr+std+kl+fall": "#A6761D",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.

@@ -29,6 +29,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from trainer.files import atomic_write_bytes
 from trainer.labels import CHOICES, preference_target
 from trainer.types import Demos, Segment
 
@@ -79,6 +80,8 @@ LATER_SETTINGS: dict[str, Any] = {
     "fallen_learned_reward": None,
     "skip_fallen_windows": False,
     "bc_std_scaled": False,
+    "ppo_n_epochs": 10,
+    "ppo_batch_size": 64,
 }
 
 
@@ -137,6 +140,12 @@ class RunConfig:
     ppo_target_kl: float = 0.0
     """PPO stops an update's epochs early once the approximate KL between the old and new
     policy passes 1.5 × this (SB3's ``target_kl``; 0: no limit)."""
+    ppo_n_epochs: int = 10
+    """Passes over each PPO rollout (SB3's default). Fewer passes move the policy less per
+    update at the same sample cost."""
+    ppo_batch_size: int = 64
+    """PPO minibatch size (SB3's default); a larger one takes fewer, less noisy gradient
+    steps per update."""
     bc_floor: float = 0.0
     """The BC term's weight during PPO never decays below ``bc_floor × bc_coef`` (0: it
     decays to nothing over ``bc_decay_fraction`` of the steps, as before)."""
@@ -176,6 +185,8 @@ class RunConfig:
             raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
         if self.demo_episodes < 0 or self.n_demo_segments < 0:
             raise ValueError("--demo-episodes and --n-demo-segments must be 0 or more")
+        if self.ppo_n_epochs < 1 or self.ppo_batch_size < 2:
+            raise ValueError("ppo_n_epochs must be at least 1 and ppo_batch_size at least 2")
         if self.query_strategy not in ("disagreement", "uniform"):
             raise ValueError("--query must be 'disagreement' or 'uniform'")
 
@@ -431,9 +442,7 @@ class Run:
                     csv.writer(f).writerows(kept)
 
     def _write_state(self, state: dict[str, Any]) -> None:
-        tmp = self.out / (STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(state, indent=2))
-        tmp.replace(self.out / STATE_FILE)
+        atomic_write_bytes(self.out / STATE_FILE, json.dumps(state, indent=2).encode())
 
     def _append_metrics(self, row: dict[str, Any]) -> None:
         append_csv(self.out / "metrics.csv", METRIC_FIELDS, [row])
@@ -490,6 +499,8 @@ class Run:
             n_envs=cfg.n_envs,
             n_steps=n_steps,
             learning_rate=cfg.ppo_lr,
+            n_epochs=cfg.ppo_n_epochs,
+            batch_size=cfg.ppo_batch_size,
             target_kl=cfg.ppo_target_kl or None,
             fallen_reward=cfg.fallen_learned_reward,
         )
@@ -844,9 +855,7 @@ def select_by_learned_reward(
         "reward_model_round": last,
         "episodes_per_round": n_episodes,
     }
-    tmp = out / (SELECTION_FILE + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out / SELECTION_FILE)
+    atomic_write_bytes(out / SELECTION_FILE, json.dumps(result, indent=2).encode())
     log(f"selected round {best}'s policy by the learned reward: true return {mean:.1f} ± {std:.1f}")
     return result
 

@@ -67,6 +67,10 @@ def register(app: typer.Typer) -> None:
                 help="PPO learning rate (1e-4: SB3's 3e-4 made updates reach KL 0.5-13 and lose the policy; docs/results.md).",
             ),
         ] = PRODUCT_PPO_LR,
+        ppo_epochs: Annotated[
+            int, typer.Option("--ppo-epochs", min=1, help="Passes over each PPO rollout (fewer: smaller steps per update).")
+        ] = 10,
+        ppo_batch_size: Annotated[int, typer.Option("--ppo-batch-size", min=2, help="PPO minibatch size.")] = 64,
         target_kl: Annotated[
             float,
             typer.Option("--target-kl", min=0.0, help="Stop a PPO update's epochs once its KL passes 1.5x this (0: no limit)."),
@@ -135,6 +139,8 @@ def register(app: typer.Typer) -> None:
                 n_envs=n_envs,
                 ppo_n_steps=ppo_n_steps,
                 ppo_lr=ppo_lr,
+                ppo_n_epochs=ppo_epochs,
+                ppo_batch_size=ppo_batch_size,
                 ppo_target_kl=target_kl,
                 bc_floor=bc_floor,
                 fallen_learned_reward=fallen_reward,

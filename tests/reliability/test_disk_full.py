@@ -202,11 +202,12 @@ def test_a_full_disk_while_writing_the_run_state_keeps_the_old_state(tmp_path, m
     r = Run(RunConfig(env_id="Hopper-v5"), out)
     r._write_state({"completed_round": 1, "wall_time_s": 10.0})
     disk = FullDisk(out, monkeypatch)
-    disk.fill_when(lambda p: p.name.startswith(STATE_FILE), room=5)
+    disk.fill_when(lambda p: STATE_FILE in p.name, room=5)
     with pytest.raises(OSError) as caught:
         r._write_state({"completed_round": 2, "wall_time_s": 20.0})
     assert caught.value.errno == errno.ENOSPC
     assert json.loads((out / STATE_FILE).read_text())["completed_round"] == 1
+    assert _no_temporaries(out) == []
     disk.free()
     r._write_state({"completed_round": 2, "wall_time_s": 20.0})
     assert json.loads((out / STATE_FILE).read_text())["completed_round"] == 2

@@ -239,3 +239,31 @@ def test_random_action_states_widen_the_policys_observation_statistics(demos_fil
     z_narrow = np.abs(narrow.normalize_obs(fallen)).mean()
     z_wide = np.abs(wide.normalize_obs(fallen)).mean()
     assert z_wide < 0.5 * z_narrow, (z_wide, z_narrow)
+
+
+def test_ppo_epochs_and_minibatch_reach_ppo_and_survive_a_resume(demos_file, tmp_path):
+    import json
+
+    from trainer.ppo import load_bundle
+
+    out = tmp_path / "epochs"
+    settings = dict(ppo_n_epochs=2, ppo_batch_size=128)
+    with pytest.raises(KeyboardInterrupt):
+        run(_config(demos_file, **settings), out, log=stop_in_round_2)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["ppo_n_epochs"] == 2 and saved["ppo_batch_size"] == 128
+    bundle = load_bundle(out / "checkpoints" / "round_001", "Hopper-v5", seed=0)
+    assert bundle.model.n_epochs == 2 and bundle.model.batch_size == 128
+    bundle.close()
+    # The same directory with other PPO settings is refused, naming the one that differs.
+    with pytest.raises(RuntimeError, match="ppo_n_epochs"):
+        run(_config(demos_file, ppo_n_epochs=3, ppo_batch_size=128), out)
+    run(_config(demos_file, **settings), out)
+    assert [r["round"] for r in _rows(out / "metrics.csv")] == ["0", "1", "2"]
+
+
+def test_impossible_ppo_settings_are_refused_before_anything_runs():
+    with pytest.raises(ValueError, match="ppo_n_epochs"):
+        RunConfig(ppo_n_epochs=0).check()
+    with pytest.raises(ValueError, match="ppo_batch_size"):
+        RunConfig(ppo_batch_size=1).check()
