@@ -119,8 +119,21 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+lowlr+std+kl+floor": (
         "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 0.5}
     ),
+    "bc_pref+lowlr+std+kl+floor1": (
+        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 1.0}
+    ),  # the BC term at full weight throughout
     "bc_pref+lowlr+std+kl+fall": (
         "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "fallen_learned_reward": -3.0}
+    ),
+    # ... with 4× the samples per PPO update (8,192: 1,024 steps × 8 envs; minibatch 256,
+    # so as many gradient steps per update): PPO on the true reward lost the cloned
+    # Humanoid's return too, as if 2,048 samples gave too noisy a gradient to follow:
+    "bc_pref+lowlr+std+kl+big": (
+        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256}
+    ),
+    "true_reward+lowlr+std+kl+big": (
+        "true_reward",
+        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256},
     ),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
@@ -155,6 +168,9 @@ METHOD_LABELS = {
     "true_reward+lowlr+std+kl": "PPO on true reward, lr 1e-4, scaled std, KL limit 0.03",
     "bc_pref+lowlr+std+kl+floor": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term kept at half",
     "bc_pref+lowlr+std+kl+fall": "BC + preferences, lr 1e-4, scaled std, KL limit, fallen steps pay a low reward",
+    "bc_pref+lowlr+std+kl+floor1": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term at full weight",
+    "bc_pref+lowlr+std+kl+big": "BC + preferences, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
+    "true_reward+lowlr+std+kl+big": "PPO on true reward, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -183,6 +199,9 @@ METHOD_COLORS = {
     "true_reward+lowlr+std+kl": "#66A61E",
     "bc_pref+lowlr+std+kl+floor": "#E7298A",
     "bc_pref+lowlr+std+kl+fall": "#A6761D",
+    "bc_pref+lowlr+std+kl+floor1": "#FB8072",
+    "bc_pref+lowlr+std+kl+big": "#666666",
+    "true_reward+lowlr+std+kl+big": "#B3DE69",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.
@@ -1157,7 +1176,7 @@ def write_report(
         _write_doc(other_doc, other_lines)
         rel = os.path.relpath(other_doc.parent / (other_doc.stem + "-figures"), doc.parent)
         link = os.path.relpath(other_doc, doc.parent)
-        lines += ["", f"## {spec.env_id}", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
+        lines += ["", f"## {spec.env_id}, {spec.steps:,} PPO steps", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
         lines += _settings_lines(spec, data, _commands(other_root))
         lines += ["", _summary_table(data), ""]
         lines += _figure_lines(figures, rel, only=lambda name: name.startswith("fig4_"))

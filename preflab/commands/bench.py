@@ -22,7 +22,14 @@ def default_out(env_id: str, quick: bool = False) -> Path:
     return base if env_id == "Hopper-v5" else base.with_name(f"{base.name}-{env_id.lower()}")
 
 
-def default_doc(env_id: str) -> Path:
+def default_doc(env_id: str, out: Path | None = None) -> Path:
+    """A grid's report: docs/results.md for Hopper's, docs/results-humanoid-v5.md for
+    another env's. A grid of its own beside them (``--out benchmarks/results/paper-NAME``,
+    e.g. a longer Humanoid budget) gets docs/results-NAME.md, so it overwrites no other."""
+    if out is not None and out.parent.resolve() == DEFAULT_OUT.parent.resolve():
+        prefix = DEFAULT_OUT.name + "-"
+        if out.name.startswith(prefix) and out.name != default_out(env_id).name:
+            return Path(f"docs/results-{out.name[len(prefix):]}.md")
     return Path("docs/results.md") if env_id == "Hopper-v5" else Path(f"docs/results-{env_id.lower()}.md")
 
 
@@ -159,7 +166,7 @@ def paper(
         raise typer.Exit(130) from None
     if dry_run:
         return
-    report = doc if doc is not None else (root / "results.md" if quick else default_doc(spec.env_id))
+    report = doc if doc is not None else (root / "results.md" if quick else default_doc(spec.env_id, root))
     path = write_report(root, report)
     failed = [r for r in results if r.status == "failed"]
     typer.echo(f"report: {path}")
@@ -191,12 +198,12 @@ def report(
             raise typer.BadParameter(f"{out} holds no grid (no grid.json); run `preflab bench paper --out {out}` first",
                                      param_hint="--out")  # fmt: skip
         env_id = load_spec(out).env_id
-        typer.echo(f"report: {write_report(out, doc if doc is not None else default_doc(env_id))}")
+        typer.echo(f"report: {write_report(out, doc if doc is not None else default_doc(env_id, out))}")
         return
     others = []
     for other in sorted(DEFAULT_OUT.parent.glob(f"{DEFAULT_OUT.name}-*")):
         if (other / "grid.json").exists():
-            others.append((other, default_doc(load_spec(other).env_id)))
+            others.append((other, default_doc(load_spec(other).env_id, other)))
     if not (DEFAULT_OUT / "grid.json").exists():
         raise typer.BadParameter(f"{DEFAULT_OUT} holds no grid (no grid.json); run `preflab bench paper` first",
                                  param_hint="--out")  # fmt: skip

@@ -213,11 +213,13 @@ def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one
     from trainer.bench import GridSpec
 
     monkeypatch.chdir(tmp_path)
-    for env_id, name, expert in (("Hopper-v5", "paper", 3000.0), ("Humanoid-v5", "paper-humanoid-v5", 5100.0)):
+    grids = (("Hopper-v5", "paper", 3000.0, 2048), ("Humanoid-v5", "paper-humanoid-v5", 5100.0, 2048),
+             ("Humanoid-v5", "paper-humanoid-v5-long", 5100.0, 4096))  # fmt: skip
+    for env_id, name, expert, steps in grids:
         root = tmp_path / "benchmarks" / "results" / name
         root.mkdir(parents=True)
         spec = GridSpec(env_id=env_id, methods=("bc_only",), regimes=("few",), teachers=("oracle",), seeds=(0,),
-                        sweep=(), steps=2048, rounds=2, eval_episodes=1)  # fmt: skip
+                        sweep=(), steps=steps, rounds=2, eval_episodes=1)  # fmt: skip
         (root / "grid.json").write_text(json.dumps(asdict(spec)))
         (root / "reference.json").write_text(json.dumps(
             {"env_id": env_id, "eval_episodes": 1, "expert_return": expert, "random_return": 10.0}))  # fmt: skip
@@ -227,11 +229,17 @@ def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one
     humanoid = (tmp_path / "docs" / "results-humanoid-v5.md").read_text()
     assert "Env Hopper-v5" in hopper and "R_expert = 3000.0" in hopper
     assert "Env Humanoid-v5" in humanoid and "R_expert = 5100.0" in humanoid and "Env Hopper-v5" not in humanoid
-    section = hopper[hopper.index("## Humanoid-v5"):]
+    section = hopper[hopper.index("## Humanoid-v5, 2,048 PPO steps"):]
     assert "[results-humanoid-v5.md](results-humanoid-v5.md)" in section and "R_expert = 5100.0" in section
+    # A second Humanoid grid (another budget) gets its own report and section; neither overwrites the other.
+    long = (tmp_path / "docs" / "results-humanoid-v5-long.md").read_text()
+    assert "paper-humanoid-v5-long" in long and "4,096 PPO env steps" in long and "4,096" not in humanoid
+    assert "[results-humanoid-v5-long.md](results-humanoid-v5-long.md)" in hopper[hopper.index("## Humanoid-v5, 4,096"):]
     # One grid asked for by --out gets its env's report.
     one = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5"])
     assert one.exit_code == 0 and "results-humanoid-v5.md" in one.output
+    other = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5-long"])
+    assert other.exit_code == 0 and "docs/results-humanoid-v5-long.md" in other.output
 
 
 def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones():
