@@ -9,3 +9,17 @@ docs/trainer.md, "Why PPO loses the policy it found").
 """
 
 PRODUCT_PPO_LR = 1e-4
+
+# Settings ``preflab run`` and the worker use on one env unless told otherwise, each
+# chosen by that env's grid (docs/trainer.md, "Humanoid: PPO from BC keeps the clone only
+# with the BC term"). On Humanoid-v5 PPO lost the cloned policy's return within two rounds
+# however it was run, on the true reward too, until the BC term stayed on: a KL limit of
+# 0.03 per update (17 action dimensions at std 0.15) and the BC term at full weight.
+ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
+    "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
+}
+
+
+def product_setting(env_id: str, name: str, fallback: float) -> float:
+    """``name``'s product value on ``env_id`` (``fallback`` where the env has none)."""
+    return ENV_PRODUCT_SETTINGS.get(env_id, {}).get(name, fallback)

@@ -43,7 +43,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from trainer.defaults import PRODUCT_PPO_LR
+from trainer.defaults import PRODUCT_PPO_LR, product_setting
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
@@ -146,6 +146,13 @@ class WorkerConfig:
     value_rewarmup_timesteps: int = 2048
     bc_coef: float = 1.0
     bc_decay_timesteps: int = 200_000
+    bc_floor: float | None = None
+    """The BC term's weight never decays below this share of ``bc_coef`` (None: the env's
+    product setting, ``trainer.defaults.ENV_PRODUCT_SETTINGS``: 1 on Humanoid-v5, else 0)."""
+    ppo_target_kl: float | None = None
+    """Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit;
+    None: the env's product setting, 0.03 on Humanoid-v5, else 0). Fixed when BC makes the
+    first policy: it is saved with it."""
     max_rounds: int = 0
     """Stop after this many PPO rounds (0: keep going)."""
     eval_episodes: int = 5
@@ -224,6 +231,11 @@ class ExperimentWorker:
         self.timings: dict[tuple[int, str], float] = {}
         self.latencies: dict[int, list[float]] = {}
         self.refits: dict[int, int] = {}
+
+    def setting(self, name: str, fallback: float) -> float:
+        """A ``WorkerConfig`` setting left at None: the env's product value, else ``fallback``."""
+        value = getattr(self.config, name)
+        return product_setting(self.env_id, name, fallback) if value is None else float(value)
 
     # ------------------------------------------------------------------ paths
     def policy_dir(self, r: int) -> Path:
@@ -472,7 +484,11 @@ class ExperimentWorker:
                     tmp,
                     seed=cfg.seed,
                     config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled),
-                    ppo_config=PPOConfig(n_envs=cfg.n_envs, learning_rate=cfg.ppo_lr),
+                    ppo_config=PPOConfig(
+                        n_envs=cfg.n_envs,
+                        learning_rate=cfg.ppo_lr,
+                        target_kl=self.setting("ppo_target_kl", 0.0) or None,
+                    ),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")
                 bundle.close()
@@ -990,6 +1006,7 @@ class ExperimentWorker:
                     bc_actions=None if bc is None else bc.actions,
                     bc_coef=cfg.bc_coef if bc is not None else 0.0,
                     bc_decay_timesteps=cfg.bc_decay_timesteps,
+                    bc_floor=self.setting("bc_floor", 0.0),
                 )
                 ppo_seconds += time.perf_counter() - t_chunk
                 first = False

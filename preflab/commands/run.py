@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from trainer.defaults import PRODUCT_PPO_LR
+from trainer.defaults import PRODUCT_PPO_LR, product_setting
 
 from preflab.commands._common import number, parse_key_values
 
@@ -72,13 +72,22 @@ def register(app: typer.Typer) -> None:
         ] = 10,
         ppo_batch_size: Annotated[int, typer.Option("--ppo-batch-size", min=2, help="PPO minibatch size.")] = 64,
         target_kl: Annotated[
-            float,
-            typer.Option("--target-kl", min=0.0, help="Stop a PPO update's epochs once its KL passes 1.5x this (0: no limit)."),
-        ] = 0.0,
+            Optional[float],
+            typer.Option(
+                "--target-kl",
+                min=0.0,
+                help="Stop a PPO update's epochs once its KL passes 1.5x this (0: no limit; default 0, 0.03 on Humanoid-v5).",
+            ),
+        ] = None,
         bc_floor: Annotated[
-            float,
-            typer.Option("--bc-floor", min=0.0, max=1.0, help="The BC term's weight never decays below this share of --bc-coef."),
-        ] = 0.0,
+            Optional[float],
+            typer.Option(
+                "--bc-floor",
+                min=0.0,
+                max=1.0,
+                help="The BC term's weight never decays below this share of --bc-coef (default 0, 1 on Humanoid-v5).",
+            ),
+        ] = None,
         fallen_reward: Annotated[
             Optional[float],
             typer.Option(
@@ -141,8 +150,8 @@ def register(app: typer.Typer) -> None:
                 ppo_lr=ppo_lr,
                 ppo_n_epochs=ppo_epochs,
                 ppo_batch_size=ppo_batch_size,
-                ppo_target_kl=target_kl,
-                bc_floor=bc_floor,
+                ppo_target_kl=product_setting(env, "ppo_target_kl", 0.0) if target_kl is None else target_kl,
+                bc_floor=product_setting(env, "bc_floor", 0.0) if bc_floor is None else bc_floor,
                 fallen_learned_reward=fallen_reward,
                 skip_fallen_windows=skip_fallen,
                 bc_std_scaled=bc_std_scaled,
