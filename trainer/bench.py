@@ -131,6 +131,11 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+lowlr+std+kl+big": (
         "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256}
     ),
+    # The true-reward ceiling with the BC term kept as bc_pref+lowlr+std+kl+floor1 keeps it:
+    "true_reward+lowlr+std+kl+floor1": (
+        "true_reward",
+        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 1.0, "true_reward_bc_term": True},
+    ),
     "true_reward+lowlr+std+kl+big": (
         "true_reward",
         {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256},
@@ -171,6 +176,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+std+kl+floor1": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term at full weight",
     "bc_pref+lowlr+std+kl+big": "BC + preferences, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
     "true_reward+lowlr+std+kl+big": "PPO on true reward, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
+    "true_reward+lowlr+std+kl+floor1": "PPO on true reward, lr 1e-4, scaled std, KL limit, BC term at full weight",
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
@@ -202,6 +208,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+std+kl+floor1": "#FB8072",
     "bc_pref+lowlr+std+kl+big": "#666666",
     "true_reward+lowlr+std+kl+big": "#B3DE69",
+    "true_reward+lowlr+std+kl+floor1": "#8DD3C7",
 }
 BC_COLOR = "#B22222"
 # Demo regimes: the RunConfig settings of the demos BC trains on.

@@ -82,6 +82,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "bc_std_scaled": False,
     "ppo_n_epochs": 10,
     "ppo_batch_size": 64,
+    "true_reward_bc_term": False,
 }
 
 
@@ -140,6 +141,10 @@ class RunConfig:
     ppo_target_kl: float = 0.0
     """PPO stops an update's epochs early once the approximate KL between the old and new
     policy passes 1.5 × this (SB3's ``target_kl``; 0: no limit)."""
+    true_reward_bc_term: bool = False
+    """``true_reward`` only: keep the BC term during PPO as ``bc_pref`` does (same
+    ``bc_coef``/``bc_floor``), so the true-reward ceiling of a BC-regularised method is
+    measured with the same regulariser."""
     ppo_n_epochs: int = 10
     """Passes over each PPO rollout (SB3's default). Fewer passes move the policy less per
     update at the same sample cost."""
@@ -663,6 +668,7 @@ class Run:
         ckpt = self.ckpt_dir / f"round_{r:03d}"
         if cfg.ppo_lr_anneal:
             anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
+        bc_term = cfg.method == "bc_pref" or (cfg.method == "true_reward" and cfg.true_reward_bc_term)
         bundle = ppo_round(
             bundle,
             reward_model if uses_prefs else None,
@@ -670,7 +676,7 @@ class Run:
             max(1, cfg.steps // cfg.rounds),
             seed=cfg.seed + r,
             value_warmup_timesteps=cfg.value_warmup_timesteps if r == 1 else cfg.value_rewarmup_timesteps,
-            bc_demos=bc_demos if cfg.method == "bc_pref" else None,
+            bc_demos=bc_demos if bc_term else None,
             bc_coef=cfg.bc_coef,
             bc_decay_timesteps=int(cfg.bc_decay_fraction * cfg.steps),
             bc_floor=cfg.bc_floor,

@@ -267,3 +267,17 @@ def test_impossible_ppo_settings_are_refused_before_anything_runs():
         RunConfig(ppo_n_epochs=0).check()
     with pytest.raises(ValueError, match="ppo_batch_size"):
         RunConfig(ppo_batch_size=1).check()
+
+
+def test_the_true_reward_baseline_keeps_the_bc_term_only_when_asked(demos_file, tmp_path):
+    """``true_reward_bc_term``: PPO on the true reward with the BC term bc_pref uses (the
+    fair ceiling of a BC-regularised method); without it, the plain PPO baseline."""
+    for keep, name in ((True, "with"), (False, "without")):
+        out = tmp_path / name
+        run(_config(demos_file, method="true_reward", rounds=1, true_reward_bc_term=keep, bc_floor=1.0), out)
+        stats = _rows(out / "ppo_stats.csv")
+        assert len(stats) == 1
+        if keep:
+            assert float(stats[0]["bc_weight"]) == 1.0 and float(stats[0]["bc_loss"]) >= 0
+        else:
+            assert stats[0]["bc_weight"] == ""
