@@ -1183,7 +1183,7 @@ def write_report(
         _write_doc(other_doc, other_lines)
         rel = os.path.relpath(other_doc.parent / (other_doc.stem + "-figures"), doc.parent)
         link = os.path.relpath(other_doc, doc.parent)
-        lines += ["", f"## {spec.env_id}, {spec.steps:,} PPO steps", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
+        lines += ["", f"## {spec.env_id}, {spec.steps:,} PPO steps ({other_root.name})", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
         lines += _settings_lines(spec, data, _commands(other_root))
         lines += ["", _summary_table(data), ""]
         lines += _figure_lines(figures, rel, only=lambda name: name.startswith("fig4_"))
