@@ -113,7 +113,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+lowlr+std+kl": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
     "true_reward+lowlr+std+kl": ("true_reward", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
     # ... with the BC term kept at half its weight for the whole run (bc_pref+lowlr+std+kl
-    # held BC's level while the term decayed in round 1 and fell to half of it after), or
+    # held BC's level in round 1, while the term decayed, and lost most of it once the
+    # term was gone), or
     # with a low learned reward after the fall (the reward model never sees a lying body
     # once no segment starts after a fall, so its reward there is a guess):
     "bc_pref+lowlr+std+kl+floor": (
@@ -129,7 +130,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # so as many gradient steps per update): PPO on the true reward lost the cloned
     # Humanoid's return too, as if 2,048 samples gave too noisy a gradient to follow:
     "bc_pref+lowlr+std+kl+big": (
-        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256}
+        "bc_pref",
+        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256},
     ),
     # The true-reward ceiling with the BC term kept as bc_pref+lowlr+std+kl+floor1 keeps it:
     "true_reward+lowlr+std+kl+floor1": (
@@ -1183,7 +1185,8 @@ def write_report(
         _write_doc(other_doc, other_lines)
         rel = os.path.relpath(other_doc.parent / (other_doc.stem + "-figures"), doc.parent)
         link = os.path.relpath(other_doc, doc.parent)
-        lines += ["", f"## {spec.env_id}, {spec.steps:,} PPO steps ({other_root.name})", "", f"The full report, with the per-round tables: [{link}]({link}).", ""]
+        lines += ["", f"## {spec.env_id}, {spec.steps:,} PPO steps ({other_root.name})", ""]
+        lines += [f"The full report, with the per-round tables: [{link}]({link}).", ""]
         lines += _settings_lines(spec, data, _commands(other_root))
         lines += ["", _summary_table(data), ""]
         lines += _figure_lines(figures, rel, only=lambda name: name.startswith("fig4_"))
