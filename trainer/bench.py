@@ -60,6 +60,9 @@ PEER_SCRIPT = PEER_DIR / "run_peer.py"
 
 Log = Callable[[str], None]
 
+# The Humanoid variants' shared base: lr 1e-4, std scaled to the action range, and a KL
+# limit of 0.03 per PPO update (bc_pref+lowlr+std+kl and the variants of it below).
+_KL: dict[str, Any] = {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}
 # method name → (trainer.run method, RunConfig overrides). "imitation" is the peer.
 # A variant of the product's method is a new name here, so that a change to the method
 # is measured against the one before it in the same grid.
@@ -110,38 +113,23 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # 1.5 × 0.03: on Humanoid (17 action dimensions, std 0.15) 10 full epochs gave KLs of
     # 0.9-15 per update. With the true reward, the same, to see whether PPO from BC can
     # improve on Humanoid at all at this budget:
-    "bc_pref+lowlr+std+kl": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
-    "true_reward+lowlr+std+kl": ("true_reward", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}),
+    "bc_pref+lowlr+std+kl": ("bc_pref", {**_KL}),
+    "true_reward+lowlr+std+kl": ("true_reward", {**_KL}),
     # ... with the BC term kept at half its weight for the whole run (bc_pref+lowlr+std+kl
     # held BC's level in round 1, while the term decayed, and lost most of it once the
-    # term was gone), or
-    # with a low learned reward after the fall (the reward model never sees a lying body
-    # once no segment starts after a fall, so its reward there is a guess):
-    "bc_pref+lowlr+std+kl+floor": (
-        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 0.5}
-    ),
-    "bc_pref+lowlr+std+kl+floor1": (
-        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 1.0}
-    ),  # the BC term at full weight throughout
-    "bc_pref+lowlr+std+kl+fall": (
-        "bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "fallen_learned_reward": -3.0}
-    ),
+    # term was gone), or at full weight throughout, or with a low learned reward after the
+    # fall (the reward model never sees a lying body once no segment starts after a fall,
+    # so its reward there is a guess):
+    "bc_pref+lowlr+std+kl+floor": ("bc_pref", {**_KL, "bc_floor": 0.5}),
+    "bc_pref+lowlr+std+kl+floor1": ("bc_pref", {**_KL, "bc_floor": 1.0}),
+    "bc_pref+lowlr+std+kl+fall": ("bc_pref", {**_KL, "fallen_learned_reward": -3.0}),
     # ... with 4× the samples per PPO update (8,192: 1,024 steps × 8 envs; minibatch 256,
     # so as many gradient steps per update): PPO on the true reward lost the cloned
     # Humanoid's return too, as if 2,048 samples gave too noisy a gradient to follow:
-    "bc_pref+lowlr+std+kl+big": (
-        "bc_pref",
-        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256},
-    ),
+    "bc_pref+lowlr+std+kl+big": ("bc_pref", {**_KL, "ppo_n_steps": 1024, "ppo_batch_size": 256}),
+    "true_reward+lowlr+std+kl+big": ("true_reward", {**_KL, "ppo_n_steps": 1024, "ppo_batch_size": 256}),
     # The true-reward ceiling with the BC term kept as bc_pref+lowlr+std+kl+floor1 keeps it:
-    "true_reward+lowlr+std+kl+floor1": (
-        "true_reward",
-        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "bc_floor": 1.0, "true_reward_bc_term": True},
-    ),
-    "true_reward+lowlr+std+kl+big": (
-        "true_reward",
-        {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03, "ppo_n_steps": 1024, "ppo_batch_size": 256},
-    ),
+    "true_reward+lowlr+std+kl+floor1": ("true_reward", {**_KL, "bc_floor": 1.0, "true_reward_bc_term": True}),
     # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
     # comparison with the product's default:
     "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),

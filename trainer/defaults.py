@@ -20,6 +20,9 @@ ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
 }
 
 
-def product_setting(env_id: str, name: str, fallback: float) -> float:
-    """``name``'s product value on ``env_id`` (``fallback`` where the env has none)."""
+def product_setting(env_id: str, name: str, given: float | None, fallback: float = 0.0) -> float:
+    """``given`` when the user set it; else ``name``'s product value on ``env_id``, or
+    ``fallback`` where the env has none."""
+    if given is not None:
+        return float(given)
     return ENV_PRODUCT_SETTINGS.get(env_id, {}).get(name, fallback)

@@ -234,8 +234,7 @@ class ExperimentWorker:
 
     def setting(self, name: str, fallback: float) -> float:
         """A ``WorkerConfig`` setting left at None: the env's product value, else ``fallback``."""
-        value = getattr(self.config, name)
-        return product_setting(self.env_id, name, fallback) if value is None else float(value)
+        return product_setting(self.env_id, name, getattr(self.config, name), fallback)
 
     # ------------------------------------------------------------------ paths
     def policy_dir(self, r: int) -> Path:
