@@ -100,8 +100,20 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # of two lying bodies for the teacher. With lr 1e-4 this is what `preflab run` and the
     # worker do on Hopper (on Humanoid they also scale the std: bc_pref+lowlr+std):
     "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
+    # ... and after the env would have ended the episode PPO sees a fixed low reward (as
+    # bc_pref+fall): with no segment after a fall the reward model never sees a lying body,
+    # so what it pays there is a guess that PPO can exploit:
+    "bc_pref+lowlr+alive+fall": (
+        "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0}
+    ),
     # The default with the policy's std after BC scaled to each action's range (the same
     # on Hopper; 0.15 on Humanoid, where 0.37 made the cloned policy act nearly at random):
+    # ... or with PPO's learned reward lowered where the reward ensemble's members disagree
+    # (mean − 1 × their std): most of the default's falls came while the reward model
+    # ranked the policy's own segments well, as if PPO left them for states it guesses on:
+    "bc_pref+lowlr+alive+cons": (
+        "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "reward_disagreement": 1.0}
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -156,6 +168,8 @@ METHOD_LABELS = {
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default)",
+    "bc_pref+lowlr+alive+fall": "BC + preferences, the default + fallen steps pay a low reward",
+    "bc_pref+lowlr+alive+cons": "BC + preferences, the default + reward lowered where the ensemble disagrees",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -188,6 +202,8 @@ METHOD_COLORS = {
     "true_reward+lowlr": "#B2DF8A",
     "pref_only+lowlr": "#FDBF6F",
     "bc_pref+lowlr+alive": "#E31A1C",
+    "bc_pref+lowlr+alive+fall": "#80B1D3",
+    "bc_pref+lowlr+alive+cons": "#BC80BD",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",

@@ -78,6 +78,9 @@ class PPOConfig:
     0 there; a reward model, being a function of one step, cannot know the episode ended
     and keeps paying a hopper that tipped over the limits and recovered. Has no effect on
     the true-reward baseline."""
+    reward_disagreement: float = 0.0
+    """k in the reward PPO sees, mean − k × the members' disagreement
+    (``RewardModel.step_rewards``); 0: the ensemble mean. No effect on the true reward."""
 
     def policy_kwargs(self) -> dict[str, Any]:
         return {
@@ -447,11 +450,12 @@ def load_bundle(
     return PolicyBundle(model=model, vecnorm=vecnorm, config=config)
 
 
-def reward_fn_of(reward_model: Any) -> RewardFn | None:
-    """The scorer PPO sees for a ``RewardModel`` (normalised ensemble mean); None → true reward."""
+def reward_fn_of(reward_model: Any, disagreement: float = 0.0) -> RewardFn | None:
+    """The scorer PPO sees for a ``RewardModel`` (normalised ensemble mean, less
+    ``disagreement`` × the members' disagreement); None → true reward."""
     if reward_model is None:
         return None
-    return lambda obs, actions: reward_model.step_rewards(obs, actions, normalized=True)
+    return lambda obs, actions: reward_model.step_rewards(obs, actions, normalized=True, disagreement=disagreement)
 
 
 def finetune(
@@ -481,12 +485,11 @@ def finetune(
     :param out_dir: when given, the bundle is saved there afterwards.
     """
     torch.set_num_threads(1)
-    fn = reward_fn_of(reward_model)
     if isinstance(policy, PolicyBundle):
         bundle = policy
-        bundle.reward_env.set_reward_fn(fn)
     else:
-        bundle = load_bundle(policy, env_id, seed=seed, reward_fn=fn, config=config)
+        bundle = load_bundle(policy, env_id, seed=seed, config=config)
+    bundle.reward_env.set_reward_fn(reward_fn_of(reward_model, bundle.config.reward_disagreement))
     norm_obs = None if bc_obs is None else bundle.vecnorm.normalize_obs(np.asarray(bc_obs, dtype=np.float32))
     bundle.model.configure(
         value_warmup_timesteps=value_warmup_timesteps,

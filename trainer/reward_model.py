@@ -91,6 +91,11 @@ class RewardEnsemble(nn.Module):
         self.register_buffer("in_std", torch.ones(d))
         self.register_buffer("out_mean", torch.zeros(()))
         self.register_buffer("out_std", torch.ones(()))
+        # Each member's own per-step mean and std on the same recent segments: Bradley-Terry
+        # fixes a member's rewards only up to an offset (and its scale only through the
+        # data), so members are compared after standardising each (``step_disagreement``).
+        self.register_buffer("member_mean", torch.zeros(config.n_members))
+        self.register_buffer("member_std", torch.ones(config.n_members))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(N, d) shared or (M, N, d) per-member inputs → (M, N) rewards."""
@@ -179,12 +184,35 @@ class RewardModel:
         return self.net(x.reshape(-1, x.shape[-1])).numpy()
 
     @torch.no_grad()
-    def step_rewards(self, obs: np.ndarray, actions: np.ndarray, normalized: bool = True) -> np.ndarray:
-        """The reward the agent sees for each (obs, action) row: ensemble mean, normalised."""
-        r = self.member_step_rewards(obs, actions).mean(axis=0)
+    def step_rewards(
+        self, obs: np.ndarray, actions: np.ndarray, normalized: bool = True, disagreement: float = 0.0
+    ) -> np.ndarray:
+        """The reward the agent sees for each (obs, action) row: ensemble mean, normalised.
+
+        With ``disagreement`` k > 0 (normalised only), k × ``step_disagreement`` is taken
+        off: a pessimistic reward where the members disagree, i.e. away from the states
+        the labels were about, so that PPO gains less by drifting where the model guesses
+        (cf. Coste et al. 2023, "Reward model ensembles help mitigate overoptimization")."""
+        members = self.member_step_rewards(obs, actions)
+        r = members.mean(axis=0)
         if normalized:
             r = (r - float(self.net.out_mean)) / float(self.net.out_std)
+            if disagreement > 0:
+                r = r - disagreement * self._disagreement(members)
+        elif disagreement:
+            raise ValueError("the disagreement penalty is in normalised units: pass normalized=True")
         return r.astype(np.float32)
+
+    def _disagreement(self, members: np.ndarray) -> np.ndarray:
+        z = (members - self.net.member_mean.numpy()[:, None]) / self.net.member_std.numpy()[:, None]
+        return z.std(axis=0)
+
+    @torch.no_grad()
+    def step_disagreement(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(N,) the std over members of each member's reward, each standardised on the
+        segments of the last ``update_normalization``: about 0 where the members agree
+        on how a step compares with the recent policy's steps, up to ~1 where they don't."""
+        return self._disagreement(self.member_step_rewards(obs, actions)).astype(np.float32)
 
     @torch.no_grad()
     def member_returns(self, segments: Sequence[Segment]) -> np.ndarray:
@@ -217,10 +245,13 @@ class RewardModel:
         """Re-centre the agent's reward on these (recent) segments' steps; returns (mean, std)."""
         obs = np.concatenate([s.obs for s in segments])
         actions = np.concatenate([s.actions for s in segments])
-        r = self.step_rewards(obs, actions, normalized=False)
+        members = self.member_step_rewards(obs, actions)
+        r = members.mean(axis=0)
         mean, std = float(r.mean()), float(r.std())
         self.net.out_mean.fill_(mean)
         self.net.out_std.fill_(max(std, 1e-6))
+        self.net.member_mean.copy_(torch.as_tensor(members.mean(axis=1)))
+        self.net.member_std.copy_(torch.as_tensor(np.maximum(members.std(axis=1), 1e-6)))
         return mean, std
 
     # ----------------------------------------------------------------- fitting
@@ -359,7 +390,14 @@ class RewardModel:
         cfg = meta["config"]
         cfg["hidden"] = tuple(cfg["hidden"])
         model = cls(RewardModelConfig(**cfg))
-        model.net.load_state_dict(torch.load(w_path, weights_only=True))
+        missing, unexpected = model.net.load_state_dict(torch.load(w_path, weights_only=True), strict=False)
+        # Models saved before the per-member statistics existed load with them neutral
+        # (mean 0, std 1) until the next update_normalization.
+        missing = [k for k in missing if k not in ("member_mean", "member_std")]
+        if missing or unexpected:
+            raise ValueError(
+                f"{w_path} does not match its reward_model.json (missing {missing}, unexpected {unexpected})"
+            )
         model.net.eval()
         model.l2 = np.asarray(meta["l2"], dtype=np.float64)
         model.n_fits = int(meta.get("n_fits", 0))

@@ -83,6 +83,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "ppo_n_epochs": 10,
     "ppo_batch_size": 64,
     "true_reward_bc_term": False,
+    "reward_disagreement": 0.0,
 }
 
 
@@ -158,6 +159,9 @@ class RunConfig:
     """PPO's reward on the steps after the training env would have terminated, in the
     learned reward's normalised units (None: the learned reward as it is); see
     ``trainer.ppo.PPOConfig.fallen_reward``."""
+    reward_disagreement: float = 0.0
+    """PPO's learned reward is the ensemble mean less this many times the members'
+    disagreement on the step (``RewardModel.step_rewards``): 0, the mean as before."""
     bc_std_scaled: bool = False
     """The policy's std after BC is 0.37 × each action's half range, not 0.37
     (``trainer.bc.BCConfig.log_std_scaled``): the same on Hopper, 0.15 on Humanoid, whose
@@ -192,6 +196,8 @@ class RunConfig:
             raise ValueError("--demo-episodes and --n-demo-segments must be 0 or more")
         if self.ppo_n_epochs < 1 or self.ppo_batch_size < 2:
             raise ValueError("ppo_n_epochs must be at least 1 and ppo_batch_size at least 2")
+        if self.reward_disagreement < 0:
+            raise ValueError("reward_disagreement must be 0 or more (a penalty; 0 turns it off)")
         if self.query_strategy not in ("disagreement", "uniform"):
             raise ValueError("--query must be 'disagreement' or 'uniform'")
 
@@ -508,6 +514,7 @@ class Run:
             batch_size=cfg.ppo_batch_size,
             target_kl=cfg.ppo_target_kl or None,
             fallen_reward=cfg.fallen_learned_reward,
+            reward_disagreement=cfg.reward_disagreement,
         )
 
     def _start(self, state: dict[str, Any] | None) -> tuple[Any, Any, Demos | None, dict[str, Any]]:

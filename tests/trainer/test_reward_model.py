@@ -1,3 +1,4 @@
+import copy
 import csv
 
 import numpy as np
@@ -125,6 +126,46 @@ def test_save_and_load_round_trip(tmp_path, fitted):
     np.testing.assert_allclose(loaded.l2, model.l2)
     with pytest.raises(FileNotFoundError, match="reward_model.json"):
         RewardModel.load(tmp_path / "nothing")
+
+
+def test_pessimistic_reward_is_lowered_where_the_members_disagree(fitted):
+    """``step_rewards(disagreement=k)``: the normalised mean less k × the members' spread,
+    each member standardised on the recent segments, so off the labelled states (where
+    the members extrapolate apart) PPO is paid less than the mean says."""
+    model, _, _, segs = fitted
+    model = copy.deepcopy(model)
+    model.update_normalization(segs[:30])
+    obs = np.concatenate([s.obs for s in segs[:30]])
+    act = np.concatenate([s.actions for s in segs[:30]])
+    near = model.step_disagreement(obs, act)
+    far = model.step_disagreement(obs * 10, act)
+    assert near.mean() < 0.5 and far.mean() > 3 * near.mean()
+    mean = model.step_rewards(obs, act)
+    np.testing.assert_allclose(model.step_rewards(obs, act, disagreement=0.0), mean)
+    np.testing.assert_allclose(mean - model.step_rewards(obs, act, disagreement=2.0), 2.0 * near, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="normalised"):
+        model.step_rewards(obs, act, normalized=False, disagreement=1.0)
+    # Bradley-Terry leaves each member's offset free: shifting one member's rewards by a
+    # constant changes nothing once the statistics are refreshed.
+    with torch.no_grad():
+        model.net.layers[-1].bias[0] += 5.0
+    model.update_normalization(segs[:30])
+    np.testing.assert_allclose(model.step_disagreement(obs, act), near, atol=1e-4)
+
+
+def test_a_model_saved_before_the_member_statistics_still_loads(tmp_path, fitted):
+    model, _, _, segs = fitted
+    model.save(tmp_path / "rm")
+    weights = torch.load(tmp_path / "rm" / "reward_model.pt", weights_only=True)
+    old = {k: v for k, v in weights.items() if not k.startswith("member_")}
+    torch.save(old, tmp_path / "rm" / "reward_model.pt")
+    loaded = RewardModel.load(tmp_path / "rm")
+    obs, act = segs[0].obs, segs[0].actions
+    np.testing.assert_allclose(loaded.step_rewards(obs, act), model.step_rewards(obs, act), rtol=1e-6)
+    # A weights file that is not this model's is still refused.
+    torch.save({k: v for k, v in old.items() if k != "in_mean"}, tmp_path / "rm" / "reward_model.pt")
+    with pytest.raises(ValueError, match="in_mean"):
+        RewardModel.load(tmp_path / "rm")
 
 
 def test_fit_refuses_no_usable_labels(make_segments):

@@ -267,6 +267,8 @@ def test_impossible_ppo_settings_are_refused_before_anything_runs():
         RunConfig(ppo_n_epochs=0).check()
     with pytest.raises(ValueError, match="ppo_batch_size"):
         RunConfig(ppo_batch_size=1).check()
+    with pytest.raises(ValueError, match="reward_disagreement"):
+        RunConfig(reward_disagreement=-0.5).check()
 
 
 def test_the_true_reward_baseline_keeps_the_bc_term_only_when_asked(demos_file, tmp_path):
