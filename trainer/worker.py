@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import math
 import os
 import random
 import shutil
@@ -163,13 +164,77 @@ class WorkerConfig:
 
     @classmethod
     def from_experiment(cls, config: dict[str, Any]) -> "WorkerConfig":
+        """The experiment's settings, checked: an unknown name, a value of the wrong type or
+        out of range is a ValueError that names it (before any worker runs on it)."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(config) - names)
         if unknown:
             raise ValueError(
                 f"unknown experiment setting(s) {unknown}; valid ones: {', '.join(sorted(names))}"
             )
-        return cls(**config)
+        made = cls(**config)
+        made.check()
+        return made
+
+    def check(self) -> None:
+        problems = [p for f in fields(self) if (p := _setting_problem(f.name, getattr(self, f.name), f.type))]
+        if not problems and self.min_backlog > self.max_backlog:
+            problems.append(f"min_backlog ({self.min_backlog}) is above max_backlog ({self.max_backlog})")
+        if problems:
+            raise ValueError("bad experiment setting(s): " + "; ".join(problems))
+
+
+# Each numeric setting's allowed range: (lowest, highest, lowest excluded).
+_AT_LEAST_ONE = (1, None, False)
+_NOT_NEGATIVE = (0, None, False)
+_POSITIVE = (0, None, True)
+_SETTING_RANGES: dict[str, tuple[float, float | None, bool]] = {
+    **dict.fromkeys(
+        ("bc_updates", "bc_batch_size", "segments_per_round", "pairs_per_round", "labels_per_pair",
+         "labels_per_round", "min_labels", "max_backlog", "ensemble_size", "reward_epochs",
+         "ppo_steps_per_round", "refit_epochs", "n_envs", "eval_episodes"),
+        _AT_LEAST_ONE,
+    ),
+    **dict.fromkeys(
+        ("n_demo_segments", "min_backlog", "val_every", "ppo_chunk_steps", "refit_min_labels",
+         "value_warmup_timesteps", "value_rewarmup_timesteps", "bc_coef", "bc_decay_timesteps",
+         "ppo_target_kl", "max_rounds", "seed"),
+        _NOT_NEGATIVE,
+    ),
+    **dict.fromkeys(("segment_seconds", "label_timeout_s", "ppo_lr", "fps", "poll_seconds"), _POSITIVE),
+    "demo_segment_len": (2, None, False),
+    "candidates_factor": _AT_LEAST_ONE,
+    "bc_floor": (0, 1, False),
+    "width": (16, 4096, False),
+    "height": (16, 4096, False),
+}  # fmt: skip
+_CHOICES = {"query_strategy": ("disagreement", "uniform")}
+
+
+def _setting_problem(name: str, value: Any, annotation: Any) -> str | None:
+    """What is wrong with one setting's value (None: nothing). The annotations are strings
+    (``from __future__ import annotations``): "int", "float | None", "bool", "str"…"""
+    kinds = str(annotation).replace(" ", "").split("|")
+    if value is None:
+        return None if "None" in kinds else f"{name} may not be null"
+    if "bool" in kinds:
+        return None if isinstance(value, bool) else f"{name} must be true or false, not {value!r}"
+    if "str" in kinds:
+        if not isinstance(value, str):
+            return f"{name} must be a string, not {value!r}"
+        choices = _CHOICES.get(name)
+        return None if choices is None or value in choices else f"{name} must be one of {', '.join(choices)}, not {value!r}"
+    numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if "int" in kinds and not (isinstance(value, int) and not isinstance(value, bool)):
+        return f"{name} must be a whole number, not {value!r}"
+    if "float" in kinds and not (numeric and math.isfinite(value)):
+        return f"{name} must be a number, not {value!r}"
+    low, high, open_low = _SETTING_RANGES.get(name, (None, None, False))
+    if low is not None and (value <= low if open_low else value < low):
+        return f"{name} must be {'above' if open_low else 'at least'} {low}, not {value!r}"
+    if high is not None and value > high:
+        return f"{name} must be at most {high}, not {value!r}"
+    return None
 
 
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:

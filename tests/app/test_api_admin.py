@@ -41,6 +41,30 @@ def test_experiment_create_read_update(admin):
     assert c.get("/api/v1/experiments/12345", headers=h).status_code == 404
 
 
+def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
+    """Create and update check the trainer settings as the worker will: an unknown name,
+    a wrong type or an out-of-range value is a 422 that names it, and nothing changes."""
+    c, h, url, _ = admin
+    exp = new_experiment(c, h)
+    for config, says in (
+        ({"strategy": "uniform"}, "unknown experiment setting"),
+        ({"bc_floor": 2}, "bc_floor must be at most 1"),
+        ({"n_envs": 0}, "n_envs must be at least 1"),
+        ({"ppo_lr": "fast"}, "ppo_lr must be a number"),
+        ({"skip_fallen_windows": "yes"}, "must be true or false"),
+        ({"min_backlog": 100}, "above max_backlog"),
+    ):
+        r = c.post("/api/v1/experiments", json={"name": "odd", "env_id": "Hopper-v5", "config": config}, headers=h)
+        assert r.status_code == 422 and says in r.json()["detail"], r.text
+        r = c.patch(f"/api/v1/experiments/{exp}", json={"config": config, "description": "changed"}, headers=h)
+        assert r.status_code == 422 and says in r.json()["detail"], r.text
+    got = c.get(f"/api/v1/experiments/{exp}", headers=h).json()
+    assert got["config"] == {"segment_seconds": 1.5} and got["description"] == "Hop forward."
+    assert [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]] == ["hop"]
+    ok = c.patch(f"/api/v1/experiments/{exp}", json={"config": {"bc_floor": 0.5, "ppo_target_kl": None}}, headers=h)
+    assert ok.status_code == 200 and ok.json()["config"] == {"bc_floor": 0.5, "ppo_target_kl": None}
+
+
 def test_labeller_tokens_are_shown_once_rotate_and_revoke(admin):
     c, h, url, admin_id = admin
     r = c.post("/api/v1/labellers", json={"name": "ann"}, headers=h)

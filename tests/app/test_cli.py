@@ -69,17 +69,24 @@ def test_labeller_add_list_rotate_deactivate(cli_env):
 
 def test_experiment_create_with_config_and_list(cli_env):
     r = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5", "--description", "Hop forward.",
-                "--config", '{"fps": 30}', "--set", "segment_seconds=1.5", "--set", "strategy=disagreement")
+                "--config", '{"fps": 30}', "--set", "segment_seconds=1.5", "--set", "query_strategy=uniform")
     assert r.exit_code == 0, r.output
     with opened(cli_env) as db, db.read_session() as s:
         exp = s.scalar(select(Experiment))
-        assert exp.config == {"fps": 30, "segment_seconds": 1.5, "strategy": "disagreement"}
+        assert exp.config == {"fps": 30, "segment_seconds": 1.5, "query_strategy": "uniform"}
         assert exp.description == "Hop forward."
     assert "hop" in preflab("experiment", "list").output
     bad = preflab("experiment", "create", "--name", "x", "--env", "Hopper-v5", "--config", "{fps: 30}")
     assert bad.exit_code == 1 and "not valid JSON" in bad.output
     dup = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5")
     assert dup.exit_code == 1 and "exists" in dup.output
+    # A setting the worker would refuse is refused now, and no experiment is made of it.
+    for setting, says in (("strategy=uniform", "unknown experiment setting"), ("bc_floor=2", "bc_floor must be at most 1"),
+                          ("ppo_lr=fast", "ppo_lr must be a number")):
+        bad = preflab("experiment", "create", "--name", "odd", "--env", "Hopper-v5", "--set", setting)
+        assert bad.exit_code == 1 and says in bad.output, bad.output
+    with opened(cli_env) as db, db.read_session() as s:
+        assert [e.name for e in s.scalars(select(Experiment))] == ["hop"]
 
 
 def test_export_writes_the_same_rows_as_the_api(cli_env, tmp_path):

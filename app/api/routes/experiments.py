@@ -22,6 +22,17 @@ def get_experiment(session: Session, experiment_id: int, labeller: Caller | None
     return experiment
 
 
+def check_config(config: dict) -> None:
+    """422 naming every unknown or out-of-range trainer setting (the worker's own check),
+    so a bad config is refused when it is sent, not when a worker first starts on it."""
+    from trainer.worker import WorkerConfig
+
+    try:
+        WorkerConfig.from_experiment(dict(config))
+    except (TypeError, ValueError) as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"config: {exc}") from None
+
+
 @router.get("")
 def list_experiments(labeller: CurrentLabeller, session: ReadSessionDep) -> ExperimentsPublic:
     """Experiments: active ones for labellers, all for admins (newest first)."""
@@ -37,6 +48,7 @@ def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: Sessio
     """Create an experiment (name must be new)."""
     if session.scalar(select(func.count()).where(Experiment.name == body.name)):
         raise HTTPException(status.HTTP_409_CONFLICT, f"An experiment named {body.name!r} exists; pick another name.")
+    check_config(body.config)
     experiment = Experiment(name=body.name, env_id=body.env_id, description=body.description, config=body.config)
     session.add(experiment)
     session.flush()
@@ -56,6 +68,8 @@ def read_experiment(experiment_id: int, labeller: CurrentLabeller, session: Read
 def update_experiment(experiment_id: int, body: ExperimentUpdate, _admin: AdminUser, session: SessionDep) -> ExperimentDetail:
     """Change description, status (active/paused/done) or config (replaced whole)."""
     experiment = get_experiment(session, experiment_id)
+    if body.config is not None:
+        check_config(body.config)
     for field in body.model_fields_set:
         value = getattr(body, field)
         if value is None:
