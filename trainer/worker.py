@@ -176,6 +176,15 @@ class WorkerConfig:
         made.check()
         return made
 
+    @classmethod
+    def problem(cls, config: dict[str, Any]) -> str | None:
+        """What ``from_experiment`` would refuse in ``config``, in words (None: nothing)."""
+        try:
+            cls.from_experiment(dict(config))
+        except (TypeError, ValueError) as exc:
+            return str(exc)
+        return None
+
     def check(self) -> None:
         problems = [p for f in fields(self) if (p := _setting_problem(f.name, getattr(self, f.name), f.type))]
         if not problems and self.min_backlog > self.max_backlog:

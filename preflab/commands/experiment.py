@@ -54,10 +54,8 @@ def create(
     from trainer.worker import WorkerConfig
 
     cfg = parse_config(config, sets)
-    try:
-        WorkerConfig.from_experiment(cfg)
-    except (TypeError, ValueError) as exc:
-        fail(f"Bad --config/--set: {exc}")
+    if problem := WorkerConfig.problem(cfg):
+        fail(f"Bad --config/--set: {problem}")
     with database() as db, db.session() as s:
         if s.scalar(select(Experiment.id).where(Experiment.name == name)) is not None:
             fail(f"An experiment named {name!r} exists; see `preflab experiment list`.")

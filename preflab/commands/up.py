@@ -108,10 +108,8 @@ def up(
                         fail(f"{exc}\nPass --demos FILE (see `preflab demos collect`).")
                 from trainer.worker import WorkerConfig
 
-                try:
-                    WorkerConfig.from_experiment(config)
-                except (TypeError, ValueError) as exc:
-                    fail(f"Bad --set: {exc}")
+                if problem := WorkerConfig.problem(config):
+                    fail(f"Bad --set: {problem}")
                 exp = Experiment(name=experiment, env_id=env, description=description, config=config)
                 s.add(exp)
                 s.flush()

@@ -27,10 +27,8 @@ def check_config(config: dict) -> None:
     so a bad config is refused when it is sent, not when a worker first starts on it."""
     from trainer.worker import WorkerConfig
 
-    try:
-        WorkerConfig.from_experiment(dict(config))
-    except (TypeError, ValueError) as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"config: {exc}") from None
+    if problem := WorkerConfig.problem(config):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"config: {problem}")
 
 
 @router.get("")
