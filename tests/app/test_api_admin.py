@@ -55,9 +55,10 @@ def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
         ({"min_backlog": 100}, "above max_backlog"),
     ):
         r = c.post("/api/v1/experiments", json={"name": "odd", "env_id": "Hopper-v5", "config": config}, headers=h)
-        assert r.status_code == 422 and says in r.json()["detail"], r.text
+        assert r.status_code == 422 and says in r.json()["detail"][0]["msg"], r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "config"]
         r = c.patch(f"/api/v1/experiments/{exp}", json={"config": config, "description": "changed"}, headers=h)
-        assert r.status_code == 422 and says in r.json()["detail"], r.text
+        assert r.status_code == 422 and says in r.json()["detail"][0]["msg"], r.text
     got = c.get(f"/api/v1/experiments/{exp}", headers=h).json()
     assert got["config"] == {"segment_seconds": 1.5} and got["description"] == "Hop forward."
     assert [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]] == ["hop"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, status
+from fastapi.exceptions import RequestValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
@@ -28,7 +29,13 @@ def check_config(config: dict) -> None:
     from trainer.worker import WorkerConfig
 
     if problem := WorkerConfig.problem(config):
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"config: {problem}")
+        raise unprocessable(("body", "config"), problem)
+
+
+def unprocessable(loc: tuple[str, ...], msg: str) -> RequestValidationError:
+    """A 422 in FastAPI's own shape (``detail``: a list of {loc, msg, type}), the one the
+    OpenAPI schema promises for every 422."""
+    return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
 @router.get("")
@@ -71,7 +78,7 @@ def update_experiment(experiment_id: int, body: ExperimentUpdate, _admin: AdminU
     for field in body.model_fields_set:
         value = getattr(body, field)
         if value is None:
-            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{field} may not be null; leave it out to keep it.")
+            raise unprocessable(("body", field), f"{field} may not be null; leave it out to keep it.")
         setattr(experiment, field, value)
     session.flush()
     return ExperimentDetail.model_validate(experiment)
