@@ -20,7 +20,7 @@ def test_100_labellers_while_the_worker_inserts(db_url, tmp_path):
     postgres = not db_url.startswith("sqlite")
     cfg = LoadConfig(
         labellers=100,
-        duration=5.0,
+        duration=10.0,  # 5 s gave 30 labels (6/s) on one core of a slow machine: too few to mean much
         warmup=1.0,
         workers=2 if postgres else 1,  # several processes where the database allows it well
         lease_seconds=5,

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import random
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -31,6 +33,15 @@ KILLS = 20
 ROUNDS = 50  # far more than 20 kills can get through: the last worker is told when to stop
 
 
+def _startup_scale() -> float:
+    """How much slower than ~3 s this machine starts Python with torch, SB3 and MuJoCo
+    (at least 1): the kill delays stretch by it, so that on a slow machine the kills still
+    land after start-up and in the rounds, not all before the worker ever writes a state."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import torch, stable_baselines3, mujoco"], check=True)
+    return max(1.0, (time.perf_counter() - t0) / 3.0)
+
+
 def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos):
     rng = random.Random(1234)
     data_dir = tmp_path / "data"
@@ -43,13 +54,14 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
     db = Database(Settings(), url=sqlite_url)
     worker = None
     stages_killed_in: list[str] = []
+    scale = _startup_scale()
     try:
         kills = 0
         while kills < KILLS:
             worker = _start_worker(sqlite_url, data_dir, log)
             # Python + torch start in ~3 s here; kill anywhere from start-up to well into a
             # round, sometimes late enough that stages complete between kills.
-            time.sleep(rng.choice([1.5, 3.0, 4.5, 6.0, 9.0, 12.0]))
+            time.sleep(rng.choice([1.5, 3.0, 4.5, 6.0, 9.0, 12.0]) * scale)
             assert worker.poll() is None, f"the worker exited on its own: {log.read_text()[-3000:]}"
             state = data_dir / "experiments" / str(exp_id) / "state.json"
             if state.exists():
