@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 
 from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as PoolTimeoutError
 
@@ -42,6 +43,12 @@ def _out_of_range(reason: str) -> JSONResponse:
         "type": "int_out_of_range",
     }
     return JSONResponse({"detail": [error]}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+
+def unprocessable(loc: tuple[str, ...], msg: str) -> RequestValidationError:
+    """For a route to raise: a 422 in FastAPI's own shape (``detail``: a list of {loc, msg,
+    type}), the one the OpenAPI schema promises for every 422."""
+    return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
 def _is_connection_problem(exc: DBAPIError) -> bool:

@@ -234,7 +234,7 @@ def _setting_problem(name: str, value: Any, annotation: Any) -> str | None:
         choices = _CHOICES.get(name)
         return None if choices is None or value in choices else f"{name} must be one of {', '.join(choices)}, not {value!r}"
     numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if "int" in kinds and not (isinstance(value, int) and not isinstance(value, bool)):
+    if "int" in kinds and not (numeric and isinstance(value, int)):
         return f"{name} must be a whole number, not {value!r}"
     if "float" in kinds and not (numeric and math.isfinite(value)):
         return f"{name} must be a number, not {value!r}"

@@ -59,8 +59,9 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
         kills = 0
         while kills < KILLS:
             worker = _start_worker(sqlite_url, data_dir, log)
-            # Python + torch start in ~3 s here; kill anywhere from start-up to well into a
-            # round, sometimes late enough that stages complete between kills.
+            # Python + torch start in ~3 s on a usual machine (``scale`` stretches the delays
+            # where they start slower); kill anywhere from start-up to well into a round,
+            # sometimes late enough that stages complete between kills.
             time.sleep(rng.choice([1.5, 3.0, 4.5, 6.0, 9.0, 12.0]) * scale)
             assert worker.poll() is None, f"the worker exited on its own: {log.read_text()[-3000:]}"
             state = data_dir / "experiments" / str(exp_id) / "state.json"

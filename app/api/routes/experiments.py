@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, status
-from fastapi.exceptions import RequestValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.api.deps import AdminUser, Caller, CurrentLabeller, ReadSessionDep, SessionDep
 from app.api.schemas import ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
+from app.errors import unprocessable
 from app.models import Experiment
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
@@ -31,11 +31,6 @@ def check_config(config: dict) -> None:
     if problem := WorkerConfig.problem(config):
         raise unprocessable(("body", "config"), problem)
 
-
-def unprocessable(loc: tuple[str, ...], msg: str) -> RequestValidationError:
-    """A 422 in FastAPI's own shape (``detail``: a list of {loc, msg, type}), the one the
-    OpenAPI schema promises for every 422."""
-    return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
 @router.get("")
