@@ -24,7 +24,11 @@ assert set(Status.__args__) == set(EXPERIMENT_STATUSES)  # type: ignore[attr-def
 
 MAX_BULK = 10_000
 
-_NAME = Field(min_length=1, max_length=100, pattern=r"^[^\x00-\x1f]+$")
+_NO_CONTROL = r"^[^\x00-\x1f]+$"
+_NAME = Field(min_length=1, max_length=100, pattern=_NO_CONTROL)
+# PostgreSQL's text cannot hold a NUL byte (SQLite's can): a string that would reach a
+# text column refuses it here, as a 422 on both backends, rather than a 500 on one.
+_NO_NUL = r"^[^\x00]*$"
 
 
 class _Out(BaseModel):
@@ -72,13 +76,13 @@ class LabellersPublic(BaseModel):
 
 class ExperimentCreate(BaseModel):
     name: str = _NAME
-    env_id: str = Field(min_length=1, max_length=100, examples=["Hopper-v5"])
-    description: str = Field(default="", max_length=10_000, description="The task, as labellers read it.")
+    env_id: str = Field(min_length=1, max_length=100, pattern=_NO_CONTROL, examples=["Hopper-v5"])
+    description: str = Field(default="", max_length=10_000, pattern=_NO_NUL, description="The task, as labellers read it.")
     config: dict[str, Any] = Field(default_factory=dict)
 
 
 class ExperimentUpdate(BaseModel):
-    description: str | None = Field(default=None, max_length=10_000)
+    description: str | None = Field(default=None, max_length=10_000, pattern=_NO_NUL)
     status: Status | None = None
     config: dict[str, Any] | None = None
 
@@ -122,7 +126,7 @@ def check_relative_path(value: str) -> str:
 
 
 class ClipCreate(BaseModel):
-    key: str = Field(min_length=1, max_length=200, description="Idempotency key chosen by the producer.")
+    key: str = Field(min_length=1, max_length=200, pattern=_NO_NUL, description="Idempotency key chosen by the producer.")
     video_path: str = Field(max_length=500, description="MP4, relative to the data dir.")
     segment_path: str | None = Field(default=None, max_length=500, description="NPZ, relative to the data dir.")
     n_steps: int = Field(ge=1, le=1_000_000)

@@ -39,6 +39,12 @@ def test_experiment_create_read_update(admin):
     assert c.patch(f"/api/v1/experiments/{exp}", json={"status": "sleeping"}, headers=h).status_code == 422
     assert c.patch(f"/api/v1/experiments/{exp}", json={"description": None}, headers=h).status_code == 422
     assert c.get("/api/v1/experiments/12345", headers=h).status_code == 404
+    # A NUL byte, which PostgreSQL's text cannot store, is a 422 on both backends (it was a
+    # 500 on PostgreSQL); nothing is stored.
+    for body in ({"name": "nul", "env_id": "Hop\x00per-v5"}, {"name": "nul", "env_id": "Hopper-v5", "description": "a\x00b"}):
+        assert c.post("/api/v1/experiments", json=body, headers=h).status_code == 422
+    assert c.patch(f"/api/v1/experiments/{exp}", json={"description": "a\x00b"}, headers=h).status_code == 422
+    assert "nul" not in [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]]
 
 
 def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
