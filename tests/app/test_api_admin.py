@@ -150,7 +150,10 @@ def test_comparisons_bulk_idempotent_either_order_and_validated(admin):
     assert r.json()["created"] == 0 and r.json()["data"][0]["id"] == first[0]["id"]
 
     bad = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": [{"clip_a_id": ids[0], "clip_b_id": foreign}]}, headers=h)
-    assert bad.status_code == 422 and str(foreign) in bad.json()["detail"]
+    assert bad.status_code == 422
+    # FastAPI's own 422 shape, as the OpenAPI schema promises: a list of {loc, msg, type}.
+    (error,) = bad.json()["detail"]
+    assert error["loc"] == ["body", "comparisons"] and str(foreign) in error["msg"] and "insert the clips first" in error["msg"]
     same = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": [{"clip_a_id": ids[0], "clip_b_id": ids[0]}]}, headers=h)
     assert same.status_code == 422
     zero = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": [{"clip_a_id": ids[0], "clip_b_id": ids[2], "labels_wanted": 0}]}, headers=h)

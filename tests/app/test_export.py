@@ -108,4 +108,7 @@ def test_route_streams_with_filters(labelled, tmp_path):
         since = "2000-01-01T00:00:00Z"
         assert len(c.get("/api/v1/labels/export", params={"format": "json", "since": since}, headers=bearer(admin)).json()) == 7
         assert c.get("/api/v1/labels/export", params={"format": "xml"}, headers=bearer(admin)).status_code == 422
-        assert c.get("/api/v1/labels/export", params={"since": "2026-01-01T00:00:00"}, headers=bearer(admin)).status_code == 422
+        naive = c.get("/api/v1/labels/export", params={"since": "2026-01-01T00:00:00"}, headers=bearer(admin))
+        assert naive.status_code == 422
+        (error,) = naive.json()["detail"]
+        assert error["loc"] == ["query", "since"] and "needs a timezone" in error["msg"]

@@ -10,6 +10,7 @@ from app.api.deps import AdminUser, ReadSessionDep, SessionDep
 from app.api.routes.clips import RETRY_MESSAGE, round_ids, round_indexes
 from app.api.routes.experiments import get_experiment
 from app.api.schemas import ComparisonPublic, ComparisonsCreate, ComparisonsInserted, ComparisonsPublic
+from app.errors import unprocessable
 from app.models import Clip, Comparison
 
 router = APIRouter(prefix="/experiments", tags=["comparisons"])
@@ -33,8 +34,8 @@ def insert_comparisons(experiment_id: int, body: ComparisonsCreate, _admin: Admi
     missing = sorted(clip_ids - known)
     if missing:
         shown = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
+        raise unprocessable(
+            ("body", "comparisons"),
             f"clip ids not in experiment {experiment_id}: {shown}; insert the clips first (POST .../clips)",
         )
     # A pair is unordered: (a, b) and (b, a) are the same comparison.

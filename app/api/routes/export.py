@@ -5,11 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Iterator
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 
 from app.api.deps import AdminUser, DatabaseDep
 from app.db import Database
+from app.errors import unprocessable
 from app.export import FORMATS, MEDIA_TYPES, ExportFilter, Format, iter_export
 
 router = APIRouter(prefix="/labels", tags=["export"])
@@ -46,7 +47,7 @@ def export_labels(
 ) -> StreamingResponse:
     """Export labels, oldest first, as a stream (rows carry schema_version)."""
     if since is not None and since.tzinfo is None:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "since needs a timezone, e.g. 2026-12-13T10:00:00Z")
+        raise unprocessable(("query", "since"), "since needs a timezone, e.g. 2026-12-13T10:00:00Z")
     filt = ExportFilter(experiment_id=experiment_id, labeller_id=labeller_id, since_id=since_id, since=since, offset=offset, limit=limit)
     name = f"labels{'-e' + str(experiment_id) if experiment_id is not None else ''}.{format}"
     return StreamingResponse(
