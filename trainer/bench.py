@@ -28,6 +28,7 @@ import os
 import platform
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -444,9 +445,30 @@ def _cell_command(settings: dict[str, Any], directory: Path) -> list[str]:
     return [sys.executable, "-m", "trainer.bench", "run-cell", str(directory)]
 
 
+PARENT_ENV = "PREFLAB_BENCH_PARENT"
+
+
+def _exit_with_parent() -> None:
+    """Make this cell's process end when the ``bench paper`` that started it does, however
+    it ends (SIGKILL, a closed terminal): on Linux the kernel then sends it SIGTERM
+    (``PR_SET_PDEATHSIG``). Without it an orphaned cell ran on, holding a core and writing
+    its run directory, while the grid was started again beside it."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != int(parent):  # the parent died before the call above
+        raise SystemExit("the `preflab bench paper` that started this cell has ended; not running it")
+
+
 def _run_cell_main(directory: Path) -> int:
     """Entry point of one run cell's subprocess: the run described by ``cell.json``."""
     from trainer.run import run
+
+    _exit_with_parent()
 
     settings = json.loads((directory / "cell.json").read_text())
     config = RunConfig(**settings["config"])
@@ -547,6 +569,7 @@ def run_grid(
         untimed = (directory / STATE_FILE).exists() and not (directory / TIMING_FILE).exists()
         cmd = _cell_command(settings, directory)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
+        env[PARENT_ENV] = str(os.getpid())
         env.setdefault("MUJOCO_GL", "egl")
         start = time.perf_counter()
         log(f"start {_describe(cell)}")
@@ -570,6 +593,9 @@ def run_grid(
 
     pool = ThreadPoolExecutor(max_workers=max(1, jobs))
     futures = [pool.submit(execute, item) for item in todo]
+    # SIGTERM (`kill`, a service manager stopping it) stops the grid as Ctrl-C does: the
+    # cells' processes are ended too, and the same command resumes them.
+    restore = _sigterm_interrupts()
     try:
         for fut in futures:
             results.append(fut.result())
@@ -581,8 +607,23 @@ def run_grid(
         log("interrupted: run the same command again to resume")
         pool.shutdown(wait=True, cancel_futures=True)
         raise
+    finally:
+        restore()
     pool.shutdown(wait=True)
     return results
+
+
+def _sigterm_interrupts() -> Callable[[], None]:
+    """Have SIGTERM raise KeyboardInterrupt in the main thread (only there can a handler
+    be set); returns what puts the previous handler back."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def _wait_with_cpu(proc: subprocess.Popen[bytes]) -> tuple[int, float]:

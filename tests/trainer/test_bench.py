@@ -320,3 +320,58 @@ def test_bench_papers_started_together_on_one_directory_keep_every_grid(tmp_path
     saved = json.loads((out / "grid.json").read_text())
     assert sorted(saved["seeds"]) == [0, 1, 2, 3]
     assert len(json.loads((out / "commands.json").read_text())) == 4
+
+
+def _cell_processes(out):
+    """Pids of the `python -m trainer.bench run-cell` processes running a cell under ``out``."""
+    import os
+
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if b"run-cell" in argv and any(str(out).encode() in a for a in argv) and state != "Z":
+            pids.append(int(entry))
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_stopped_bench_paper_leaves_no_cell_running(tmp_path, how):
+    """Stopping `preflab bench paper` stops the cell it was running, even when it is killed
+    outright: an orphaned cell would go on holding a core and writing its directory. The
+    cell is then free for the same command to resume."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "grid"
+    args = [a if a != "2048" else "400000" for a in TINY]  # a cell far longer than the test
+    proc = subprocess.Popen([sys.executable, "-m", "preflab", "bench", "paper", "--out", str(out),
+                             "--doc", str(tmp_path / "report.md"), *args, "--methods", "bc_pref"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    deadline = time.monotonic() + 180
+    # Wait until the cell is running (it has logged), not merely started.
+    while not ((cells := _cell_processes(out)) and any(p.stat().st_size for p in out.glob("runs/**/run.log"))):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
+        time.sleep(0.2)
+    os.kill(proc.pid, getattr(signal, how))
+    output = proc.communicate(timeout=60)[0]
+    if how == "SIGTERM":
+        assert proc.returncode == 130 and "interrupted: run the same command again to resume" in output, output
+    deadline = time.monotonic() + 30
+    while _cell_processes(out) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _cell_processes(out) == [], f"cell process {cells} outlived `bench paper` ({how})"
+    (lock,) = out.glob("runs/**/cell.lock")
+    with lock.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anything still holds it
