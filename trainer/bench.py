@@ -15,6 +15,11 @@ files into ``docs/results.md``. Nothing in the report is typed in by hand.
 
 Returns are normalised as (R − R_random) / (R_expert − R_random), with the bundled
 expert's demo return as 1.0 and uniformly random actions (same evaluation episodes) as 0.
+
+Each cell's ``timing.json`` keeps its wall and CPU seconds over all its starts, and the
+machine's speed at each start (``speed_probe``), so that "one run under 25 min of one
+core" is judged at the reference machine's speed (``ref_cpu_s``), not at whatever speed
+the session's machine had.
 """
 
 from __future__ import annotations
@@ -571,6 +576,7 @@ def run_grid(
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env[PARENT_ENV] = str(os.getpid())
         env.setdefault("MUJOCO_GL", "egl")
+        probe = speed_probe()
         start = time.perf_counter()
         log(f"start {_describe(cell)}")
         with (directory / "run.log").open("ab") as out:
@@ -581,7 +587,7 @@ def run_grid(
             with lock:
                 procs.pop(proc.pid, None)
         seconds = time.perf_counter() - start
-        _add_timing(directory, wall=seconds, cpu=cpu, partial=untimed)
+        _add_timing(directory, wall=seconds, cpu=cpu, probe=probe, partial=untimed)
         if code == 0 and is_complete(directory, spec.rounds, cell.method) and not needs_selection(
             directory, cell.method, spec.rounds
         ):
@@ -635,24 +641,56 @@ def _wait_with_cpu(proc: subprocess.Popen[bytes]) -> tuple[int, float]:
 
 TIMING_FILE = "timing.json"
 
+# What `speed_probe` takes on the reference machine: the python-svc machine the first six
+# sessions' cells ran on (a 1M-step Hopper cell in about 18 CPU-min), measured on
+# 2026-12-18 on one of the same speed (a loop of 10M additions in 0.7-0.8 s), with a grid
+# cell on each core as when a grid runs (0.172-0.204 s over 6 probes). Session 7's machine
+# was about 3.9× slower per core (that loop took 3.1 s).
+REFERENCE_PROBE_S = 0.185
 
-def _add_timing(directory: Path, *, wall: float, cpu: float, partial: bool = False) -> None:
+
+def speed_probe() -> float:
+    """CPU seconds this thread takes for a fixed pure-Python loop (best of 3, about 0.19 s
+    on the reference machine). A cell's CPU time × REFERENCE_PROBE_S / this is its CPU time
+    at the reference speed, which is what "25 min of one core here" is measured against:
+    machines of one kind differed 3.9× per core from one session to the next."""
+    best = math.inf
+    for _ in range(3):
+        start = time.thread_time()
+        total = 0
+        for i in range(3_000_000):
+            total += i * i % 7
+        best = min(best, time.thread_time() - start)
+    return best
+
+
+def _add_timing(directory: Path, *, wall: float, cpu: float, probe: float | None = None, partial: bool = False) -> None:
     """Wall and CPU seconds of a cell, summed over the starts it took (resumes included).
+    ``probe``: ``speed_probe()`` on the machine of this start; ``ref_cpu_s`` (the CPU
+    seconds at the reference speed) is kept while every start has one.
     ``partial``: the cell had run before without being timed (its total is unknown)."""
     path = directory / TIMING_FILE
-    data = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "cpu_s": 0.0, "starts": 0}
+    data = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "cpu_s": 0.0, "starts": 0, "ref_cpu_s": 0.0}
+    if probe is not None and probe > 0 and "ref_cpu_s" in data:
+        data["ref_cpu_s"] += cpu * REFERENCE_PROBE_S / probe
+        data.setdefault("probe_s", []).append(round(probe, 4))
+    else:
+        data.pop("ref_cpu_s", None)
     data.update(wall_s=data["wall_s"] + wall, cpu_s=data["cpu_s"] + cpu, starts=data["starts"] + 1)
     if partial:
         data["partial"] = True
     path.write_text(json.dumps(data, indent=2))
 
 
-def _cpu_seconds(directory: Path) -> float | None:
-    """The cell's CPU seconds over all its starts; None when unknown."""
+def _cpu_seconds(directory: Path, *, at_reference_speed: bool = False) -> float | None:
+    """The cell's CPU seconds over all its starts (``at_reference_speed``: scaled to the
+    reference machine's speed); None when unknown."""
     path = directory / TIMING_FILE
     try:
         data = json.loads(path.read_text())
-        return None if data.get("partial") else float(data["cpu_s"])
+        if data.get("partial"):
+            return None
+        return float(data["ref_cpu_s"] if at_reference_speed else data["cpu_s"])
     except (OSError, ValueError, KeyError):
         return None
 
@@ -731,6 +769,7 @@ SUMMARY_FIELDS = [
     "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
     "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
     "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean", "selected_norm_mean", "selected_rounds",
+    "ref_cpu_time_s_mean", "ref_cpu_seeds",
 ]  # fmt: skip
 
 
@@ -829,6 +868,9 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
             continue
         per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
         cpu = [_cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)]) for s in finished]
+        ref_cpu = [
+            _cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], at_reference_speed=True) for s in finished
+        ]
         chosen = [_selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand) for s in finished]
         # Labels to 0.8 means nothing for a method without labels (it would read "0").
         reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None] if uses_labels(key[1]) else []
@@ -848,6 +890,8 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
                 "final_corr_mean": _mean(p["final_corr"] for p in per_seed),
                 "wall_time_s_mean": _mean(p["wall"] for p in per_seed),
                 "cpu_time_s_mean": _mean(cpu),
+                "ref_cpu_time_s_mean": _mean(ref_cpu),
+                "ref_cpu_seeds": sum(c is not None for c in ref_cpu),
                 "selected_norm_mean": _mean(c[0] for c in chosen if c),
                 "selected_rounds": " ".join(str(c[1]) for c in chosen if c),
             }
@@ -1125,9 +1169,17 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
         ("dip after PPO starts (worst round ÷ BC's return; rounds below BC)",
          f"{_fmt(dip)}; {_fmt(ours['rounds_below_start_mean'], 1)} of {ours['rounds_done']} rounds", "reported"),
     )  # fmt: skip
-    cpu, wall = ours["cpu_time_s_mean"], ours["wall_time_s_mean"]
-    if cpu is not None:
-        measured = f"{cpu / 60:.1f} CPU-min ({wall / 60:.1f} min wall on a shared machine)" if wall else f"{cpu / 60:.1f} CPU-min"
+    cpu, wall, ref = ours["cpu_time_s_mean"], ours["wall_time_s_mean"], ours.get("ref_cpu_time_s_mean")
+    if ref is not None:
+        # Held against the reference machine's speed (REFERENCE_PROBE_S): the target's
+        # "here" is one machine kind, whose machines differed 3.9× per core by session.
+        seeds = ours.get("ref_cpu_seeds") or 0
+        known = "" if seeds == ours["seeds"] else f", {seeds} of {ours['seeds']} seeds' machines measured"
+        measured = f"{ref / 60:.1f} CPU-min at the reference speed ({cpu / 60:.1f} CPU-min as measured{known})"
+        checks.append(("one run under 25 min of one core", measured, _verdict(ref < 25 * 60)))
+    elif cpu is not None:
+        wall_text = f"{wall / 60:.1f} min wall on a shared machine; " if wall else ""
+        measured = f"{cpu / 60:.1f} CPU-min ({wall_text}the machine's speed was not recorded)"
         checks.append(("one run under 25 min of one core", measured, _verdict(cpu < 25 * 60)))
     else:
         measured = f"{_fmt(wall / 60 if wall else None, 1)} min wall (CPU time not recorded; the machine was shared)"

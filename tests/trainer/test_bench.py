@@ -73,6 +73,8 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert [s for s in summary if s["method"] == method][0]["selected_rounds"] == str(sel["round"])
     timing = json.loads((cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "timing.json").read_text())
     assert 0 < timing["cpu_s"] and timing["starts"] == 1  # the run's own CPU time, for "25 min of one core"
+    assert len(timing["probe_s"]) == 1 and timing["ref_cpu_s"] > 0  # ... and this machine's speed
+    assert all(s["ref_cpu_seeds"] == "1" and float(s["ref_cpu_time_s_mean"]) > 0 for s in summary)
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
     doc = (out / "results.md").read_text()
@@ -268,6 +270,42 @@ def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones
     alive = [dict(summary[0], method="bc_pref+lowlr+alive"), *summary[1:]]
     deeper = {t for t, _, _ in target_checks(GridData(spec, {}, [], alive, {}, {}), "bc_pref+lowlr+alive")}
     assert "≥ 1.3× preferences only, lr 1e-4" in deeper and "≥ 1.3× preferences only (SB3's PPO lr 3e-4)" in deeper
+
+
+def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
+    """A cell's CPU time is scaled by its machine's speed (a probe run before each start)
+    to the reference machine's: "25 min of one core here" means one machine kind, whose
+    machines were 3.9× apart per core from one session to the next."""
+    from trainer.bench import REFERENCE_PROBE_S, GridData, GridSpec, _add_timing, _cpu_seconds, target_checks
+
+    slow_then_fast = tmp_path / "a"
+    slow_then_fast.mkdir()
+    _add_timing(slow_then_fast, wall=700, cpu=600, probe=REFERENCE_PROBE_S * 3)  # a machine 3× slower
+    _add_timing(slow_then_fast, wall=400, cpu=300, probe=REFERENCE_PROBE_S)
+    assert _cpu_seconds(slow_then_fast) == 900
+    assert _cpu_seconds(slow_then_fast, at_reference_speed=True) == pytest.approx(200 + 300)
+    # One start on a machine whose speed was not measured: the scaled total is unknown.
+    unmeasured = tmp_path / "b"
+    unmeasured.mkdir()
+    _add_timing(unmeasured, wall=70, cpu=60, probe=None)
+    _add_timing(unmeasured, wall=70, cpu=60, probe=REFERENCE_PROBE_S)
+    assert _cpu_seconds(unmeasured) == 120 and _cpu_seconds(unmeasured, at_reference_speed=True) is None
+
+    row = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 3,
+           "final_norm_mean": 0.9, "selected_norm_mean": None, "labels_to_0.8": None, "reached_0.8": "0/3",
+           "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0, "rounds_done": 10,
+           "cpu_time_s_mean": 3000.0, "wall_time_s_mean": 3100.0, "ref_cpu_time_s_mean": 1200.0, "ref_cpu_seeds": 3}  # fmt: skip
+    spec = GridSpec(methods=("bc_pref",), regimes=("few",), teachers=("oracle",))
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [row], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"] == (
+        "20.0 CPU-min at the reference speed (50.0 CPU-min as measured)", "**met**")  # fmt: skip
+    partly = dict(row, ref_cpu_time_s_mean=1800.0, ref_cpu_seeds=2)
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [partly], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"] == (
+        "30.0 CPU-min at the reference speed (50.0 CPU-min as measured, 2 of 3 seeds' machines measured)", "**missed**")  # fmt: skip
+    unscaled = dict(row, ref_cpu_time_s_mean=None, ref_cpu_seeds=0)
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [unscaled], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"][1] == "**missed**"  # 50 CPU-min, speed unknown
 
 
 def test_set_casts_true_and_false_for_switches():
