@@ -20,7 +20,7 @@ ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
 }
 
 
-def product_setting(env_id: str, name: str, given: float | None, fallback: float = 0.0) -> float:
+def product_setting(env_id: str, name: str, given: float | None, fallback: float | None = 0.0) -> float | None:
     """``given`` when the user set it; else ``name``'s product value on ``env_id``, or
     ``fallback`` where the env has none."""
     if given is not None:

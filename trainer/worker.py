@@ -154,6 +154,12 @@ class WorkerConfig:
     """Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit;
     None: the env's product setting, 0.03 on Humanoid-v5, else 0). Fixed when BC makes the
     first policy: it is saved with it."""
+    fallen_learned_reward: float | None = None
+    """PPO's reward, in the learned reward's normalised units, on the steps after the env
+    would have ended the episode (the body fell; ``trainer.ppo.PPOConfig.fallen_reward``).
+    With no clip after a fall the reward model never sees a lying body, so what it pays
+    there is a guess PPO can exploit. None: the env's product setting, else the learned
+    reward as it is. Fixed when BC makes the first policy: it is saved with it."""
     max_rounds: int = 0
     """Stop after this many PPO rounds (0: keep going)."""
     eval_episodes: int = 5
@@ -306,7 +312,7 @@ class ExperimentWorker:
         self.latencies: dict[int, list[float]] = {}
         self.refits: dict[int, int] = {}
 
-    def setting(self, name: str, fallback: float) -> float:
+    def setting(self, name: str, fallback: float | None) -> float | None:
         """A ``WorkerConfig`` setting left at None: the env's product value, else ``fallback``."""
         return product_setting(self.env_id, name, getattr(self.config, name), fallback)
 
@@ -561,6 +567,7 @@ class ExperimentWorker:
                         n_envs=cfg.n_envs,
                         learning_rate=cfg.ppo_lr,
                         target_kl=self.setting("ppo_target_kl", 0.0) or None,
+                        fallen_reward=self.setting("fallen_learned_reward", None),
                     ),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")

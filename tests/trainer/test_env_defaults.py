@@ -47,12 +47,16 @@ def test_the_worker_takes_the_envs_settings_unless_the_experiment_sets_them(tmp_
             Experiment(name="walk", env_id="Humanoid-v5", config={}),
             Experiment(name="walk-told", env_id="Humanoid-v5", config={"bc_floor": 0.0, "ppo_target_kl": 0.05}),
             Experiment(name="hop", env_id="Hopper-v5", config={}),
+            Experiment(name="hop-fall", env_id="Hopper-v5", config={"fallen_learned_reward": -2.0}),
         ]
         s.add_all(rows)
         s.flush()
         ids = [e.id for e in rows]
-    walk, told, hop = (ExperimentWorker(db, i, data_dir=tmp_path / "data") for i in ids)
+    walk, told, hop, hop_fall = (ExperimentWorker(db, i, data_dir=tmp_path / "data") for i in ids)
     assert walk.setting("bc_floor", 0.0) == ENV_PRODUCT_SETTINGS["Humanoid-v5"]["bc_floor"]
     assert walk.setting("ppo_target_kl", 0.0) == ENV_PRODUCT_SETTINGS["Humanoid-v5"]["ppo_target_kl"]
     assert told.setting("bc_floor", 0.0) == 0.0 and told.setting("ppo_target_kl", 0.0) == 0.05
     assert hop.setting("bc_floor", 0.0) == 0.0 and hop.setting("ppo_target_kl", 0.0) == 0.0
+    # PPO's reward after a fall: the experiment's value, else the env's (none on Humanoid).
+    assert hop_fall.setting("fallen_learned_reward", None) == -2.0
+    assert walk.setting("fallen_learned_reward", None) is None
