@@ -18,8 +18,8 @@ expert's demo return as 1.0 and uniformly random actions (same evaluation episod
 
 Each cell's ``timing.json`` keeps its wall and CPU seconds over all its starts, and the
 machine's speed at each start (``speed_probe``), so that "one run under 25 min of one
-core" is judged at the reference machine's speed (``ref_cpu_s``), not at whatever speed
-the session's machine had.
+core" is judged at the reference machine's speed (``REFERENCE_PROBE_S``), not at
+whatever speed the session's machine had.
 """
 
 from __future__ import annotations
@@ -104,11 +104,13 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
     # No segment to label starting after a fall (the one the fall is in is kept): no ties
     # of two lying bodies for the teacher. With lr 1e-4 this is what `preflab run` and the
-    # worker do on Hopper (on Humanoid they also scale the std: bc_pref+lowlr+std):
+    # worker did on Hopper until 2026-12-18 (on Humanoid they also scale the std:
+    # bc_pref+lowlr+std):
     "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): with no segment after a fall the reward model never sees a lying body,
-    # so what it pays there is a guess that PPO can exploit:
+    # so what it pays there is a guess that PPO can exploit. What `preflab run` and the
+    # worker do on Hopper since 2026-12-18 (trainer.defaults.ENV_PRODUCT_SETTINGS):
     "bc_pref+lowlr+alive+fall": (
         "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0}
     ),
@@ -173,9 +175,9 @@ METHOD_LABELS = {
     "true_reward+kl": "PPO on true reward, KL limit",
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
-    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default)",
-    "bc_pref+lowlr+alive+fall": "BC + preferences, the default + fallen steps pay a low reward",
-    "bc_pref+lowlr+alive+cons": "BC + preferences, the default + reward lowered where the ensemble disagrees",
+    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default until 2026-12-18)",
+    "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default)",
+    "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -207,8 +209,8 @@ METHOD_COLORS = {
     "true_reward+kl": "#33A02C",
     "true_reward+lowlr": "#B2DF8A",
     "pref_only+lowlr": "#FDBF6F",
-    "bc_pref+lowlr+alive": "#E31A1C",
-    "bc_pref+lowlr+alive+fall": "#80B1D3",
+    "bc_pref+lowlr+alive": "#80B1D3",
+    "bc_pref+lowlr+alive+fall": "#E31A1C",  # the default in red, as its predecessor was
     "bc_pref+lowlr+alive+cons": "#BC80BD",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
@@ -642,15 +644,16 @@ def _wait_with_cpu(proc: subprocess.Popen[bytes]) -> tuple[int, float]:
 TIMING_FILE = "timing.json"
 
 # What `speed_probe` takes on the reference machine: the python-svc machine the first six
-# sessions' cells ran on (a 1M-step Hopper cell in about 18 CPU-min), measured on
-# 2026-12-18 on one of the same speed (a loop of 10M additions in 0.7-0.8 s), with a grid
-# cell on each core as when a grid runs (0.172-0.204 s over 6 probes). Session 7's machine
-# was about 3.9× slower per core (that loop took 3.1 s).
-REFERENCE_PROBE_S = 0.185
+# sessions' cells ran on (a 1M-step Hopper cell in about 17-18 CPU-min). Measured on
+# 2026-12-18 on one of the same speed (a loop of 10M additions in 0.7-0.8 s; its cells
+# took 16.2-17.0 CPU-min) by the grid itself: 0.147-0.157 s at the start of three cells,
+# each with a cell running on the other core. Session 7's machine was about 3.9× slower
+# per core (that loop took 3.1 s).
+REFERENCE_PROBE_S = 0.150
 
 
 def speed_probe() -> float:
-    """CPU seconds this thread takes for a fixed pure-Python loop (best of 3, about 0.19 s
+    """CPU seconds this thread takes for a fixed pure-Python loop (best of 3, about 0.15 s
     on the reference machine). A cell's CPU time × REFERENCE_PROBE_S / this is its CPU time
     at the reference speed, which is what "25 min of one core here" is measured against:
     machines of one kind differed 3.9× per core from one session to the next."""
@@ -665,21 +668,28 @@ def speed_probe() -> float:
 
 
 def _add_timing(directory: Path, *, wall: float, cpu: float, probe: float | None = None, partial: bool = False) -> None:
-    """Wall and CPU seconds of a cell, summed over the starts it took (resumes included).
-    ``probe``: ``speed_probe()`` on the machine of this start; ``ref_cpu_s`` (the CPU
-    seconds at the reference speed) is kept while every start has one.
+    """Wall and CPU seconds of a cell, summed over the starts it took (resumes included),
+    and each start's CPU seconds with ``probe``, its machine's ``speed_probe()`` (None: not
+    measured), so the report can scale each start to the reference speed.
     ``partial``: the cell had run before without being timed (its total is unknown)."""
     path = directory / TIMING_FILE
-    data = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "cpu_s": 0.0, "starts": 0, "ref_cpu_s": 0.0}
-    if probe is not None and probe > 0 and "ref_cpu_s" in data:
-        data["ref_cpu_s"] += cpu * REFERENCE_PROBE_S / probe
-        data.setdefault("probe_s", []).append(round(probe, 4))
-    else:
-        data.pop("ref_cpu_s", None)
+    data = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "cpu_s": 0.0, "starts": 0}
+    data.setdefault("per_start", []).append({"cpu_s": cpu, "probe_s": None if probe is None else round(probe, 4)})
     data.update(wall_s=data["wall_s"] + wall, cpu_s=data["cpu_s"] + cpu, starts=data["starts"] + 1)
     if partial:
         data["partial"] = True
     path.write_text(json.dumps(data, indent=2))
+
+
+def _reference_cpu(data: dict[str, Any]) -> float | None:
+    """The CPU seconds of ``timing.json``'s ``data`` at the reference machine's speed; None
+    unless every start's machine was measured."""
+    starts = data.get("per_start")
+    if starts is None and data.get("starts") == 1 and len(data.get("probe_s", [])) == 1:
+        starts = [{"cpu_s": data["cpu_s"], "probe_s": data["probe_s"][0]}]  # written before per_start existed
+    if not starts or len(starts) != data.get("starts") or any(not s.get("probe_s") for s in starts):
+        return None
+    return sum(float(s["cpu_s"]) * REFERENCE_PROBE_S / float(s["probe_s"]) for s in starts)
 
 
 def _cpu_seconds(directory: Path, *, at_reference_speed: bool = False) -> float | None:
@@ -690,7 +700,7 @@ def _cpu_seconds(directory: Path, *, at_reference_speed: bool = False) -> float 
         data = json.loads(path.read_text())
         if data.get("partial"):
             return None
-        return float(data["ref_cpu_s"] if at_reference_speed else data["cpu_s"])
+        return _reference_cpu(data) if at_reference_speed else float(data["cpu_s"])
     except (OSError, ValueError, KeyError):
         return None
 

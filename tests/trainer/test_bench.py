@@ -73,7 +73,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
         assert [s for s in summary if s["method"] == method][0]["selected_rounds"] == str(sel["round"])
     timing = json.loads((cell_dir(out, load_spec(out), _cell(out, "bc_pref")) / "timing.json").read_text())
     assert 0 < timing["cpu_s"] and timing["starts"] == 1  # the run's own CPU time, for "25 min of one core"
-    assert len(timing["probe_s"]) == 1 and timing["ref_cpu_s"] > 0  # ... and this machine's speed
+    assert [start["probe_s"] > 0 for start in timing["per_start"]] == [True]  # ... and this machine's speed
     assert all(s["ref_cpu_seeds"] == "1" and float(s["ref_cpu_time_s_mean"]) > 0 for s in summary)
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
@@ -290,6 +290,11 @@ def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
     _add_timing(unmeasured, wall=70, cpu=60, probe=None)
     _add_timing(unmeasured, wall=70, cpu=60, probe=REFERENCE_PROBE_S)
     assert _cpu_seconds(unmeasured) == 120 and _cpu_seconds(unmeasured, at_reference_speed=True) is None
+    # The scaling uses the reference value of the report's code, not the one of the run's.
+    older = tmp_path / "c"
+    older.mkdir()
+    (older / "timing.json").write_text(json.dumps({"wall_s": 70, "cpu_s": 60, "starts": 1, "probe_s": [REFERENCE_PROBE_S / 2]}))
+    assert _cpu_seconds(older, at_reference_speed=True) == pytest.approx(120)
 
     row = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 3,
            "final_norm_mean": 0.9, "selected_norm_mean": None, "labels_to_0.8": None, "reached_0.8": "0/3",
