@@ -476,6 +476,7 @@ def _run_cell_main(directory: Path) -> int:
     from trainer.run import run
 
     _exit_with_parent()
+    _sample_speed(directory / SPEED_FILE)
 
     settings = json.loads((directory / "cell.json").read_text())
     config = RunConfig(**settings["config"])
@@ -578,7 +579,8 @@ def run_grid(
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env[PARENT_ENV] = str(os.getpid())
         env.setdefault("MUJOCO_GL", "egl")
-        probe = speed_probe()
+        probe = speed_probe()  # used only if the cell's process leaves no samples (the peer's)
+        (directory / SPEED_FILE).unlink(missing_ok=True)
         start = time.perf_counter()
         log(f"start {_describe(cell)}")
         with (directory / "run.log").open("ab") as out:
@@ -589,7 +591,7 @@ def run_grid(
             with lock:
                 procs.pop(proc.pid, None)
         seconds = time.perf_counter() - start
-        _add_timing(directory, wall=seconds, cpu=cpu, probe=probe, partial=untimed)
+        _add_timing(directory, wall=seconds, cpu=cpu, probe=_cell_speed(directory, probe), partial=untimed)
         if code == 0 and is_complete(directory, spec.rounds, cell.method) and not needs_selection(
             directory, cell.method, spec.rounds
         ):
@@ -665,6 +667,46 @@ def speed_probe() -> float:
             total += i * i % 7
         best = min(best, time.thread_time() - start)
     return best
+
+
+SPEED_FILE = "speed.json"
+SPEED_EVERY_S = 120.0
+
+
+def _sample_speed(path: Path, every: float = SPEED_EVERY_S) -> Callable[[], None]:
+    """In a cell's process: ``speed_probe()`` now and every ``every`` seconds (a daemon
+    thread; about 0.2 % of the cell's CPU), written to ``path``. The machine's speed as the
+    cell meets it: one probe before the cell, beside whatever the other core was doing
+    then, read 0.147-0.238 s on one machine within a minute. Returns what stops it."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        samples: list[float] = []
+        while not stop.is_set():
+            samples.append(round(speed_probe(), 4))
+            atomic_write_bytes(path, json.dumps(samples).encode())
+            stop.wait(every)
+
+    thread = threading.Thread(target=loop, name="speed-probe", daemon=True)
+    thread.start()
+
+    def stop_sampling() -> None:
+        stop.set()
+        thread.join()
+
+    return stop_sampling
+
+
+def _cell_speed(directory: Path, fallback: float | None) -> float | None:
+    """The median of the speed samples the cell's process left (removed once read), else
+    ``fallback``."""
+    path = directory / SPEED_FILE
+    try:
+        samples = [float(x) for x in json.loads(path.read_text())]
+        path.unlink()
+    except (OSError, ValueError, TypeError):
+        return fallback
+    return float(np.median(samples)) if samples else fallback
 
 
 def _add_timing(directory: Path, *, wall: float, cpu: float, probe: float | None = None, partial: bool = False) -> None:

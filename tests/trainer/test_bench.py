@@ -290,6 +290,26 @@ def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
     _add_timing(unmeasured, wall=70, cpu=60, probe=None)
     _add_timing(unmeasured, wall=70, cpu=60, probe=REFERENCE_PROBE_S)
     assert _cpu_seconds(unmeasured) == 120 and _cpu_seconds(unmeasured, at_reference_speed=True) is None
+    # A cell's process samples its machine's speed as it runs; the grid keeps the median.
+    import time
+
+    from trainer.bench import SPEED_FILE, _cell_speed, _sample_speed
+
+    stop = _sample_speed(tmp_path / SPEED_FILE, every=0.01)
+    deadline = time.monotonic() + 30
+    try:
+        while time.monotonic() < deadline:
+            try:
+                if len(json.loads((tmp_path / SPEED_FILE).read_text())) >= 3:
+                    break
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.05)
+    finally:
+        stop()
+    speed = _cell_speed(tmp_path, fallback=None)
+    assert speed is not None and 0 < speed < 10 and not (tmp_path / SPEED_FILE).exists()
+    assert _cell_speed(tmp_path, fallback=0.3) == 0.3  # no samples (the peer's cells): the grid's own probe
     # The scaling uses the reference value of the report's code, not the one of the run's.
     older = tmp_path / "c"
     older.mkdir()
