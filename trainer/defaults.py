@@ -15,9 +15,27 @@ PRODUCT_PPO_LR = 1e-4
 # with the BC term"). On Humanoid-v5 PPO lost the cloned policy's return within two rounds
 # however it was run, on the true reward too, until the BC term stayed on: a KL limit of
 # 0.03 per update (17 action dimensions at std 0.15) and the BC term at full weight.
+#
+# On Hopper-v5 PPO sees a low reward (−3, in the learned reward's normalised units) on the
+# steps after the env would have ended the episode: with no clip after a fall the reward
+# model never sees a lying body, and what it pays there is a guess PPO can exploit. The
+# grid's `bc_pref+lowlr+alive+fall` against `bc_pref+lowlr+alive` (docs/results.md).
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
+    "Hopper-v5": {"fallen_learned_reward": -3.0},
 }
+
+# The word that, given for ``fallen_learned_reward`` (worker) or ``--fallen-reward``
+# (``preflab run``), turns the env's product value off: the reward model's own value.
+LEARNED = "learned"
+
+
+def fallen_reward_setting(env_id: str, given: float | str | None) -> float | None:
+    """PPO's reward after a fall: ``given`` (a number, or ``LEARNED`` for none), else the
+    env's product value (None: the learned reward as it is)."""
+    if given == LEARNED:
+        return None
+    return product_setting(env_id, "fallen_learned_reward", given if given is None else float(given), None)
 
 
 def product_setting(env_id: str, name: str, given: float | None, fallback: float | None = 0.0) -> float | None:

@@ -44,7 +44,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from trainer.defaults import PRODUCT_PPO_LR, product_setting
+from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, product_setting
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
@@ -154,12 +154,13 @@ class WorkerConfig:
     """Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit;
     None: the env's product setting, 0.03 on Humanoid-v5, else 0). Fixed when BC makes the
     first policy: it is saved with it."""
-    fallen_learned_reward: float | None = None
+    fallen_learned_reward: float | str | None = None
     """PPO's reward, in the learned reward's normalised units, on the steps after the env
     would have ended the episode (the body fell; ``trainer.ppo.PPOConfig.fallen_reward``).
     With no clip after a fall the reward model never sees a lying body, so what it pays
-    there is a guess PPO can exploit. None: the env's product setting, else the learned
-    reward as it is. Fixed when BC makes the first policy: it is saved with it."""
+    there is a guess PPO can exploit. None: the env's product setting (−3 on Hopper-v5,
+    ``trainer.defaults.ENV_PRODUCT_SETTINGS``); ``"learned"``: the learned reward as it is.
+    Fixed when BC makes the first policy: it is saved with it."""
     max_rounds: int = 0
     """Stop after this many PPO rounds (0: keep going)."""
     eval_episodes: int = 5
@@ -223,7 +224,7 @@ _SETTING_RANGES: dict[str, tuple[float, float | None, bool]] = {
     "width": (16, 4096, False),
     "height": (16, 4096, False),
 }  # fmt: skip
-_CHOICES = {"query_strategy": ("disagreement", "uniform")}
+_CHOICES = {"query_strategy": ("disagreement", "uniform"), "fallen_learned_reward": (LEARNED,)}
 
 
 def _setting_problem(name: str, value: Any, annotation: Any) -> str | None:
@@ -234,12 +235,17 @@ def _setting_problem(name: str, value: Any, annotation: Any) -> str | None:
         return None if "None" in kinds else f"{name} may not be null"
     if "bool" in kinds:
         return None if isinstance(value, bool) else f"{name} must be true or false, not {value!r}"
-    if "str" in kinds:
-        if not isinstance(value, str):
-            return f"{name} must be a string, not {value!r}"
-        choices = _CHOICES.get(name)
-        return None if choices is None or value in choices else f"{name} must be one of {', '.join(choices)}, not {value!r}"
     numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if "str" in kinds:
+        choices = _CHOICES.get(name)
+        if "float" in kinds:  # a number or a word (fallen_learned_reward)
+            wanted = "a number or " + " or ".join(map(repr, choices or ()))
+        else:
+            wanted = f"one of {', '.join(choices)}" if choices else "a string"
+        if isinstance(value, str):
+            return None if choices is None or value in choices else f"{name} must be {wanted}, not {value!r}"
+        if "float" not in kinds or not numeric:
+            return f"{name} must be {wanted}, not {value!r}"
     if "int" in kinds and not (numeric and isinstance(value, int)):
         return f"{name} must be a whole number, not {value!r}"
     if "float" in kinds and not (numeric and math.isfinite(value)):
@@ -567,7 +573,7 @@ class ExperimentWorker:
                         n_envs=cfg.n_envs,
                         learning_rate=cfg.ppo_lr,
                         target_kl=self.setting("ppo_target_kl", 0.0) or None,
-                        fallen_reward=self.setting("fallen_learned_reward", None),
+                        fallen_reward=fallen_reward_setting(self.env_id, cfg.fallen_learned_reward),
                     ),
                 )
                 bc_demos.save(tmp / "bc_demos.npz")

@@ -3,14 +3,28 @@ teacher, no database. Heavy imports happen inside the command."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from trainer.defaults import PRODUCT_PPO_LR, product_setting
+from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, product_setting
 
 from preflab.commands._common import number, parse_key_values
+
+
+def _fallen_reward(raw: str | None) -> float | str | None:
+    """``--fallen-reward``: a number, or ``learned``; anything else is refused."""
+    if raw is None or raw == LEARNED:
+        return raw
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not math.isfinite(value):
+        raise typer.BadParameter(f"{raw!r} is neither a finite number nor '{LEARNED}'", param_hint="--fallen-reward")
+    return value
 
 
 def register(app: typer.Typer) -> None:
@@ -89,10 +103,10 @@ def register(app: typer.Typer) -> None:
             ),
         ] = None,
         fallen_reward: Annotated[
-            Optional[float],
+            Optional[str],
             typer.Option(
                 "--fallen-reward",
-                help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode (default: the learned reward as it is).",
+                help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode; 'learned': the learned reward as it is (default -3 on Hopper-v5, else 'learned').",
             ),
         ] = None,
         skip_fallen: Annotated[
@@ -152,7 +166,7 @@ def register(app: typer.Typer) -> None:
                 ppo_batch_size=ppo_batch_size,
                 ppo_target_kl=product_setting(env, "ppo_target_kl", target_kl),
                 bc_floor=product_setting(env, "bc_floor", bc_floor),
-                fallen_learned_reward=fallen_reward,
+                fallen_learned_reward=fallen_reward_setting(env, _fallen_reward(fallen_reward)),
                 skip_fallen_windows=skip_fallen,
                 bc_std_scaled=bc_std_scaled,
             )

@@ -137,7 +137,7 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
     # PPO in two chunks, refitting between them if a label landed meanwhile.
     exp_id, admin, teacher_token = _setup(
         db_url, data_dir, tiny_demos, max_rounds=2, ppo_steps_per_round=1024, ppo_chunk_steps=512, refit_min_labels=1,
-        fallen_learned_reward=-3.0,
+        fallen_learned_reward=-2.5,  # not Hopper's product value (−3): the experiment's own wins
     )
     log = tmp_path / "worker.log"
     worker = _start_worker(db_url, data_dir, log)
@@ -164,7 +164,7 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         # The experiment's reward after a fall is saved with every round's policy (PPO uses it).
         policies = sorted((data_dir / "experiments" / str(exp_id) / "policies").glob("round_*"))
         assert len(policies) == 3
-        assert all(json.loads((p / "ppo_config.json").read_text())["fallen_reward"] == -3.0 for p in policies)
+        assert all(json.loads((p / "ppo_config.json").read_text())["fallen_reward"] == -2.5 for p in policies)
         stop.set()
         thread.join(10)
         acknowledged = {label["id"] for label in client.submitted}

@@ -1,10 +1,12 @@
 """Settings the product picks per env (``trainer.defaults.ENV_PRODUCT_SETTINGS``): on
 Humanoid-v5 ``preflab run`` and the worker fine-tune with a KL limit and the BC term kept,
-which the Humanoid grid needed; on Hopper nothing changes; a value given explicitly wins."""
+which the Humanoid grid needed; on Hopper PPO sees a low reward after a fall; a value
+given explicitly wins."""
 
 from __future__ import annotations
 
 import json
+import re
 
 from typer.testing import CliRunner
 
@@ -34,10 +36,22 @@ def test_preflab_run_uses_humanoids_settings_there_and_lets_them_be_overridden(t
     assert told["ppo_target_kl"] == 0.0 and told["bc_floor"] == 0.25
     on_hopper = _run_config(tmp_path, "hop", "--env", "Hopper-v5")
     assert on_hopper["ppo_target_kl"] == 0.0 and on_hopper["bc_floor"] == 0.0
+    # PPO's reward after a fall: −3 on Hopper, the learned reward as it is on Humanoid;
+    # a number or 'learned' overrides it.
+    assert on_hopper["fallen_learned_reward"] == ENV_PRODUCT_SETTINGS["Hopper-v5"]["fallen_learned_reward"] == -3.0
+    assert on_humanoid["fallen_learned_reward"] is None
+    assert _run_config(tmp_path, "hop-l", "--fallen-reward", "learned")["fallen_learned_reward"] is None
+    assert _run_config(tmp_path, "hop-2", "--fallen-reward", "-2")["fallen_learned_reward"] == -2.0
+    for bad in ("low", "nan"):
+        refused = CliRunner().invoke(app, ["run", "--out", str(tmp_path / f"bad-{bad}"), *BC_ONLY, "--fallen-reward", bad])
+        flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", refused.output).split())  # typer's error box, flattened
+        assert refused.exit_code == 2 and "neither a finite number nor 'learned'" in flat, flat
+        assert not (tmp_path / f"bad-{bad}").exists()
 
 
 def test_the_worker_takes_the_envs_settings_unless_the_experiment_sets_them(tmp_path):
-    from trainer.worker import ExperimentWorker
+    from trainer.defaults import fallen_reward_setting
+    from trainer.worker import ExperimentWorker, WorkerConfig
 
     url = f"sqlite:///{tmp_path / 'preflab.db'}"
     upgrade(url)
@@ -48,15 +62,22 @@ def test_the_worker_takes_the_envs_settings_unless_the_experiment_sets_them(tmp_
             Experiment(name="walk-told", env_id="Humanoid-v5", config={"bc_floor": 0.0, "ppo_target_kl": 0.05}),
             Experiment(name="hop", env_id="Hopper-v5", config={}),
             Experiment(name="hop-fall", env_id="Hopper-v5", config={"fallen_learned_reward": -2.0}),
+            Experiment(name="hop-learned", env_id="Hopper-v5", config={"fallen_learned_reward": "learned"}),
         ]
         s.add_all(rows)
         s.flush()
         ids = [e.id for e in rows]
-    walk, told, hop, hop_fall = (ExperimentWorker(db, i, data_dir=tmp_path / "data") for i in ids)
+    walk, told, hop, hop_fall, hop_learned = (ExperimentWorker(db, i, data_dir=tmp_path / "data") for i in ids)
     assert walk.setting("bc_floor", 0.0) == ENV_PRODUCT_SETTINGS["Humanoid-v5"]["bc_floor"]
     assert walk.setting("ppo_target_kl", 0.0) == ENV_PRODUCT_SETTINGS["Humanoid-v5"]["ppo_target_kl"]
     assert told.setting("bc_floor", 0.0) == 0.0 and told.setting("ppo_target_kl", 0.0) == 0.05
     assert hop.setting("bc_floor", 0.0) == 0.0 and hop.setting("ppo_target_kl", 0.0) == 0.0
-    # PPO's reward after a fall: the experiment's value, else the env's (none on Humanoid).
-    assert hop_fall.setting("fallen_learned_reward", None) == -2.0
-    assert walk.setting("fallen_learned_reward", None) is None
+    # PPO's reward after a fall: the experiment's value (a number, or 'learned' for the
+    # learned reward as it is), else the env's: −3 on Hopper, none on Humanoid.
+    def fallen(worker):
+        return fallen_reward_setting(worker.env_id, worker.config.fallen_learned_reward)
+
+    assert fallen(hop) == -3.0 and fallen(hop_fall) == -2.0 and fallen(hop_learned) is None and fallen(walk) is None
+    for bad, says in (("low", "must be a number or 'learned', not 'low'"), (True, "must be a number or 'learned', not True")):
+        assert says in WorkerConfig.problem({"fallen_learned_reward": bad})
+    assert WorkerConfig.problem({"fallen_learned_reward": "learned"}) is None
