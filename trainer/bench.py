@@ -1226,8 +1226,11 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
         # Held against the reference machine's speed (REFERENCE_PROBE_S): the target's
         # "here" is one machine kind, whose machines differed 3.9× per core by session.
         seeds = ours.get("ref_cpu_seeds") or 0
-        known = "" if seeds == ours["seeds"] else f", {seeds} of {ours['seeds']} seeds' machines measured"
-        measured = f"{ref / 60:.1f} CPU-min at the reference speed ({cpu / 60:.1f} CPU-min as measured{known})"
+        if seeds == ours["seeds"]:
+            measured = f"{ref / 60:.1f} CPU-min at the reference speed ({cpu / 60:.1f} CPU-min as measured)"
+        else:
+            measured = (f"{ref / 60:.1f} CPU-min at the reference speed, over the {seeds} of {ours['seeds']} seeds "
+                        f"whose machine's speed was recorded ({cpu / 60:.1f} CPU-min as measured, all seeds)")  # fmt: skip
         checks.append(("one run under 25 min of one core", measured, _verdict(ref < 25 * 60)))
     elif cpu is not None:
         wall_text = f"{wall / 60:.1f} min wall on a shared machine; " if wall else ""

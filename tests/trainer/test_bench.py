@@ -327,7 +327,8 @@ def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
     partly = dict(row, ref_cpu_time_s_mean=1800.0, ref_cpu_seeds=2)
     checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [partly], {}, {}), "bc_pref")}
     assert checks["one run under 25 min of one core"] == (
-        "30.0 CPU-min at the reference speed (50.0 CPU-min as measured, 2 of 3 seeds' machines measured)", "**missed**")  # fmt: skip
+        "30.0 CPU-min at the reference speed, over the 2 of 3 seeds whose machine's speed was recorded"
+        " (50.0 CPU-min as measured, all seeds)", "**missed**")  # fmt: skip
     unscaled = dict(row, ref_cpu_time_s_mean=None, ref_cpu_seeds=0)
     checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [unscaled], {}, {}), "bc_pref")}
     assert checks["one run under 25 min of one core"][1] == "**missed**"  # 50 CPU-min, speed unknown
