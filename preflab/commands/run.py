@@ -106,6 +106,7 @@ def register(app: typer.Typer) -> None:
             Optional[str],
             typer.Option(
                 "--fallen-reward",
+                metavar="NUMBER|learned",
                 help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode; 'learned': the learned reward as it is (default -3 on Hopper-v5, else 'learned').",
             ),
         ] = None,
