@@ -318,7 +318,7 @@ class ExperimentWorker:
         self.latencies: dict[int, list[float]] = {}
         self.refits: dict[int, int] = {}
 
-    def setting(self, name: str, fallback: float | None) -> float | None:
+    def setting(self, name: str, fallback: float) -> float:
         """A ``WorkerConfig`` setting left at None: the env's product value, else ``fallback``."""
         return product_setting(self.env_id, name, getattr(self.config, name), fallback)
 
