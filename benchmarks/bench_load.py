@@ -268,6 +268,7 @@ class Record:
     failures: list[str] = field(default_factory=list)
     empty: int = 0
     abandoned: int = 0
+    resent: int = 0  # submits sent again after the server closed a kept-alive connection
     late_accepted: int = 0
     late_gone: int = 0
 
@@ -318,8 +319,17 @@ async def labeller(lab_id: int, token: str, base: str, exp_id: int, cfg: LoadCon
             choice = rng.choice(CHOICES)
             t2 = time.perf_counter()
             h.answer_sent = time.time()
+            body = {"assignment_id": h.assignment_id, "choice": choice, "response_ms": 900}
             try:
-                r = await c.post("/api/v1/labels", json={"assignment_id": h.assignment_id, "choice": choice, "response_ms": 900})
+                try:
+                    r = await c.post("/api/v1/labels", json=body)
+                except (httpx.ReadError, httpx.RemoteProtocolError):
+                    # The server closed the kept-alive connection as this request went out
+                    # (an idle labeller past uvicorn's keep-alive timeout): nothing reached
+                    # it, and the page's outbox sends the label again (a repeat is a 200),
+                    # so this client does too, once.
+                    rec.resent += 1
+                    r = await c.post("/api/v1/labels", json=body)
             except httpx.HTTPError as exc:
                 rec.failures.append(f"submit: transport error {exc!r}")
                 continue
@@ -491,6 +501,7 @@ def run(url: str, work: Path, cfg: LoadConfig) -> dict[str, Any]:
         "handouts": len(rec.handouts),
         "empty_queue_answers": rec.empty,
         "abandoned": rec.abandoned,
+        "resent_after_closed_connection": rec.resent,
         "late_answers_accepted": rec.late_accepted,
         "late_answers_410": rec.late_gone,
         "statuses": dict(sorted(rec.statuses.items())),
