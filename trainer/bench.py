@@ -579,7 +579,8 @@ def run_grid(
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(REPO_ROOT))
         env[PARENT_ENV] = str(os.getpid())
         env.setdefault("MUJOCO_GL", "egl")
-        probe = speed_probe()  # used only if the cell's process leaves no samples (the peer's)
+        # The peer's process samples nothing (trainer cells sample themselves): probe here.
+        probe = speed_probe() if settings["kind"] == "imitation" else None
         (directory / SPEED_FILE).unlink(missing_ok=True)
         start = time.perf_counter()
         log(f"start {_describe(cell)}")
