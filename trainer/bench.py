@@ -122,6 +122,13 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc_pref+lowlr+alive+cons": (
         "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "reward_disagreement": 1.0}
     ),
+    # ... with a quarter of the labels asked for in round 1, on the cloned policy's
+    # segments, before PPO first moves it (at 100 labels the default's round 1 fitted its
+    # reward on 10 labels and lost BC's return for good):
+    "bc_pref+lowlr+alive+fall+front": (
+        "bc_pref",
+        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "first_round_labels": 0.25},
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -178,6 +185,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default until 2026-12-18)",
     "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default)",
     "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
+    "bc_pref+lowlr+alive+fall+front": "preflab's default with a quarter of the labels in round 1",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -212,6 +220,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive": "#80B1D3",
     "bc_pref+lowlr+alive+fall": "#E31A1C",  # the default in red, as its predecessor was
     "bc_pref+lowlr+alive+cons": "#BC80BD",
+    "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",

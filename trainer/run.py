@@ -84,6 +84,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "ppo_batch_size": 64,
     "true_reward_bc_term": False,
     "reward_disagreement": 0.0,
+    "first_round_labels": 0.0,
 }
 
 
@@ -180,6 +181,11 @@ class RunConfig:
     freshly refitted reward model; if this round's policy is clearly worse (by more than two
     standard errors), continue from the previous policy instead. Uses only the learned
     reward; the steps the discarded round spent still count."""
+    first_round_labels: float = 0.0
+    """Share of the label budget asked for in round 1, on the cloned policy's segments,
+    before PPO first moves it; the rest is split evenly over the later rounds (0: an even
+    split over all rounds). With 100 labels in 10 rounds, round 1's reward model fitted on
+    10 labels and its PPO round took the cloned policy from 0.11 to 0.01."""
     demo_prefs: int = 0
     """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
     the demos BC trains on against an equally long window of a policy segment, the demo
@@ -196,6 +202,15 @@ class RunConfig:
             raise ValueError("--demo-episodes and --n-demo-segments must be 0 or more")
         if self.ppo_n_epochs < 1 or self.ppo_batch_size < 2:
             raise ValueError("ppo_n_epochs must be at least 1 and ppo_batch_size at least 2")
+        if not 0.0 <= self.first_round_labels < 1.0:
+            raise ValueError("first_round_labels must be a share of the labels, from 0 up to (not including) 1")
+        if self.method in ("bc_pref", "pref_only") and self.first_round_labels > 0:
+            later = self.labels - labels_schedule(self.labels, self.rounds, self.first_round_labels)[0]
+            if later < self.rounds - 1:
+                raise ValueError(
+                    f"first_round_labels {self.first_round_labels} leaves {later} labels for the "
+                    f"{self.rounds - 1} later rounds; lower it or raise --labels"
+                )
         if self.reward_disagreement < 0:
             raise ValueError("reward_disagreement must be 0 or more (a penalty; 0 turns it off)")
         if self.query_strategy not in ("disagreement", "uniform"):
@@ -397,10 +412,17 @@ def segments_per_round(config: RunConfig, pairs_per_round: int) -> int:
     return max(20, need)
 
 
-def labels_schedule(total: int, rounds: int) -> list[int]:
-    """Labels per round 1..R: even split, the remainder to the earliest rounds."""
+def labels_schedule(total: int, rounds: int, first_share: float = 0.0) -> list[int]:
+    """Labels per round 1..R: even split, the remainder to the earliest rounds.
+
+    With ``first_share`` > 0, round 1 gets that share of ``total`` (rounded, and never
+    less than an even split would give it) and the later rounds split the rest evenly."""
     base, extra = divmod(total, rounds)
-    return [base + (1 if r < extra else 0) for r in range(rounds)]
+    even = [base + (1 if r < extra else 0) for r in range(rounds)]
+    if first_share <= 0 or rounds == 1:
+        return even
+    first = max(even[0], round(total * first_share))
+    return [first] + labels_schedule(total - first, rounds - 1)
 
 
 # --------------------------------------------------------------------------- the loop
@@ -593,7 +615,7 @@ class Run:
         from trainer.teachers import make_teacher
 
         cfg = self.config
-        n_pairs = labels_schedule(cfg.labels, cfg.rounds)[r - 1]
+        n_pairs = labels_schedule(cfg.labels, cfg.rounds, cfg.first_round_labels)[r - 1]
         round_segs = make_round_segments(
             bundle,
             cfg.env_id,

@@ -93,6 +93,24 @@ def test_bad_settings_are_explained(demos_file, tmp_path):
 def test_labels_are_spread_over_rounds():
     assert labels_schedule(500, 10) == [50] * 10
     assert labels_schedule(11, 3) == [4, 4, 3]
+    # A share asked for up front: round 1 gets it, the later rounds split the rest.
+    assert labels_schedule(100, 10, 0.25) == [25] + [9, 9, 9] + [8] * 6
+    assert labels_schedule(500, 10, 0.25) == [125] + [42] * 6 + [41] * 3
+    # Never fewer in round 1 than an even split would give it.
+    assert labels_schedule(100, 10, 0.01) == [10] * 10
+
+
+def test_a_run_asks_for_the_first_rounds_share_of_labels_up_front(demos_file, tmp_path):
+    out = tmp_path / "front"
+    run(_config(demos_file, first_round_labels=0.75), out)
+    per_round = [r["round"] for r in _rows(out / "labels.csv")]
+    assert per_round.count("1") == 12 and per_round.count("2") == 4
+    assert [r["labels"] for r in _rows(out / "metrics.csv")] == ["0", "12", "16"]
+    # A share that leaves a later round without a label is refused before anything runs.
+    with pytest.raises(ValueError, match="later rounds"):
+        RunConfig(labels=10, rounds=10, first_round_labels=0.25).check()
+    with pytest.raises(ValueError, match="first_round_labels"):
+        RunConfig(first_round_labels=1.0).check()
 
 
 def test_demo_pairs_are_added_each_round_without_counting_as_labels(demos_file, tmp_path):
