@@ -13,6 +13,10 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, min=1, help="Server processes. One is plenty on SQLite."),
         upgrade: bool = typer.Option(True, help="Apply database migrations first (safe to repeat)."),
         log_level: str = typer.Option("info", help="uvicorn log level."),
+        keep_alive: int = typer.Option(
+            5, min=1, help="Seconds an idle HTTP connection stays open. Behind a reverse proxy that reuses "
+            "connections, make it longer than the proxy's own idle timeout.",
+        ),
     ) -> None:
         """Serve the labelling pages and the REST API (/docs) from the configured database."""
         from app.settings import InsecureSettingsError, get_settings
@@ -39,5 +43,6 @@ def register(app: typer.Typer) -> None:
         port = port or settings.port
         typer.echo(f"preflab on http://{host}:{port}  (API docs at /docs, data in {settings.data_dir})")
         uvicorn.run(
-            "app.main:app_factory", factory=True, host=host, port=port, workers=workers, log_level=log_level
+            "app.main:app_factory", factory=True, host=host, port=port, workers=workers, log_level=log_level,
+            timeout_keep_alive=keep_alive,
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 import time
@@ -134,8 +135,8 @@ def test_serve_refuses_the_placeholder_secret(tmp_path):
 def test_serve_migrates_and_answers(tmp_path):
     port = free_port()
     env = server_env(f"sqlite:///{tmp_path / 'p.db'}", tmp_path / "data", PREFLAB_PORT=str(port))
-    proc = subprocess.Popen([sys.executable, "-m", "preflab", "serve", "--log-level", "warning"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen([sys.executable, "-m", "preflab", "serve", "--log-level", "warning", "--keep-alive", "1"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -147,6 +148,14 @@ def test_serve_migrates_and_answers(tmp_path):
                 assert time.monotonic() < deadline, "preflab serve did not answer in 30 s"
                 time.sleep(0.2)
         assert r.status_code == 401  # up, schema in place, asking for a token
+        # An idle kept-alive connection is closed after --keep-alive seconds, not uvicorn's 5.
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+            sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+            assert sock.recv(4096).startswith(b"HTTP/1.1 200")
+            answered_at = time.monotonic()
+            while sock.recv(4096):  # the rest of the answer, if it came in pieces, then the close
+                pass
+            assert time.monotonic() - answered_at < 4
     finally:
         proc.terminate()
         proc.wait(10)
