@@ -1170,6 +1170,32 @@ def _find(summary: list[dict[str, Any]], method: str, regime: str, teacher: str,
     return None
 
 
+# Student's t, two-sided 95 %, by degrees of freedom (n seeds − 1); beyond 10, 30 and 60
+# the next row down is used, which only widens the interval.
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        30: 2.042, 60: 2.000}
+
+
+def mean_interval(mean: float | None, pop_std: float | None, n: int) -> tuple[float, float] | None:
+    """The 95 % interval of a mean over ``n`` seeds (t-based), from the population std the
+    summary keeps; None for fewer than 2 seeds."""
+    if mean is None or pop_std is None or n < 2:
+        return None
+    df = n - 1
+    t = _T95.get(df) or _T95[max(k for k in _T95 if k <= df)]
+    half = t * pop_std * (n / df) ** 0.5 / n**0.5
+    return mean - half, mean + half
+
+
+def _with_interval(s: dict[str, Any]) -> str:
+    """The final mean with its 95 % interval over seeds, as the targets table shows it."""
+    n = int(s.get("seeds") or 0)
+    ci = mean_interval(s["final_norm_mean"], s.get("final_norm_std"), n)
+    if ci is None:
+        return f"{_fmt(s['final_norm_mean'])} (1 seed)"
+    return f"{_fmt(s['final_norm_mean'])} (95 % interval {ci[0]:.2f} to {ci[1]:.2f} over {n} seeds)"
+
+
 def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, str, str]]:
     """(target, measured, verdict) for issue 5's targets on ``method``'s headline cell."""
     spec = data.spec
@@ -1180,7 +1206,8 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
     if ours is None:
         return [("BC + preferences at the headline budget", "not run yet", "–")]
     final = ours["final_norm_mean"]
-    checks.append(("normalised return ≥ 0.9 (final round)", _fmt(final), _verdict(final is not None and final >= 0.9)))
+    checks.append(("normalised return ≥ 0.9 (final round; the mean over seeds)", _with_interval(ours),
+                   _verdict(final is not None and final >= 0.9)))  # fmt: skip
     checks.append(("… and > 1.0 (outdo the demonstrator)", _fmt(final), _verdict(final is not None and final > 1.0)))
     chosen = ours["selected_norm_mean"]
     if chosen is not None:

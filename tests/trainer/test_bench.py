@@ -8,6 +8,7 @@ import fcntl
 import json
 import re
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -78,7 +79,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
     doc = (out / "results.md").read_text()
-    assert "| normalised return ≥ 0.9 (final round) |" in doc
+    assert "| normalised return ≥ 0.9 (final round; the mean over seeds) | " in doc
     assert f"preflab bench paper --out {out}" in doc and "Cells finished: 3 of 3" in doc
     for link in re.findall(r"\]\(([^)]+\.svg)\)", doc):
         svg = (out / link).read_text()
@@ -270,6 +271,28 @@ def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones
     alive = [dict(summary[0], method="bc_pref+lowlr+alive"), *summary[1:]]
     deeper = {t for t, _, _ in target_checks(GridData(spec, {}, [], alive, {}, {}), "bc_pref+lowlr+alive")}
     assert "≥ 1.3× preferences only, lr 1e-4" in deeper and "≥ 1.3× preferences only (SB3's PPO lr 3e-4)" in deeper
+
+
+def test_the_return_target_shows_the_means_95_percent_interval_over_seeds():
+    """Five seeds whose mean meets 0.9 by a little: the targets table says how uncertain
+    that mean is (t with 4 degrees of freedom), so a reader sees it is not settled."""
+    from trainer.bench import GridData, GridSpec, mean_interval, target_checks
+
+    finals = np.array([0.90, 0.81, 1.09, 0.87, 0.93])
+    lo, hi = mean_interval(float(finals.mean()), float(finals.std()), 5)
+    half = 2.776 * finals.std(ddof=1) / np.sqrt(5)
+    assert (lo, hi) == (pytest.approx(finals.mean() - half), pytest.approx(finals.mean() + half))
+    assert mean_interval(0.9, 0.0, 1) is None  # one seed has no interval
+
+    spec = GridSpec(methods=("bc_pref",), regimes=("few",), teachers=("oracle",))
+    ours = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 5,
+            "final_norm_mean": float(finals.mean()), "final_norm_std": float(finals.std()), "selected_norm_mean": None,
+            "labels_to_0.8": 100, "reached_0.8": "5/5", "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0,
+            "rounds_done": 10, "cpu_time_s_mean": 600.0, "wall_time_s_mean": 900.0}  # fmt: skip
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [ours], {}, {}))}
+    measured, verdict = checks["normalised return ≥ 0.9 (final round; the mean over seeds)"]
+    assert measured == f"0.92 (95 % interval {lo:.2f} to {hi:.2f} over 5 seeds)" and verdict == "**met**"
+    assert lo < 0.9  # the interval reaches below the target the mean meets
 
 
 def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
