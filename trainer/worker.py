@@ -9,7 +9,8 @@ the last complete step when started again:
 ``publish``  roll out policy r → segments (one atomic directory) → MP4 clips → clip rows
              (idempotent by key) → comparison rows (idempotent by clip pair), ranked by
              the ensemble's disagreement once a reward model exists
-``wait``     until ≥ ``labels_per_round`` new usable labels (or the timeout with at least
+``wait``     until ≥ ``labels_per_round`` new usable labels (``first_round_labels`` on
+             the cloned policy's clips, if set; or the timeout with at least
              ``min_labels``), topping the queue up from the current clips meanwhile
 ``fit``      refit the reward ensemble on every usable label up to a frozen label id, then
              score policies 0..r by it on their saved segments → ``best_policy.json``
@@ -120,6 +121,11 @@ class WorkerConfig:
     labels_per_pair: int = 1
     labels_per_round: int = 30
     """New usable labels (left/right/equal) that trigger a refit."""
+    first_round_labels: int = 0
+    """New usable labels the first refit waits for, on the cloned policy's clips, before
+    PPO first moves the policy (0: ``labels_per_round``, as every later round). In the
+    grid, a quarter of the labels in round 1 (``bc_pref+lowlr+alive+fall+front``) is
+    measured in docs/trainer.md."""
     min_labels: int = 5
     label_timeout_s: float = 900.0
     """After this long waiting, refit with at least ``min_labels`` new labels."""
@@ -212,7 +218,7 @@ _SETTING_RANGES: dict[str, tuple[float, float | None, bool]] = {
         _AT_LEAST_ONE,
     ),
     **dict.fromkeys(
-        ("n_demo_segments", "min_backlog", "val_every", "ppo_chunk_steps", "refit_min_labels",
+        ("n_demo_segments", "first_round_labels", "min_backlog", "val_every", "ppo_chunk_steps", "refit_min_labels",
          "value_warmup_timesteps", "value_rewarmup_timesteps", "bc_coef", "bc_decay_timesteps",
          "ppo_target_kl", "max_rounds", "seed"),
         _NOT_NEGATIVE,
@@ -827,11 +833,13 @@ class ExperimentWorker:
         n_new, top = self.usable_labels_after(cursor)
         waited = time.time() - float(state.get("wait_started") or time.time())
         r = int(state["round"])
+        # Round 0's clips are the cloned policy's: its labels fit the reward PPO first follows.
+        need = cfg.first_round_labels if r == 0 and cfg.first_round_labels > 0 else cfg.labels_per_round
         self.set_phase(
-            f"round {r}: waiting for labels ({n_new}/{cfg.labels_per_round})",
-            lambda: min(1.0, n_new / max(1, cfg.labels_per_round)),
+            f"round {r}: waiting for labels ({n_new}/{need})",
+            lambda: min(1.0, n_new / max(1, need)),
         )
-        if n_new >= cfg.labels_per_round or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
+        if n_new >= need or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
             self.put_metrics(r, {"seconds_wait": waited})
             state.update(stage="fit", fit_upto=top)
             return True

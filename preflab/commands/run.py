@@ -110,6 +110,15 @@ def register(app: typer.Typer) -> None:
                 help="PPO's reward, in the learned reward's normalised units, on steps after the env would have ended the episode; 'learned': the learned reward as it is (default -3 on Hopper-v5, else 'learned').",
             ),
         ] = None,
+        first_round_labels: Annotated[
+            float,
+            typer.Option(
+                "--first-round-labels",
+                min=0.0,
+                max=0.9,
+                help="Share of --labels asked for in round 1, on the cloned policy's segments, before PPO first moves it; the later rounds split the rest (0: an even split).",
+            ),
+        ] = 0.0,
         skip_fallen: Annotated[
             bool,
             typer.Option(
@@ -170,6 +179,7 @@ def register(app: typer.Typer) -> None:
                 fallen_learned_reward=fallen_reward_setting(env, _fallen_reward(fallen_reward)),
                 skip_fallen_windows=skip_fallen,
                 bc_std_scaled=bc_std_scaled,
+                first_round_labels=first_round_labels,
             )
             config.check()
         except ValueError as exc:

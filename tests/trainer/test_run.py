@@ -1,4 +1,6 @@
 import csv
+import json
+import re
 
 import pytest
 from typer.testing import CliRunner
@@ -111,6 +113,16 @@ def test_a_run_asks_for_the_first_rounds_share_of_labels_up_front(demos_file, tm
         RunConfig(labels=10, rounds=10, first_round_labels=0.25).check()
     with pytest.raises(ValueError, match="first_round_labels"):
         RunConfig(first_round_labels=1.0).check()
+    # `preflab run --first-round-labels` saves the share; one that starves later rounds
+    # is refused with exit 2 and writes nothing.
+    told = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "cli"), "--method", "bc_only", "--bc-updates", "5",
+                                    "--eval-episodes", "1", "--first-round-labels", "0.3"])  # fmt: skip
+    assert told.exit_code == 0, told.output
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["first_round_labels"] == 0.3
+    starved = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "starved"), "--labels", "10",
+                                       "--first-round-labels", "0.3"])  # fmt: skip
+    flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", starved.output).split())  # typer's error box, flattened
+    assert starved.exit_code == 2 and "for the 9 later rounds" in flat and not (tmp_path / "starved").exists()
 
 
 def test_demo_pairs_are_added_each_round_without_counting_as_labels(demos_file, tmp_path):
