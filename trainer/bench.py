@@ -123,8 +123,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
         "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "reward_disagreement": 1.0}
     ),
     # ... with a quarter of the labels asked for in round 1, on the cloned policy's
-    # segments, before PPO first moves it (at 100 labels the default's round 1 fitted its
-    # reward on 10 labels and lost BC's return for good):
+    # segments, before PPO first moves it (at 100 labels the default until 2026-12-18
+    # fitted round 1's reward on 10 labels and lost BC's return for good):
     "bc_pref+lowlr+alive+fall+front": (
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "first_round_labels": 0.25},

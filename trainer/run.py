@@ -182,10 +182,11 @@ class RunConfig:
     standard errors), continue from the previous policy instead. Uses only the learned
     reward; the steps the discarded round spent still count."""
     first_round_labels: float = 0.0
-    """Share of the label budget asked for in round 1, on the cloned policy's segments,
-    before PPO first moves it; the rest is split evenly over the later rounds (0: an even
-    split over all rounds). With 100 labels in 10 rounds, round 1's reward model fitted on
-    10 labels and its PPO round took the cloned policy from 0.11 to 0.01."""
+    """Share of the label budget asked for in round 1, on the first policy's segments (the
+    cloned one for bc_pref), before PPO first moves it; the rest is split evenly over the
+    later rounds (0: an even split over all rounds). With 100 labels in 10 rounds, the
+    Hopper default until 2026-12-18 fitted round 1's reward on 10 labels, and its PPO round
+    took the cloned policy from 0.11 to 0.01 for good."""
     demo_prefs: int = 0
     """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
     the demos BC trains on against an equally long window of a policy segment, the demo
