@@ -1192,7 +1192,7 @@ def _with_interval(s: dict[str, Any]) -> str:
     n = int(s.get("seeds") or 0)
     ci = mean_interval(s["final_norm_mean"], s.get("final_norm_std"), n)
     if ci is None:
-        return f"{_fmt(s['final_norm_mean'])} (1 seed)"
+        return f"{_fmt(s['final_norm_mean'])} (1 seed)" if n == 1 else _fmt(s["final_norm_mean"])
     return f"{_fmt(s['final_norm_mean'])} (95 % interval {ci[0]:.2f} to {ci[1]:.2f} over {n} seeds)"
 
 
