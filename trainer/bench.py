@@ -1182,8 +1182,9 @@ def mean_interval(mean: float | None, pop_std: float | None, n: int) -> tuple[fl
     if mean is None or pop_std is None or n < 2:
         return None
     df = n - 1
-    t = _T95.get(df) or _T95[max(k for k in _T95 if k <= df)]
-    half = t * pop_std * (n / df) ** 0.5 / n**0.5
+    t = _T95[max(k for k in _T95 if k <= df)]
+    # t × sample std / √n, and the sample std is pop_std × √(n / df): t × pop_std / √df.
+    half = t * pop_std / df**0.5
     return mean - half, mean + half
 
 

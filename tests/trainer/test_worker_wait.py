@@ -33,18 +33,17 @@ def _worker(url: str, data_dir: Path, **config: int) -> tuple[ExperimentWorker, 
     return ExperimentWorker(db, exp_id, data_dir=data_dir, worker_id="test-wait"), db, exp_id, labeller
 
 
-def _label(db: Database, exp_id: int, labeller: int, n: int) -> None:
-    for _ in range(n):
-        lease = claim(db, exp_id, labeller)
-        with db.session() as s:
-            submit_label(s, labeller, lease.id, "left")
+def _label_one(db: Database, exp_id: int, labeller: int) -> None:
+    lease = claim(db, exp_id, labeller)
+    with db.session() as s:
+        submit_label(s, labeller, lease.id, "left")
 
 
 def _waits_until(worker: ExperimentWorker, db: Database, exp_id: int, labeller: int, r: int, cursor: int) -> int:
     """Labels submitted one at a time until the wait stage of round ``r`` lets go."""
     state = {"stage": "wait", "round": r, "label_cursor": cursor, "wait_started": None}
     for n in range(1, 40):
-        _label(db, exp_id, labeller, 1)
+        _label_one(db, exp_id, labeller)
         if worker.stage_wait(state):
             assert state["stage"] == "fit"
             return n
