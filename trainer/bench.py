@@ -129,6 +129,18 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "first_round_labels": 0.25},
     ),
+    # ... with PPO stopping an update's epochs once its approximate KL passes 1.5 × 0.05,
+    # or with PPO's learning rate falling linearly from 1e-4 to 0 over the run: of the
+    # default's 22 cells at 500 labels, 10 lost ≥ 0.1 in their last round, several after
+    # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07):
+    "bc_pref+lowlr+alive+fall+kl": (
+        "bc_pref",
+        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_target_kl": 0.05},
+    ),
+    "bc_pref+lowlr+alive+fall+anneal": (
+        "bc_pref",
+        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_lr_anneal": True},
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -186,6 +198,8 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default)",
     "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
     "bc_pref+lowlr+alive+fall+front": "preflab's default with a quarter of the labels in round 1",
+    "bc_pref+lowlr+alive+fall+kl": "preflab's default with a KL limit of 0.05 per PPO update",
+    "bc_pref+lowlr+alive+fall+anneal": "preflab's default with PPO's learning rate annealed to 0",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -221,6 +235,8 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive+fall": "#E31A1C",  # the default in red, as its predecessor was
     "bc_pref+lowlr+alive+cons": "#BC80BD",
     "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
+    "bc_pref+lowlr+alive+fall+kl": "#984EA3",
+    "bc_pref+lowlr+alive+fall+anneal": "#A65628",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",
