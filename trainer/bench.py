@@ -847,7 +847,7 @@ SUMMARY_FIELDS = [
     "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
     "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
     "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean", "selected_norm_mean", "selected_rounds",
-    "ref_cpu_time_s_mean", "ref_cpu_seeds",
+    "ref_cpu_time_s_mean", "ref_cpu_seeds", "late_norm_mean",
 ]  # fmt: skip
 
 
@@ -960,6 +960,7 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
                 "final_norm_mean": _mean(p["final"] for p in per_seed),
                 "final_norm_std": _std(p["final"] for p in per_seed),
                 "best_norm_mean": _mean(p["best"] for p in per_seed),
+                "late_norm_mean": _mean(p["late"] for p in per_seed),
                 "final_return_mean": _mean(p["final_return"] for p in per_seed),
                 "worst_vs_start_mean": _mean(p["worst_vs_start"] for p in per_seed),
                 "rounds_below_start_mean": _mean(p["rounds_below_start"] for p in per_seed),
@@ -998,6 +999,9 @@ def _seed_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
     returns = [_f(r["true_return_mean"]) for r in rows]
     start_return = returns[0]
     later = [r for r in returns[1:] if r is not None]
+    # The last half of the rounds (6-10 of 10): one round's collapse or luck moves it less.
+    last = int(rows[-1]["round"])
+    late = [n for r, n in zip(rows, norms) if n is not None and int(r["round"]) > last / 2]
     labels_to = None
     for r, n in zip(rows, norms):
         if n is not None and n >= 0.8 and int(r["round"]) > 0:
@@ -1007,6 +1011,7 @@ def _seed_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "rounds": int(rows[-1]["round"]),
         "start": norms[0],
         "final": norms[-1],
+        "late": (sum(late) / len(late)) if late else None,
         "best": max((n for n in norms if n is not None), default=None),
         "final_return": returns[-1],
         "worst_vs_start": (min(later) / start_return) if later and start_return and start_return > 0 else None,
@@ -1301,7 +1306,9 @@ def _verdict(ok: bool) -> str:
 
 
 SUMMARY_TEXT = (
-    "Final = the last round's normalised return, mean (± std) over seeds; best = the mean over seeds of each "
+    "Final = the last round's normalised return, mean (± std) over seeds; late = the mean over seeds of each "
+    "seed's mean over the last half of its rounds (6-10 of 10), which one round's collapse moves less than "
+    "the final; best = the mean over seeds of each "
     "seed's best round; worst ÷ start = the worst round's return after PPO starts divided by round 0's "
     "(BC, or the random policy); labels to 0.8 = the median over seeds that reached 0.8 of the labels used by "
     "the first round at 0.8; corr = Pearson correlation of the learned reward with the true return on the "
@@ -1311,11 +1318,12 @@ SUMMARY_TEXT = (
 
 
 def _summary_table(data: GridData) -> str:
-    headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "best", "worst ÷ start",
+    headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "late", "best", "worst ÷ start",
                "labels to 0.8", "corr", "picked", "CPU-min/run"]  # fmt: skip
     rows = [
         [METHOD_LABELS.get(s["method"], s["method"]), s["regime"], s["teacher"], s["label_budget"] or "–", s["seeds"],
-         s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s["best_norm_mean"], s["worst_vs_start_mean"],
+         s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s.get("late_norm_mean"), s["best_norm_mean"],
+         s["worst_vs_start_mean"],
          f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"], s["selected_norm_mean"],
          s["cpu_time_s_mean"] / 60 if s["cpu_time_s_mean"] else None]
         for s in data.summary

@@ -295,6 +295,30 @@ def test_the_return_target_shows_the_means_95_percent_interval_over_seeds():
     assert lo < 0.9  # the interval reaches below the target the mean meets
 
 
+def test_the_late_rounds_mean_shows_a_seed_that_collapsed_only_in_its_last_round():
+    """The summary's "late" figure is each seed's mean over the last half of its rounds:
+    a run at the expert's level for rounds 3-9 that fell in round 10 reads 0.84 there
+    (and 0.2 as its final), one that never got there reads low on both."""
+    from trainer.bench import GridData, GridSpec, _seed_stats, _summary_table
+
+    def rows(norms):
+        return [{"round": r, "normalized_return": n, "true_return_mean": 100 + 1000 * n, "labels": 50 * r,
+                 "return_corr": "", "wall_time_s": 1.0} for r, n in enumerate(norms)]  # fmt: skip
+
+    collapsed = _seed_stats(rows([0.1, 0.5, 0.9, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2]))
+    assert collapsed["final"] == 0.2 and collapsed["late"] == pytest.approx(0.84)
+    slow = _seed_stats(rows([0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]))
+    assert slow["late"] == pytest.approx(0.4)
+    summary = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 2,
+               "start_norm_mean": 0.1, "final_norm_mean": 0.4, "final_norm_std": 0.2, "late_norm_mean": 0.62,
+               "best_norm_mean": 0.8, "worst_vs_start_mean": 1.0, "labels_to_0.8": 100, "reached_0.8": "1/2",
+               "final_corr_mean": None, "selected_norm_mean": None, "cpu_time_s_mean": None}  # fmt: skip
+    table = _summary_table(GridData(GridSpec(methods=("bc_pref",)), {}, [], [summary], {}, {}))
+    header, _, line = table.splitlines()[:3]
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    assert line.strip("|").split("|")[cols.index("late")].strip() == "0.62"
+
+
 def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
     """A cell's CPU time is scaled by its machine's speed (a probe run before each start)
     to the reference machine's: "25 min of one core here" means one machine kind, whose
