@@ -57,6 +57,7 @@ from trainer.run import (
     RunConfig,
     config_identity,
     normalized_return,
+    selection_missing,
 )
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -447,9 +448,9 @@ def needs_selection(directory: Path, method: str, rounds: int) -> bool:
     checkpoints are here to make it (results from git have none: they stay without)."""
     if method == "imitation" or METHODS[method][0] not in ("bc_pref", "pref_only"):
         return False
-    if (directory / SELECTION_FILE).exists():
+    if not (directory / "checkpoints" / f"round_{rounds:03d}" / "reward_model" / "reward_model.json").exists():
         return False
-    return (directory / "checkpoints" / f"round_{rounds:03d}" / "reward_model" / "reward_model.json").exists()
+    return selection_missing(directory, replace(RunConfig(), rounds=rounds, **METHODS[method][1]))
 
 
 def peer_available() -> bool:
@@ -847,7 +848,8 @@ SUMMARY_FIELDS = [
     "start_norm_mean", "final_norm_mean", "final_norm_std", "best_norm_mean", "final_return_mean",
     "worst_vs_start_mean", "rounds_below_start_mean", "labels_to_0.8", "reached_0.8",
     "final_corr_mean", "wall_time_s_mean", "cpu_time_s_mean", "selected_norm_mean", "selected_rounds",
-    "ref_cpu_time_s_mean", "ref_cpu_seeds", "late_norm_mean",
+    "ref_cpu_time_s_mean", "ref_cpu_seeds", "late_norm_mean", "ppo_picked_norm_mean", "ppo_picked_seeds",
+    "ppo_picked_rounds",
 ]  # fmt: skip
 
 
@@ -950,6 +952,10 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
             _cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], at_reference_speed=True) for s in finished
         ]
         chosen = [_selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand) for s in finished]
+        by_ppo = [
+            _selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand, by_ppo_reward=True)
+            for s in finished
+        ]
         # Labels to 0.8 means nothing for a method without labels (it would read "0").
         reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None] if uses_labels(key[1]) else []
         summary.append(
@@ -973,6 +979,9 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
                 "ref_cpu_seeds": sum(c is not None for c in ref_cpu),
                 "selected_norm_mean": _mean(c[0] for c in chosen if c),
                 "selected_rounds": " ".join(str(c[1]) for c in chosen if c),
+                "ppo_picked_norm_mean": _mean(c[0] for c in by_ppo if c),
+                "ppo_picked_seeds": sum(c is not None for c in by_ppo),
+                "ppo_picked_rounds": " ".join(str(c[1]) for c in by_ppo if c),
             }
         )  # fmt: skip
     order = {m: i for i, m in enumerate(spec.methods)}
@@ -984,12 +993,19 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
     return GridData(spec, ref, rows, summary, cells, complete)
 
 
-def _selection(directory: Path, expert: float | None, rand: float | None) -> tuple[float, int] | None:
-    """(normalised true return, round) of the policy the learned reward chose, if chosen."""
+def _selection(
+    directory: Path, expert: float | None, rand: float | None, by_ppo_reward: bool = False
+) -> tuple[float, int] | None:
+    """(normalised true return, round) of the policy the learned reward chose, if chosen
+    (``by_ppo_reward``: the choice by the reward PPO trained on, where it was made)."""
     path = directory / SELECTION_FILE
     if not path.exists():
         return None
     data = json.loads(path.read_text())
+    if by_ppo_reward:
+        data = data.get("ppo_reward_pick")
+        if not data:
+            return None
     norm = normalized_return(float(data["true_return_mean"]), expert, rand)
     return (norm, int(data["round"])) if norm != "" else None
 
@@ -1237,6 +1253,14 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
             ("normalised return ≥ 0.9, the round's policy the learned reward picks (no true reward used)",
              f"{_fmt(chosen)} (rounds {ours['selected_rounds']})", _verdict(chosen >= 0.9)),
         )  # fmt: skip
+    by_ppo = ours.get("ppo_picked_norm_mean")
+    if by_ppo is not None:
+        n, seeds = int(ours.get("ppo_picked_seeds") or 0), int(ours["seeds"])
+        over = "" if n == seeds else f", over {n} of {seeds} seeds"
+        checks.append(
+            ("… the pick scored by the reward PPO trained on (the low fallen reward after a fall)",
+             f"{_fmt(by_ppo)} (rounds {ours.get('ppo_picked_rounds', '')}{over})", _verdict(by_ppo >= 0.9)),
+        )  # fmt: skip
     # A variant (bc_pref+lowlr) is held against its baselines' same variant (pref_only+lowlr:
     # the same PPO) where the grid has it, and against the plain baselines. For a variant of
     # a variant (bc_pref+lowlr+alive) the longest shared part counts (pref_only+lowlr).
@@ -1313,19 +1337,31 @@ SUMMARY_TEXT = (
     "(BC, or the random policy); labels to 0.8 = the median over seeds that reached 0.8 of the labels used by "
     "the first round at 0.8; corr = Pearson correlation of the learned reward with the true return on the "
     "last round's segments; picked = the normalised return of the round's policy that the final reward "
-    "model scores best on deterministic roll-outs (the true reward plays no part in the choice)."
+    "model scores best on deterministic roll-outs (the true reward plays no part in the choice); picked by "
+    "PPO's reward = the same choice scored with the reward PPO trained on, which pays the run's low fallen "
+    "reward from the step the true env would have ended the episode on (only where that can differ, and "
+    "only in runs whose policies were still on disk when it was added, 2026-12-18)."
 )
+
+
+def _ppo_picked(s: dict[str, Any]) -> str:
+    """The pick by PPO's reward, with how many seeds made it where not all did."""
+    n = int(s.get("ppo_picked_seeds") or 0)
+    if not n:
+        return "–"
+    value = _fmt(s.get("ppo_picked_norm_mean"))
+    return value if n == int(s["seeds"]) else f"{value} ({n} of {s['seeds']} seeds)"
 
 
 def _summary_table(data: GridData) -> str:
     headers = ["method", "demos", "teacher", "labels", "seeds", "start", "final", "± std", "late", "best", "worst ÷ start",
-               "labels to 0.8", "corr", "picked", "CPU-min/run"]  # fmt: skip
+               "labels to 0.8", "corr", "picked", "picked by PPO's reward", "CPU-min/run"]  # fmt: skip
     rows = [
         [METHOD_LABELS.get(s["method"], s["method"]), s["regime"], s["teacher"], s["label_budget"] or "–", s["seeds"],
          s["start_norm_mean"], s["final_norm_mean"], s["final_norm_std"], s.get("late_norm_mean"), s["best_norm_mean"],
          s["worst_vs_start_mean"],
          f"{_fmt(s['labels_to_0.8'], 0)} ({s['reached_0.8']})", s["final_corr_mean"], s["selected_norm_mean"],
-         s["cpu_time_s_mean"] / 60 if s["cpu_time_s_mean"] else None]
+         _ppo_picked(s), s["cpu_time_s_mean"] / 60 if s["cpu_time_s_mean"] else None]
         for s in data.summary
     ]  # fmt: skip
     return _table(headers, rows) if rows else "No cell has finished yet."

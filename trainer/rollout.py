@@ -119,13 +119,15 @@ def _cut_segments(
         seg_start = offset
         t = 0
         done = fallen = False
+        fell_at: int | None = None  # the first step the true env would have ended the episode on
         while not done and len(segments) < n_segments:
             if skip_fallen and fallen and t >= offset and not buf["actions"]:
                 break  # the next segment would start after the fall
             qpos, qvel = get_state(env)
             action = np.clip(act(obs[None])[0], low, high)
             next_obs, reward, terminated, truncated, info = env.step(action)
-            fallen = fallen or bool(info.get("env_terminated"))
+            if not fallen and info.get("env_terminated"):
+                fallen, fell_at = True, t
             if t >= offset:
                 buf["obs"].append(np.asarray(obs, dtype=np.float32))
                 buf["actions"].append(np.asarray(action, dtype=np.float32))
@@ -133,6 +135,10 @@ def _cut_segments(
                 buf["qpos"].append(qpos)
                 buf["qvel"].append(qvel)
                 if len(buf["actions"]) == seg_len:
+                    seg_meta = dict(meta or {}, seed=int(seed), episode=episode, episode_seed=ep_seed, start_step=seg_start)
+                    if fell_at is not None:
+                        # Steps from here on come after the end of the true episode.
+                        seg_meta["fell_at"] = max(0, fell_at - seg_start)
                     segments.append(
                         Segment(
                             obs=np.stack(buf["obs"]),
@@ -141,7 +147,7 @@ def _cut_segments(
                             qpos=np.stack(buf["qpos"]),
                             qvel=np.stack(buf["qvel"]),
                             env_id=env_id,
-                            meta=dict(meta or {}, seed=int(seed), episode=episode, episode_seed=ep_seed, start_step=seg_start),
+                            meta=seg_meta,
                         )
                     )
                     buf = {k: [] for k in buf}

@@ -520,7 +520,7 @@ class Run:
             for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
                 bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)
         bundle.close()
-        if cfg.method in ("bc_pref", "pref_only") and not (self.out / SELECTION_FILE).exists():
+        if cfg.method in ("bc_pref", "pref_only") and selection_missing(self.out, cfg):
             select_by_learned_reward(self.out, cfg, log=self.log)
         return self.out / "metrics.csv"
 
@@ -852,13 +852,61 @@ class LabelledData:
         return rows
 
 
+def ppo_reward_returns(model: Any, segments: Sequence[Segment], config: RunConfig) -> np.ndarray:
+    """(S,) each segment's return under the reward PPO trained on in ``config``'s run: the
+    model's normalised step reward (less its disagreement penalty, if set), and
+    ``fallen_learned_reward`` on every step from the one the true env would have ended
+    the episode on (``Segment.meta["fell_at"]``, written by ``trainer.rollout``)."""
+    out = np.empty(len(segments))
+    for i, seg in enumerate(segments):
+        r = model.step_rewards(seg.obs, seg.actions, normalized=True, disagreement=config.reward_disagreement)
+        fell_at = seg.meta.get("fell_at")
+        if config.fallen_learned_reward is not None and fell_at is not None:
+            r[int(fell_at) :] = config.fallen_learned_reward
+        out[i] = float(np.sum(r))
+    return out
+
+
+def ppo_pick_differs(config: RunConfig) -> bool:
+    """Whether the reward PPO saw can rank checkpoints otherwise than the model's raw
+    return does: with the same horizon for every episode, normalising alone cannot."""
+    return config.fallen_learned_reward is not None or config.reward_disagreement > 0
+
+
+def selection_missing(out: str | Path, config: RunConfig) -> bool:
+    """A finished preference run's choice of policy is not (fully) made: no
+    ``selection.json``, or one from before the pick by PPO's reward where that pick
+    can differ. Either is made only where every round's policy is here to replay."""
+    out = Path(out)
+    path = out / SELECTION_FILE
+    if path.exists():
+        if not ppo_pick_differs(config):
+            return False
+        try:
+            if "ppo_reward_pick" in json.loads(path.read_text()):
+                return False
+        except (OSError, ValueError):
+            pass
+        last = config.rounds
+        ckpts = out / "checkpoints"
+        return all((ckpts / f"round_{r:03d}" / "policy.zip").exists() for r in range(last + 1))
+    return True
+
+
 def select_by_learned_reward(
     out: str | Path, config: RunConfig, *, n_episodes: int = 5, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Pick the run's policy without the true reward: every round's checkpoint plays
     ``n_episodes`` deterministic training-env episodes (the fixed horizon, falls
     included), the final reward model scores them, and the best-scoring checkpoint is
-    evaluated on the true env like the rounds were. Writes ``selection.json``."""
+    evaluated on the true env like the rounds were. Writes ``selection.json``.
+
+    Two scores: the model's raw return over each episode (``scores``, ``round``: the pick
+    recorded since 2026-12-14) and, where they can differ (``ppo_pick_differs``), the
+    return under the reward PPO trained on (``ppo_reward_pick``): after a fall that
+    reward is ``fallen_learned_reward``, where the raw model guesses at states no label
+    was about (no segment after a fall is labelled), so a checkpoint that falls scores
+    what PPO was told such steps are worth."""
     from trainer.ppo import load_bundle
     from trainer.reward_model import RewardModel
     from trainer.rollout import collect_segments
@@ -869,6 +917,8 @@ def select_by_learned_reward(
     last = int(state["completed_round"])
     model = RewardModel.load(ckpts / f"round_{last:03d}" / "reward_model")
     scores: list[float] = []
+    ppo_scores: list[float] = []
+    falls: list[int] = []
     for r in range(last + 1):
         bundle = load_bundle(ckpts / f"round_{r:03d}", config.env_id, seed=SELECT_SEED)
         horizon = bundle.config.horizon
@@ -878,19 +928,41 @@ def select_by_learned_reward(
         )  # fmt: skip
         bundle.close()
         scores.append(float(np.mean(model.predicted_returns(episodes))))
+        ppo_scores.append(float(np.mean(ppo_reward_returns(model, episodes, config))))
+        falls.append(sum("fell_at" in e.meta for e in episodes))
+    expert, rand = state.get("expert_return"), state.get("random_return")
+    evaluated: dict[int, tuple[float, float]] = {}
+
+    def evaluate_round(r: int) -> tuple[float, float]:
+        if r not in evaluated:
+            bundle = load_bundle(ckpts / f"round_{r:03d}", config.env_id, seed=SELECT_SEED)
+            evaluated[r] = evaluate_bundle(bundle, config.env_id, config.eval_episodes, seed=EVAL_SEED)
+            bundle.close()
+        return evaluated[r]
+
     best = int(np.argmax(scores))
-    bundle = load_bundle(ckpts / f"round_{best:03d}", config.env_id, seed=SELECT_SEED)
-    mean, std = evaluate_bundle(bundle, config.env_id, config.eval_episodes, seed=EVAL_SEED)
-    bundle.close()
-    result = {
+    mean, std = evaluate_round(best)
+    result: dict[str, Any] = {
         "round": best,
         "scores": scores,
         "true_return_mean": mean,
         "true_return_std": std,
-        "normalized_return": normalized_return(mean, state.get("expert_return"), state.get("random_return")),
+        "normalized_return": normalized_return(mean, expert, rand),
         "reward_model_round": last,
         "episodes_per_round": n_episodes,
+        "falls_per_round": falls,
     }
+    if ppo_pick_differs(config):
+        ppo_best = int(np.argmax(ppo_scores))
+        p_mean, p_std = evaluate_round(ppo_best)
+        result["ppo_reward_pick"] = {
+            "round": ppo_best,
+            "scores": ppo_scores,
+            "true_return_mean": p_mean,
+            "true_return_std": p_std,
+            "normalized_return": normalized_return(p_mean, expert, rand),
+        }
+        log(f"by the reward PPO trained on: round {ppo_best}'s policy, true return {p_mean:.1f} ± {p_std:.1f}")
     atomic_write_bytes(out / SELECTION_FILE, json.dumps(result, indent=2).encode())
     log(f"selected round {best}'s policy by the learned reward: true return {mean:.1f} ± {std:.1f}")
     return result

@@ -312,11 +312,24 @@ def test_the_late_rounds_mean_shows_a_seed_that_collapsed_only_in_its_last_round
     summary = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 2,
                "start_norm_mean": 0.1, "final_norm_mean": 0.4, "final_norm_std": 0.2, "late_norm_mean": 0.62,
                "best_norm_mean": 0.8, "worst_vs_start_mean": 1.0, "labels_to_0.8": 100, "reached_0.8": "1/2",
-               "final_corr_mean": None, "selected_norm_mean": None, "cpu_time_s_mean": None}  # fmt: skip
+               "final_corr_mean": None, "selected_norm_mean": None, "cpu_time_s_mean": None, "rounds_below_start_mean": 0.0,
+               "rounds_done": 10, "wall_time_s_mean": None}  # fmt: skip
     table = _summary_table(GridData(GridSpec(methods=("bc_pref",)), {}, [], [summary], {}, {}))
     header, _, line = table.splitlines()[:3]
     cols = [c.strip() for c in header.strip("|").split("|")]
     assert line.strip("|").split("|")[cols.index("late")].strip() == "0.62"
+    assert line.strip("|").split("|")[cols.index("picked by PPO's reward")].strip() == "–"
+    # The pick by PPO's reward, where some seeds made it: the table and the targets say how many.
+    some = dict(summary, selected_norm_mean=0.7, selected_rounds="10 10", ppo_picked_norm_mean=0.95,
+                ppo_picked_seeds=1, ppo_picked_rounds="8")  # fmt: skip
+    data = GridData(GridSpec(methods=("bc_pref",)), {}, [], [some], {}, {})
+    line = _summary_table(data).splitlines()[2]
+    assert line.strip("|").split("|")[cols.index("picked by PPO's reward")].strip() == "0.95 (1 of 2 seeds)"
+    from trainer.bench import target_checks
+
+    checks = {t: (m, v) for t, m, v in target_checks(data)}
+    assert checks["… the pick scored by the reward PPO trained on (the low fallen reward after a fall)"] == (
+        "0.95 (rounds 8, over 1 of 2 seeds)", "**met**")  # fmt: skip
 
 
 def test_cpu_time_is_held_against_the_reference_machines_speed(tmp_path):
