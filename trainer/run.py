@@ -23,7 +23,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -873,6 +873,14 @@ def ppo_pick_differs(config: RunConfig) -> bool:
     return config.fallen_learned_reward is not None or config.reward_disagreement > 0
 
 
+def true_episode_steps(env_id: str) -> int | None:
+    """The true env's time limit (1,000 steps on Hopper-v5): the episodes returns are
+    reported on, and what a shipped policy has to stay up for."""
+    import gymnasium as gym
+
+    return gym.spec(env_id).max_episode_steps
+
+
 def selection_missing(out: str | Path, config: RunConfig) -> bool:
     """A finished preference run's choice of policy is not (fully) made: no
     ``selection.json``, or one from before the pick by PPO's reward where that pick
@@ -883,9 +891,10 @@ def selection_missing(out: str | Path, config: RunConfig) -> bool:
         if not ppo_pick_differs(config):
             return False
         try:
-            if "ppo_reward_pick" in json.loads(path.read_text()):
+            pick = json.loads(path.read_text()).get("ppo_reward_pick")
+            if pick and pick.get("episode_steps") == true_episode_steps(config.env_id):
                 return False
-        except (OSError, ValueError):
+        except (OSError, ValueError, AttributeError):
             pass
         last = config.rounds
         ckpts = out / "checkpoints"
@@ -901,12 +910,14 @@ def select_by_learned_reward(
     included), the final reward model scores them, and the best-scoring checkpoint is
     evaluated on the true env like the rounds were. Writes ``selection.json``.
 
-    Two scores: the model's raw return over each episode (``scores``, ``round``: the pick
-    recorded since 2026-12-14) and, where they can differ (``ppo_pick_differs``), the
-    return under the reward PPO trained on (``ppo_reward_pick``): after a fall that
-    reward is ``fallen_learned_reward``, where the raw model guesses at states no label
-    was about (no segment after a fall is labelled), so a checkpoint that falls scores
-    what PPO was told such steps are worth."""
+    Two scores: the model's raw return over each episode's first training-horizon steps
+    (``scores``, ``round``: the pick recorded since 2026-12-14) and, where they can differ
+    (``ppo_pick_differs``), the return under the reward PPO trained on over the true
+    env's whole time limit (``ppo_reward_pick``): after a fall that reward is
+    ``fallen_learned_reward``, where the raw model guesses at states no label was about
+    (no segment after a fall is labelled), so a checkpoint that falls scores what PPO was
+    told such steps are worth; and the episodes run as long as the evaluation's, since a
+    policy can stay up for the 400 training steps and fall before 1,000."""
     from trainer.ppo import load_bundle
     from trainer.reward_model import RewardModel
     from trainer.rollout import collect_segments
@@ -919,15 +930,20 @@ def select_by_learned_reward(
     scores: list[float] = []
     ppo_scores: list[float] = []
     falls: list[int] = []
+    both = ppo_pick_differs(config)
     for r in range(last + 1):
         bundle = load_bundle(ckpts / f"round_{r:03d}", config.env_id, seed=SELECT_SEED)
         horizon = bundle.config.horizon
+        # The same deterministic episodes, run on to the true limit: their first `horizon`
+        # steps are the training-horizon episodes the raw pick has always scored.
+        steps = max(horizon, true_episode_steps(config.env_id) or horizon) if both else horizon
         episodes = collect_segments(
             bundle.model, config.env_id, n_episodes, seed=SELECT_SEED + r, obs_normalizer=bundle.vecnorm,
-            deterministic=True, seg_len=horizon, horizon=horizon,
+            deterministic=True, seg_len=steps, horizon=steps,
         )  # fmt: skip
         bundle.close()
-        scores.append(float(np.mean(model.predicted_returns(episodes))))
+        heads = [replace(e, obs=e.obs[:horizon], actions=e.actions[:horizon]) for e in episodes]
+        scores.append(float(np.mean(model.predicted_returns(heads))))
         ppo_scores.append(float(np.mean(ppo_reward_returns(model, episodes, config))))
         falls.append(sum("fell_at" in e.meta for e in episodes))
     expert, rand = state.get("expert_return"), state.get("random_return")
@@ -950,9 +966,8 @@ def select_by_learned_reward(
         "normalized_return": normalized_return(mean, expert, rand),
         "reward_model_round": last,
         "episodes_per_round": n_episodes,
-        "falls_per_round": falls,
     }
-    if ppo_pick_differs(config):
+    if both:
         ppo_best = int(np.argmax(ppo_scores))
         p_mean, p_std = evaluate_round(ppo_best)
         result["ppo_reward_pick"] = {
@@ -961,6 +976,8 @@ def select_by_learned_reward(
             "true_return_mean": p_mean,
             "true_return_std": p_std,
             "normalized_return": normalized_return(p_mean, expert, rand),
+            "episode_steps": steps,
+            "falls_per_round": falls,
         }
         log(f"by the reward PPO trained on: round {ppo_best}'s policy, true return {p_mean:.1f} ± {p_std:.1f}")
     atomic_write_bytes(out / SELECTION_FILE, json.dumps(result, indent=2).encode())

@@ -337,8 +337,9 @@ def test_a_segment_says_where_the_true_episode_ended():
 
 def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_path):
     """With a low reward after the fall, a checkpoint whose episodes fall scores what PPO
-    was told such steps are worth; the raw model's pick stays beside it. A run finished
-    before this pick existed gets it on its next start, its raw pick unchanged."""
+    was told such steps are worth, over episodes as long as the evaluation's; the raw
+    model's pick stays beside it. A run finished before this pick existed gets it on its
+    next start, its raw pick unchanged."""
     import numpy as np
 
     from trainer.reward_model import RewardModel
@@ -349,7 +350,8 @@ def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_
     run(cfg, out)
     sel = json.loads((out / "selection.json").read_text())
     pick = sel["ppo_reward_pick"]
-    assert len(pick["scores"]) == len(sel["scores"]) == 3 and len(sel["falls_per_round"]) == 3
+    assert len(pick["scores"]) == len(sel["scores"]) == 3 and len(pick["falls_per_round"]) == 3
+    assert pick["episode_steps"] == 1000  # the true env's limit: a policy may fall after the 400 training steps
     assert pick["round"] == int(np.argmax(pick["scores"])) and pick["true_return_mean"] > 0
     # The score: the model's normalised reward until the fall, −3 from it on.
     model = RewardModel.load(out / "checkpoints" / "round_002" / "reward_model")
@@ -372,4 +374,10 @@ def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_
     run(cfg, out, log=lines.append)
     again = json.loads((out / "selection.json").read_text())
     assert again["ppo_reward_pick"]["scores"] == pytest.approx(pick["scores"], rel=1e-4)
-    assert again["round"] == sel["round"] and any("reward PPO trained on" in line for line in lines)
+    assert again["round"] == sel["round"] and again["scores"] == pytest.approx(sel["scores"], rel=1e-5)
+    assert any("reward PPO trained on" in line for line in lines)
+    # One from before the whole-episode roll-outs (400 steps) is made again too.
+    sel["ppo_reward_pick"] = dict(pick, episode_steps=None)
+    (out / "selection.json").write_text(json.dumps(sel))
+    run(cfg, out)
+    assert json.loads((out / "selection.json").read_text())["ppo_reward_pick"]["episode_steps"] == 1000
