@@ -852,19 +852,33 @@ class LabelledData:
         return rows
 
 
-def ppo_reward_returns(model: Any, segments: Sequence[Segment], config: RunConfig) -> np.ndarray:
-    """(S,) each segment's return under the reward PPO trained on in ``config``'s run: the
-    model's normalised step reward (less its disagreement penalty, if set), and
-    ``fallen_learned_reward`` on every step from the one the true env would have ended
-    the episode on (``Segment.meta["fell_at"]``, written by ``trainer.rollout``)."""
+def ppo_reward_returns(
+    model: Any, segments: Sequence[Segment], *, fallen_reward: float | None, disagreement: float = 0.0
+) -> np.ndarray:
+    """(S,) each segment's return under the reward PPO trains on: the model's normalised
+    step reward (less ``disagreement`` × the members' disagreement), and ``fallen_reward``
+    (when not None) on every step from the one the true env would have ended the episode
+    on (``Segment.meta["fell_at"]``, written by ``trainer.rollout``)."""
     out = np.empty(len(segments))
     for i, seg in enumerate(segments):
-        r = model.step_rewards(seg.obs, seg.actions, normalized=True, disagreement=config.reward_disagreement)
+        r = model.step_rewards(seg.obs, seg.actions, normalized=True, disagreement=disagreement)
         fell_at = seg.meta.get("fell_at")
-        if config.fallen_learned_reward is not None and fell_at is not None:
-            r[int(fell_at) :] = config.fallen_learned_reward
+        if fallen_reward is not None and fell_at is not None:
+            r[int(fell_at) :] = fallen_reward
         out[i] = float(np.sum(r))
     return out
+
+
+def whole_episodes(bundle: Any, env_id: str, n_episodes: int, *, seed: int, steps: int) -> list[Segment]:
+    """``n_episodes`` deterministic training-env episodes of ``steps`` steps (falls
+    included, each marked ``fell_at``), episode k's seed drawn from ``seed``: what a
+    policy is judged on when one is picked without the true reward."""
+    from trainer.rollout import collect_segments
+
+    return collect_segments(
+        bundle.model, env_id, n_episodes, seed=seed, obs_normalizer=bundle.vecnorm, deterministic=True,
+        seg_len=steps, horizon=steps,
+    )  # fmt: skip
 
 
 def ppo_pick_differs(config: RunConfig) -> bool:
@@ -920,7 +934,6 @@ def select_by_learned_reward(
     policy can stay up for the 400 training steps and fall before 1,000."""
     from trainer.ppo import load_bundle
     from trainer.reward_model import RewardModel
-    from trainer.rollout import collect_segments
 
     out = Path(out)
     ckpts = out / "checkpoints"
@@ -937,14 +950,15 @@ def select_by_learned_reward(
         # The same deterministic episodes, run on to the true limit: their first `horizon`
         # steps are the training-horizon episodes the raw pick has always scored.
         steps = max(horizon, true_episode_steps(config.env_id) or horizon) if both else horizon
-        episodes = collect_segments(
-            bundle.model, config.env_id, n_episodes, seed=SELECT_SEED + r, obs_normalizer=bundle.vecnorm,
-            deterministic=True, seg_len=steps, horizon=steps,
-        )  # fmt: skip
+        episodes = whole_episodes(bundle, config.env_id, n_episodes, seed=SELECT_SEED + r, steps=steps)
         bundle.close()
         heads = [replace(e, obs=e.obs[:horizon], actions=e.actions[:horizon]) for e in episodes]
         scores.append(float(np.mean(model.predicted_returns(heads))))
-        ppo_scores.append(float(np.mean(ppo_reward_returns(model, episodes, config))))
+        ppo_scores.append(
+            float(np.mean(ppo_reward_returns(
+                model, episodes, fallen_reward=config.fallen_learned_reward, disagreement=config.reward_disagreement
+            )))
+        )  # fmt: skip
         falls.append(sum("fell_at" in e.meta for e in episodes))
     expert, rand = state.get("expert_return"), state.get("random_return")
     evaluated: dict[int, tuple[float, float]] = {}

@@ -360,7 +360,7 @@ def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_
     seg = Segment.synthetic(np.random.default_rng(0), 50)
     fell = Segment.synthetic(np.random.default_rng(0), 50, fell_at=20)
     before = model.step_rewards(seg.obs, seg.actions)[:20].sum()
-    standing, falling = ppo_reward_returns(model, [seg, fell], cfg)
+    standing, falling = ppo_reward_returns(model, [seg, fell], fallen_reward=-3.0)
     assert falling == pytest.approx(before - 3.0 * 30, rel=1e-5)
     assert standing == pytest.approx(model.step_rewards(seg.obs, seg.actions).sum(), rel=1e-5)
     # Without the fallen reward the two picks agree, and none is added.
