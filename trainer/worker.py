@@ -13,7 +13,8 @@ the last complete step when started again:
              the cloned policy's clips, if set; or the timeout with at least
              ``min_labels``), topping the queue up from the current clips meanwhile
 ``fit``      refit the reward ensemble on every usable label up to a frozen label id, then
-             score policies 0..r by it on their saved segments → ``best_policy.json``
+             score policies 0..r by it over deterministic whole episodes (rolled once
+             per policy) → ``best_policy.json``
              (the policy to ship: ``preflab policy export --best``)
 ``ppo``      PPO from policy r on the normalised learned reward → policy r+1, evaluate it
 
@@ -55,7 +56,10 @@ log = logging.getLogger("preflab.worker")
 USABLE = ("left", "right", "equal")
 STAGES = ("bc", "publish", "wait", "fit", "ppo")
 BEST_POLICY_FILE = "best_policy.json"
-PICK_METHOD = "learned reward on round segments"
+PICK_METHOD = "learned reward PPO trains on, over whole deterministic episodes"
+PICK_EPISODES = 5
+"""Deterministic episodes, each as long as the true env's, that every policy is judged on."""
+PICK_SEED = 20_000
 
 
 def experiment_dir(data_dir: Path | str, experiment_id: int) -> Path:
@@ -945,6 +949,30 @@ class ExperimentWorker:
         self.pick_policy(r, reward_round=r)
         state.update(stage="ppo", label_cursor=upto)
 
+    def pick_episodes(self, r: int) -> list[Segment]:
+        """Policy r's ``PICK_EPISODES`` deterministic episodes on the training env, each as
+        long as the true env's (falls included, marked ``fell_at``): rolled once, kept
+        under ``pick_episodes/round_NNN``, and scored again by every newer reward model."""
+        from trainer.ppo import load_bundle
+        from trainer.run import true_episode_steps, whole_episodes
+
+        final = self.root / "pick_episodes" / f"round_{r:03d}"
+        if not final.exists():
+            self.set_phase(f"rolling out policy {r} for the pick ({PICK_EPISODES} whole episodes)")
+
+            def build(tmp: Path) -> None:
+                bundle = load_bundle(self.policy_dir(r), self.env_id, seed=self.config.seed)
+                try:
+                    steps = max(bundle.config.horizon, true_episode_steps(self.env_id) or 0)
+                    episodes = whole_episodes(bundle, self.env_id, PICK_EPISODES, seed=PICK_SEED + r, steps=steps)
+                finally:
+                    bundle.close()
+                for k, episode in enumerate(episodes):
+                    episode.save(tmp / f"episode_{k}.npz")
+
+            atomic_dir(final, build)
+        return [Segment.load(p) for p in sorted(final.glob("episode_*.npz"))]
+
     def pick_policy(self, upto: int, *, reward_round: int) -> dict[str, Any]:
         """Score policies 0..upto with round ``reward_round``'s reward model and record the
         one it prefers in ``best_policy.json`` (and the ``learned_score`` / ``best_round``
@@ -952,42 +980,52 @@ class ExperimentWorker:
 
         PPO on a learned reward can walk off after reaching expert level, so the last
         policy is not always the one to ship, and the true reward is not available to
-        choose with. Each policy is scored by the mean predicted return of its own saved
-        round segments (the roll-outs its clips were cut from): no new roll-out, so this
-        costs a reward-model forward pass per round. The file is rewritten whole each time;
-        a crash before it is written just redoes the scoring on restart.
+        choose with. Each policy plays the same ``PICK_EPISODES`` deterministic episodes,
+        as long as the true env's (``pick_episodes``: rolled once per policy), and scores
+        its mean return under the reward PPO trains on: the model's normalised reward,
+        and the experiment's fallen reward from the step the true env would have ended the
+        episode on. The mean predicted return of each round's own clips is kept beside it
+        (``segment_scores``, the pick before 2026-12-18); it was biased towards policies
+        that fall, since no clip starts after a fall and the deterministic policy that is
+        shipped is not the sampled one the clips show. The file is rewritten whole each
+        time; a crash before it is written just redoes the scoring on restart.
         """
         from trainer.reward_model import RewardModel
+        from trainer.run import ppo_reward_returns
 
         self.set_phase(f"round {reward_round}: scoring policies 0..{upto} by the learned reward")
         model = RewardModel.load(self.reward_dir(reward_round))
-        scores: list[float | None] = []
-        n_segments: list[int] = []
+        fallen = fallen_reward_setting(self.env_id, self.config.fallen_learned_reward)
+        scores: list[float] = []
+        falls: list[int] = []
+        segment_scores: list[float | None] = []
         for i in range(upto + 1):
+            episodes = self.pick_episodes(i)
+            scores.append(float(np.mean(ppo_reward_returns(model, episodes, fallen_reward=fallen))))
+            falls.append(sum("fell_at" in e.meta for e in episodes))
             segments = self.round_segments(i)
-            n_segments.append(len(segments))
-            # A round without segments (deleted by hand) cannot be scored; it is never picked.
-            scores.append(float(np.mean(model.predicted_returns(segments))) if segments else None)
-        scored = {i: v for i, v in enumerate(scores) if v is not None}
-        if not scored:
-            raise RuntimeError(f"no round segments under {self.root / 'segments'} to score the policies on")
-        best = max(scored, key=scored.__getitem__)
+            segment_scores.append(float(np.mean(model.predicted_returns(segments))) if segments else None)
+        best = int(np.argmax(scores))
         result = {
             "round": best,
             "scores": scores,
             "reward_model_round": reward_round,
             "method": PICK_METHOD,
-            "segments_per_round": n_segments,
+            "episodes_per_policy": PICK_EPISODES,
+            "episode_steps": int(episodes[0].n_steps),
+            "falls_per_policy": falls,
+            "fallen_reward": fallen,
+            "segment_scores": segment_scores,
             "experiment_id": self.experiment_id,
             "env_id": self.env_id,
         }
         atomic_write_json(self.root / BEST_POLICY_FILE, result)
-        for i, score in scored.items():
+        for i, score in enumerate(scores):
             self.put_metrics(i, {"learned_score": score})
         self.put_metrics(None, {"best_round": float(best)})
         log.info(
             "[%s] the round-%d reward model prefers policy %d (%s)",
-            self.name, reward_round, best, ", ".join("-" if v is None else f"{v:.2f}" for v in scores),
+            self.name, reward_round, best, ", ".join(f"{v:.2f}" for v in scores),
         )  # fmt: skip
         return result
 
@@ -1000,7 +1038,11 @@ class ExperimentWorker:
         if path.exists():
             try:
                 done = json.loads(path.read_text())
-                if len(done.get("scores", [])) == r + 1 and done.get("reward_model_round") == r - 1:
+                if (
+                    len(done.get("scores", [])) == r + 1
+                    and done.get("reward_model_round") == r - 1
+                    and done.get("method") == PICK_METHOD
+                ):
                     return
             except (OSError, ValueError):
                 pass  # unreadable: write it again

@@ -125,7 +125,7 @@ def export(
                     )
                 else:
                     chosen = int(pick["round"])
-                    how = f"{PICK_METHOD} (reward model of round {pick.get('reward_model_round')})"
+                    how = f"{pick.get('method') or PICK_METHOD} (reward model of round {pick.get('reward_model_round')})"
             env_steps = _env_steps(s, exp_id, chosen)
     source = round_policy_dir(root, chosen)
     info = {

@@ -1,7 +1,7 @@
 """The worker's policy pick and getting a policy out: a real worker (tiny budget, an oracle
 teacher labelling over HTTP through a real uvicorn, a SQLite file) trains 2 rounds; after
-each reward fit it scores every policy so far by the learned reward on that policy's saved
-segments (``best_policy.json``); ``preflab status`` names the pick, ``preflab policy
+each reward fit it scores every policy so far by the learned reward over that policy's
+deterministic whole episodes (``best_policy.json``); ``preflab status`` names the pick, ``preflab policy
 export`` copies a round's policy out and ``preflab policy eval`` prints its true return."""
 
 from __future__ import annotations
@@ -109,20 +109,35 @@ def test_worker_picks_the_policy_its_newest_reward_model_prefers(trained):
     # Policies 0..ROUNDS all scored (the last one, never followed by a fit, by the newest model).
     assert len(pick["scores"]) == ROUNDS + 1 and all(np.isfinite(pick["scores"]))
     assert pick["reward_model_round"] == ROUNDS - 1
-    assert pick["method"] == "learned reward on round segments"
+    assert pick["method"] == "learned reward PPO trains on, over whole deterministic episodes"
     assert pick["round"] == int(np.argmax(pick["scores"]))
-    # The scores are that reward model's mean predicted return on each round's own segments.
+    # Each policy's score: that reward model's normalised reward over its 5 deterministic
+    # whole episodes (1,000 steps, Hopper's limit), and Hopper's fallen reward (−3) from
+    # the step the true env would have ended the episode on.
+    assert pick["episode_steps"] == 1000 and pick["episodes_per_policy"] == 5 and pick["fallen_reward"] == -3.0
     model = RewardModel.load(trained.root / "reward" / f"round_{ROUNDS - 1:03d}")
     for r, score in enumerate(pick["scores"]):
+        episodes = [Segment.load(p) for p in sorted((trained.root / "pick_episodes" / f"round_{r:03d}").glob("*.npz"))]
+        assert len(episodes) == 5 and all(e.n_steps == 1000 for e in episodes)
+        assert pick["falls_per_policy"][r] == sum("fell_at" in e.meta for e in episodes)
+        expected = []
+        for e in episodes:
+            rewards = model.step_rewards(e.obs, e.actions)
+            if "fell_at" in e.meta:
+                rewards[e.meta["fell_at"] :] = -3.0
+            expected.append(rewards.sum())
+        assert score == pytest.approx(float(np.mean(expected)), rel=1e-4)
+        # The pick before: the mean predicted return of the round's own clips, kept beside it.
         segs = [Segment.load(p) for p in sorted((trained.root / "segments" / f"round_{r:03d}").glob("*.npz"))]
-        assert len(segs) == pick["segments_per_round"][r] > 0
-        assert score == pytest.approx(float(np.mean(model.predicted_returns(segs))), rel=1e-5)
+        assert pick["segment_scores"][r] == pytest.approx(float(np.mean(model.predicted_returns(segs))), rel=1e-5)
     # The dashboard and API see the same numbers.
     assert metrics(trained, "learned_score") == pytest.approx({r: v for r, v in enumerate(pick["scores"])})
     assert metrics(trained, "best_round") == {None: float(pick["round"])}
 
-    # Lost (a crash before it was written): a restarted worker writes it again, the same.
+    # Lost (a crash before it was written): a restarted worker writes it again, the same,
+    # rolling a policy's lost episodes again as they were.
     (trained.root / "best_policy.json").unlink()
+    shutil.rmtree(trained.root / "pick_episodes" / "round_000")
     db = Database(Settings(data_dir=trained.data_dir), url=trained.url)
     try:
         ExperimentWorker(db, trained.exp_id, data_dir=trained.data_dir, heartbeat_seconds=1.0).run(max_seconds=60)
@@ -154,7 +169,7 @@ def test_export_the_best_policy_then_evaluate_it(trained, cli, tmp_path):
     assert (out / "policy.zip").read_bytes() == (source / "policy.zip").read_bytes()
     info = json.loads((out / "policy.json").read_text())
     assert info["experiment"] == "hop" and info["env_id"] == "Hopper-v5" and info["round"] == best
-    assert "learned reward on round segments" in info["chosen_by"]
+    assert "learned reward PPO trains on, over whole deterministic episodes" in info["chosen_by"]
     assert info["env_steps"] == int(metrics(trained, "env_steps")[best])
 
     result = cli("policy", "eval", "--dir", str(out), "--episodes", "2")
