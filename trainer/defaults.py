@@ -38,6 +38,14 @@ def fallen_reward_setting(env_id: str, given: float | str | None) -> float | Non
     return product_setting(env_id, "fallen_learned_reward", given if given is None else float(given), None)
 
 
+def lr_anneal_setting(env_id: str, given: bool | None) -> bool:
+    """Whether PPO's learning rate falls linearly to 0 over the run: ``given``, else the
+    env's product value (off where the env has none)."""
+    if given is not None:
+        return bool(given)
+    return bool(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("ppo_lr_anneal", 0.0))
+
+
 def product_setting(env_id: str, name: str, given: float | None, fallback: float | None = 0.0) -> float | None:
     """``given`` when the user set it; else ``name``'s product value on ``env_id``, or
     ``fallback`` where the env has none."""

@@ -46,7 +46,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, product_setting
+from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, lr_anneal_setting, product_setting
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
@@ -173,6 +173,11 @@ class WorkerConfig:
     Fixed when BC makes the first policy: it is saved with it."""
     max_rounds: int = 0
     """Stop after this many PPO rounds (0: keep going)."""
+    ppo_lr_anneal: bool | None = None
+    """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over ``max_rounds`` ×
+    ``ppo_steps_per_round`` steps (``trainer.run.RunConfig.ppo_lr_anneal``). None: the
+    env's product setting (``trainer.defaults.ENV_PRODUCT_SETTINGS``). With no
+    ``max_rounds`` the run has no end to anneal to, and the rate stays ``ppo_lr``."""
     eval_episodes: int = 5
     width: int = 320
     height: int = 240
@@ -1121,6 +1126,10 @@ class ExperimentWorker:
             bc = Demos.load(bc_path) if bc_path.exists() and cfg.bc_coef > 0 else None
             per_update = bundle.config.n_steps * bundle.config.n_envs
             chunk = max(per_update, (cfg.ppo_chunk_steps // per_update) * per_update) if cfg.ppo_chunk_steps else steps
+            if cfg.max_rounds and lr_anneal_setting(self.env_id, cfg.ppo_lr_anneal):
+                from trainer.run import anneal_learning_rate
+
+                anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.max_rounds * steps)
             cursor = int(state.get("label_cursor", 0))
             t0 = time.perf_counter()
             ppo_seconds = 0.0

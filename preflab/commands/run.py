@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, product_setting
+from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, lr_anneal_setting, product_setting
 
 from preflab.commands._common import number, parse_key_values
 
@@ -119,6 +119,13 @@ def register(app: typer.Typer) -> None:
                 help="Share of --labels asked for in round 1, on the cloned policy's segments, before PPO first moves it; the later rounds split the rest (0: an even split).",
             ),
         ] = 0.0,
+        lr_anneal: Annotated[
+            Optional[bool],
+            typer.Option(
+                "--lr-anneal/--no-lr-anneal",
+                help="PPO's learning rate falls linearly to 0 over --steps (default: on for Hopper-v5, off elsewhere).",
+            ),
+        ] = None,
         skip_fallen: Annotated[
             bool,
             typer.Option(
@@ -175,6 +182,7 @@ def register(app: typer.Typer) -> None:
                 ppo_n_epochs=ppo_epochs,
                 ppo_batch_size=ppo_batch_size,
                 ppo_target_kl=product_setting(env, "ppo_target_kl", target_kl),
+                ppo_lr_anneal=lr_anneal_setting(env, lr_anneal),
                 bc_floor=product_setting(env, "bc_floor", bc_floor),
                 fallen_learned_reward=fallen_reward_setting(env, _fallen_reward(fallen_reward)),
                 skip_fallen_windows=skip_fallen,

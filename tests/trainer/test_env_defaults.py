@@ -42,6 +42,13 @@ def test_preflab_run_uses_humanoids_settings_there_and_lets_them_be_overridden(t
     assert on_humanoid["fallen_learned_reward"] is None
     assert _run_config(tmp_path, "hop-l", "--fallen-reward", "learned")["fallen_learned_reward"] is None
     assert _run_config(tmp_path, "hop-2", "--fallen-reward", "-2")["fallen_learned_reward"] == -2.0
+    # PPO's learning rate annealed to 0 over the run: the env's product value, or as told.
+    from trainer.defaults import lr_anneal_setting
+
+    assert on_hopper["ppo_lr_anneal"] is lr_anneal_setting("Hopper-v5", None)
+    assert on_humanoid["ppo_lr_anneal"] is False
+    assert _run_config(tmp_path, "hop-na", "--no-lr-anneal")["ppo_lr_anneal"] is False
+    assert _run_config(tmp_path, "h-a", "--env", "Humanoid-v5", "--lr-anneal")["ppo_lr_anneal"] is True
     for bad in ("low", "nan"):
         refused = CliRunner().invoke(app, ["run", "--out", str(tmp_path / f"bad-{bad}"), *BC_ONLY, "--fallen-reward", bad])
         flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", refused.output).split())  # typer's error box, flattened

@@ -46,7 +46,7 @@ def trained(tmp_path_factory, tiny_demos) -> Trained:
     tmp = tmp_path_factory.mktemp("pick")
     url, data_dir = f"sqlite:///{tmp / 'preflab.db'}", tmp / "data"
     server = start_server(url, data_dir, tmp / "uvicorn.log")
-    exp_id, admin, teacher = _setup(url, data_dir, tiny_demos, max_rounds=ROUNDS)
+    exp_id, admin, teacher = _setup(url, data_dir, tiny_demos, max_rounds=ROUNDS, ppo_lr_anneal=True)
     _, stop, thread = _teacher_thread(server.url, exp_id, teacher, admin, data_dir)
     db = Database(Settings(data_dir=data_dir), url=url)
     try:
@@ -144,6 +144,25 @@ def test_worker_picks_the_policy_its_newest_reward_model_prefers(trained):
     finally:
         db.dispose()
     assert json.loads((trained.root / "best_policy.json").read_text()) == pick
+
+
+@pytest.mark.slow
+def test_an_annealed_learning_rate_falls_over_the_experiments_rounds(trained):
+    """With ``ppo_lr_anneal`` and ``max_rounds``, each round's PPO updates at the rate
+    ``ppo_lr`` × (1 − steps so far ÷ (max_rounds × ppo_steps_per_round)): the optimiser
+    state saved with each policy shows the rate of its last update."""
+    from tests.e2e.test_worker_e2e import TINY
+    from trainer.ppo import load_bundle
+
+    total = ROUNDS * TINY["ppo_steps_per_round"]
+    rates = []
+    for r in range(1, ROUNDS + 1):
+        bundle = load_bundle(trained.root / "policies" / f"round_{r:03d}", "Hopper-v5", seed=0)
+        rates.append(bundle.model.policy.optimizer.param_groups[0]["lr"])
+        expected = 1e-4 * max(0.0, 1.0 - bundle.model.num_timesteps / total)
+        bundle.close()
+        assert rates[-1] == pytest.approx(expected, abs=1e-9)
+    assert rates[0] < 1e-4 and rates[-1] < rates[0]
 
 
 @pytest.mark.slow
