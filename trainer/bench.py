@@ -111,7 +111,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): with no segment after a fall the reward model never sees a lying body,
     # so what it pays there is a guess that PPO can exploit. What `preflab run` and the
-    # worker do on Hopper since 2026-12-18 (trainer.defaults.ENV_PRODUCT_SETTINGS):
+    # worker did on Hopper from the eighth to the tenth session (2026-12-18):
     "bc_pref+lowlr+alive+fall": (
         "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0}
     ),
@@ -133,7 +133,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # ... with PPO stopping an update's epochs once its approximate KL passes 1.5 × 0.05,
     # or with PPO's learning rate falling linearly from 1e-4 to 0 over the run: of the
     # default's 22 cells at 500 labels, 10 lost ≥ 0.1 in their last round, several after
-    # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07):
+    # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07). The annealed one is
+    # what `preflab run` and the worker (with max_rounds) do on Hopper since the tenth
+    # session (trainer.defaults.ENV_PRODUCT_SETTINGS):
     "bc_pref+lowlr+alive+fall+kl": (
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_target_kl": 0.05},
@@ -196,11 +198,11 @@ METHOD_LABELS = {
     "true_reward+lowlr": "PPO on true reward, lr 1e-4",
     "pref_only+lowlr": "preferences only, lr 1e-4",
     "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default until 2026-12-18)",
-    "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default)",
+    "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default until the rate was annealed)",
     "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
-    "bc_pref+lowlr+alive+fall+front": "preflab's default with a quarter of the labels in round 1",
-    "bc_pref+lowlr+alive+fall+kl": "preflab's default with a KL limit of 0.05 per PPO update",
-    "bc_pref+lowlr+alive+fall+anneal": "preflab's default with PPO's learning rate annealed to 0",
+    "bc_pref+lowlr+alive+fall+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward and a quarter of the labels in round 1",
+    "bc_pref+lowlr+alive+fall+kl": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, KL limit 0.05 per PPO update",
+    "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default)",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -233,11 +235,11 @@ METHOD_COLORS = {
     "true_reward+lowlr": "#B2DF8A",
     "pref_only+lowlr": "#FDBF6F",
     "bc_pref+lowlr+alive": "#80B1D3",
-    "bc_pref+lowlr+alive+fall": "#E31A1C",  # the default in red, as its predecessor was
+    "bc_pref+lowlr+alive+fall": "#E31A1C",
     "bc_pref+lowlr+alive+cons": "#BC80BD",
     "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
     "bc_pref+lowlr+alive+fall+kl": "#984EA3",
-    "bc_pref+lowlr+alive+fall+anneal": "#A65628",
+    "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",

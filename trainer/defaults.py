@@ -20,9 +20,13 @@ PRODUCT_PPO_LR = 1e-4
 # steps after the env would have ended the episode: with no clip after a fall the reward
 # model never sees a lying body, and what it pays there is a guess PPO can exploit. The
 # grid's `bc_pref+lowlr+alive+fall` against `bc_pref+lowlr+alive` (docs/results.md).
+# And PPO's learning rate falls linearly from 1e-4 to 0 over the run (1.0: on): with a
+# constant rate, half the runs lost 0.1-0.9 of the expert's return in one round late
+# on, their final round included; annealed, the same seeds climbed round after round
+# (`bc_pref+lowlr+alive+fall+anneal` against `bc_pref+lowlr+alive+fall`).
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
-    "Hopper-v5": {"fallen_learned_reward": -3.0},
+    "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0},
 }
 
 # The word that, given for ``fallen_learned_reward`` (worker) or ``--fallen-reward``

@@ -1,7 +1,7 @@
 """Settings the product picks per env (``trainer.defaults.ENV_PRODUCT_SETTINGS``): on
 Humanoid-v5 ``preflab run`` and the worker fine-tune with a KL limit and the BC term kept,
-which the Humanoid grid needed; on Hopper PPO sees a low reward after a fall; a value
-given explicitly wins."""
+which the Humanoid grid needed; on Hopper PPO sees a low reward after a fall and its
+learning rate is annealed to 0 over the run; a value given explicitly wins."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def test_preflab_run_uses_humanoids_settings_there_and_lets_them_be_overridden(t
     # PPO's learning rate annealed to 0 over the run: the env's product value, or as told.
     from trainer.defaults import lr_anneal_setting
 
-    assert on_hopper["ppo_lr_anneal"] is lr_anneal_setting("Hopper-v5", None)
+    assert on_hopper["ppo_lr_anneal"] is lr_anneal_setting("Hopper-v5", None) is True
     assert on_humanoid["ppo_lr_anneal"] is False
     assert _run_config(tmp_path, "hop-na", "--no-lr-anneal")["ppo_lr_anneal"] is False
     assert _run_config(tmp_path, "h-a", "--env", "Humanoid-v5", "--lr-anneal")["ppo_lr_anneal"] is True
