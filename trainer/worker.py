@@ -978,6 +978,17 @@ class ExperimentWorker:
             atomic_dir(final, build)
         return [Segment.load(p) for p in sorted(final.glob("episode_*.npz"))]
 
+    def _ppo_fallen_reward(self, r: int) -> float | None:
+        """The fallen reward PPO trained policy r with: saved with the policy (fixed when BC
+        made the first one), else the experiment's setting."""
+        try:
+            saved = json.loads((self.policy_dir(r) / "ppo_config.json").read_text())
+            if "fallen_reward" in saved:
+                return None if saved["fallen_reward"] is None else float(saved["fallen_reward"])
+        except (OSError, ValueError, TypeError):
+            pass
+        return fallen_reward_setting(self.env_id, self.config.fallen_learned_reward)
+
     def pick_policy(self, upto: int, *, reward_round: int) -> dict[str, Any]:
         """Score policies 0..upto with round ``reward_round``'s reward model and record the
         one it prefers in ``best_policy.json`` (and the ``learned_score`` / ``best_round``
@@ -1000,7 +1011,7 @@ class ExperimentWorker:
 
         self.set_phase(f"round {reward_round}: scoring policies 0..{upto} by the learned reward")
         model = RewardModel.load(self.reward_dir(reward_round))
-        fallen = fallen_reward_setting(self.env_id, self.config.fallen_learned_reward)
+        fallen = self._ppo_fallen_reward(upto)
         scores: list[float] = []
         falls: list[int] = []
         segment_scores: list[float | None] = []
