@@ -319,9 +319,9 @@ def test_a_segment_says_where_the_true_episode_ended():
     """Random actions tip the Hopper over within a few dozen steps. Every segment cut
     after that carries ``fell_at``, the first of its steps the true env would not have
     run, and the training env pays nothing from there."""
-    from trainer.rollout import collect_segments
-
     import numpy as np
+
+    from trainer.rollout import collect_segments
 
     rng = np.random.default_rng(0)
     segs = collect_segments(lambda obs: rng.uniform(-1, 1, (len(obs), 3)), "Hopper-v5", 6, seed=3, seg_len=40, horizon=400)
@@ -344,6 +344,7 @@ def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_
 
     from trainer.reward_model import RewardModel
     from trainer.run import ppo_reward_returns
+    from trainer.types import Segment
 
     out = tmp_path / "run"
     cfg = _config(demos_file, fallen_learned_reward=-3.0, skip_fallen_windows=True)
@@ -355,8 +356,6 @@ def test_the_policy_is_also_picked_by_the_reward_ppo_trained_on(demos_file, tmp_
     assert pick["round"] == int(np.argmax(pick["scores"])) and pick["true_return_mean"] > 0
     # The score: the model's normalised reward until the fall, −3 from it on.
     model = RewardModel.load(out / "checkpoints" / "round_002" / "reward_model")
-    from trainer.types import Segment
-
     seg = Segment.synthetic(np.random.default_rng(0), 50)
     fell = Segment.synthetic(np.random.default_rng(0), 50, fell_at=20)
     before = model.step_rewards(seg.obs, seg.actions)[:20].sum()
