@@ -23,7 +23,9 @@ PRODUCT_PPO_LR = 1e-4
 # And PPO's learning rate falls linearly from 1e-4 to 0 over the run (1.0: on): with a
 # constant rate, half the runs lost 0.1-0.9 of the expert's return in one round late
 # on, their final round included; annealed, the same seeds climbed round after round
-# (`bc_pref+lowlr+alive+fall+anneal` against `bc_pref+lowlr+alive+fall`).
+# (`bc_pref+lowlr+alive+fall+anneal` against `bc_pref+lowlr+alive+fall`, 500 labels).
+# At 100 labels one annealed run never left BC's level, where the constant rate's
+# climbed to 0.97 from round 5 (docs/trainer.md, "Late collapses").
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
     "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0},
