@@ -416,6 +416,17 @@ def new_bundle(
     return PolicyBundle(model=model, vecnorm=vecnorm, config=config)
 
 
+def saved_ppo_config(directory: str | Path) -> PPOConfig | None:
+    """The ``PPOConfig`` saved with a policy (``ppo_config.json``), or None without one."""
+    cfg_path = Path(directory) / "ppo_config.json"
+    if not cfg_path.exists():
+        return None
+    raw = json.loads(cfg_path.read_text())
+    for k in ("pi_layers", "vf_layers"):
+        raw[k] = tuple(raw[k])
+    return PPOConfig(**raw)
+
+
 def load_bundle(
     directory: str | Path,
     env_id: str,
@@ -433,14 +444,7 @@ def load_bundle(
                 f"{directory} is not a policy directory: {p.name} is missing (make one with `trainer.bc.clone`)"
             )
     if config is None:
-        cfg_path = directory / "ppo_config.json"
-        if cfg_path.exists():
-            raw = json.loads(cfg_path.read_text())
-            for k in ("pi_layers", "vf_layers"):
-                raw[k] = tuple(raw[k])
-            config = PPOConfig(**raw)
-        else:
-            config = PPOConfig()
+        config = saved_ppo_config(directory) or PPOConfig()
     venv = _config_vec_env(env_id, config, seed=seed, reward_fn=reward_fn)
     vecnorm = VecNormalize.load(str(norm_path), venv)
     vecnorm.norm_reward = False

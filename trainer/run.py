@@ -895,6 +895,11 @@ def true_episode_steps(env_id: str) -> int | None:
     return gym.spec(env_id).max_episode_steps
 
 
+def pick_episode_steps(env_id: str, horizon: int) -> int:
+    """How long a pick's episodes run: the true env's time limit, at least ``horizon``."""
+    return max(horizon, true_episode_steps(env_id) or horizon)
+
+
 def selection_missing(out: str | Path, config: RunConfig) -> bool:
     """A finished preference run's choice of policy is not (fully) made: no
     ``selection.json``, or one from before the pick by PPO's reward where that pick
@@ -949,17 +954,18 @@ def select_by_learned_reward(
         horizon = bundle.config.horizon
         # The same deterministic episodes, run on to the true limit: their first `horizon`
         # steps are the training-horizon episodes the raw pick has always scored.
-        steps = max(horizon, true_episode_steps(config.env_id) or horizon) if both else horizon
+        steps = pick_episode_steps(config.env_id, horizon) if both else horizon
         episodes = whole_episodes(bundle, config.env_id, n_episodes, seed=SELECT_SEED + r, steps=steps)
         bundle.close()
         heads = [replace(e, obs=e.obs[:horizon], actions=e.actions[:horizon]) for e in episodes]
         scores.append(float(np.mean(model.predicted_returns(heads))))
-        ppo_scores.append(
-            float(np.mean(ppo_reward_returns(
-                model, episodes, fallen_reward=config.fallen_learned_reward, disagreement=config.reward_disagreement
-            )))
-        )  # fmt: skip
-        falls.append(sum("fell_at" in e.meta for e in episodes))
+        if both:
+            ppo_scores.append(
+                float(np.mean(ppo_reward_returns(
+                    model, episodes, fallen_reward=config.fallen_learned_reward, disagreement=config.reward_disagreement
+                )))
+            )  # fmt: skip
+            falls.append(sum("fell_at" in e.meta for e in episodes))
     expert, rand = state.get("expert_return"), state.get("random_return")
     evaluated: dict[int, tuple[float, float]] = {}
 

@@ -959,7 +959,7 @@ class ExperimentWorker:
         long as the true env's (falls included, marked ``fell_at``): rolled once, kept
         under ``pick_episodes/round_NNN``, and scored again by every newer reward model."""
         from trainer.ppo import load_bundle
-        from trainer.run import true_episode_steps, whole_episodes
+        from trainer.run import pick_episode_steps, whole_episodes
 
         final = self.root / "pick_episodes" / f"round_{r:03d}"
         if not final.exists():
@@ -968,7 +968,7 @@ class ExperimentWorker:
             def build(tmp: Path) -> None:
                 bundle = load_bundle(self.policy_dir(r), self.env_id, seed=self.config.seed)
                 try:
-                    steps = max(bundle.config.horizon, true_episode_steps(self.env_id) or 0)
+                    steps = pick_episode_steps(self.env_id, bundle.config.horizon)
                     episodes = whole_episodes(bundle, self.env_id, PICK_EPISODES, seed=PICK_SEED + r, steps=steps)
                 finally:
                     bundle.close()
@@ -981,12 +981,11 @@ class ExperimentWorker:
     def _ppo_fallen_reward(self, r: int) -> float | None:
         """The fallen reward PPO trained policy r with: saved with the policy (fixed when BC
         made the first one), else the experiment's setting."""
-        try:
-            saved = json.loads((self.policy_dir(r) / "ppo_config.json").read_text())
-            if "fallen_reward" in saved:
-                return None if saved["fallen_reward"] is None else float(saved["fallen_reward"])
-        except (OSError, ValueError, TypeError):
-            pass
+        from trainer.ppo import saved_ppo_config
+
+        saved = saved_ppo_config(self.policy_dir(r))
+        if saved is not None:
+            return saved.fallen_reward
         return fallen_reward_setting(self.env_id, self.config.fallen_learned_reward)
 
     def pick_policy(self, upto: int, *, reward_round: int) -> dict[str, Any]:
