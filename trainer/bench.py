@@ -144,6 +144,19 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_lr_anneal": True},
     ),
+    # ... and a quarter of the labels asked for in round 1 (as +front): at 100 labels the
+    # annealed default fitted round 1's reward on 10 labels and never left BC's level, as
+    # the reward took rounds to get good while the rate halved:
+    "bc_pref+lowlr+alive+fall+anneal+front": (
+        "bc_pref",
+        {
+            "ppo_lr": 1e-4,
+            "skip_fallen_windows": True,
+            "fallen_learned_reward": -3.0,
+            "ppo_lr_anneal": True,
+            "first_round_labels": 0.25,
+        },
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -203,6 +216,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive+fall+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward and a quarter of the labels in round 1",
     "bc_pref+lowlr+alive+fall+kl": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, KL limit 0.05 per PPO update",
     "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default)",
+    "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -240,6 +254,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
     "bc_pref+lowlr+alive+fall+kl": "#984EA3",
     "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
+    "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",
