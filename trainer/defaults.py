@@ -26,9 +26,14 @@ PRODUCT_PPO_LR = 1e-4
 # (`bc_pref+lowlr+alive+fall+anneal` against `bc_pref+lowlr+alive+fall`, 500 labels).
 # At 100 labels one annealed run never left BC's level, where the constant rate's
 # climbed to 0.97 from round 5 (docs/trainer.md, "Late collapses").
+# And a quarter of the run's labels are asked for in round 1, on the cloned policy's
+# segments, before PPO first moves it (``first_round_labels``, a share): at 100 labels the
+# annealed rate alone left one of 2 seeds at BC's level for good, with 10 labels a round
+# (`bc_pref+lowlr+alive+fall+anneal+front` against `bc_pref+lowlr+alive+fall+anneal`,
+# docs/trainer.md, "Labels up front").
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
-    "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0},
+    "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0, "first_round_labels": 0.25},
 }
 
 # The word that, given for ``fallen_learned_reward`` (worker) or ``--fallen-reward``
@@ -50,6 +55,25 @@ def lr_anneal_setting(env_id: str, given: bool | None) -> bool:
     if given is not None:
         return bool(given)
     return bool(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("ppo_lr_anneal", 0.0))
+
+
+def first_round_labels_setting(
+    env_id: str, given: int | None, labels_per_round: int, max_rounds: int, most: int | None = None
+) -> int:
+    """The labels the worker's first refit waits for: ``given`` (0: ``labels_per_round``),
+    else the env's product share of the experiment's ``max_rounds`` × ``labels_per_round``
+    labels, at most ``most`` (the labels the first round's clips can give: its pairs ×
+    labels per pair) and never fewer than ``labels_per_round``. An open-ended experiment
+    (no ``max_rounds``) has no budget to take a share of and waits for ``labels_per_round``."""
+    if given is not None:
+        return int(given) if given > 0 else labels_per_round
+    share = float(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_labels", 0.0))
+    if share <= 0 or max_rounds <= 1:
+        return labels_per_round
+    need = round(share * max_rounds * labels_per_round)
+    if most is not None:
+        need = min(need, most)
+    return max(labels_per_round, need)
 
 
 def product_setting(env_id: str, name: str, given: float | None, fallback: float | None = 0.0) -> float | None:

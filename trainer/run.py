@@ -205,13 +205,14 @@ class RunConfig:
             raise ValueError("ppo_n_epochs must be at least 1 and ppo_batch_size at least 2")
         if not 0.0 <= self.first_round_labels < 1.0:
             raise ValueError("first_round_labels must be a share of the labels, from 0 up to (not including) 1")
-        if self.method in ("bc_pref", "pref_only") and self.first_round_labels > 0:
+        if self.method in ("bc_pref", "pref_only") and not first_round_share_fits(
+            self.labels, self.rounds, self.first_round_labels
+        ):
             later = self.labels - labels_schedule(self.labels, self.rounds, self.first_round_labels)[0]
-            if later < self.rounds - 1:
-                raise ValueError(
-                    f"first_round_labels {self.first_round_labels} leaves {later} labels for the "
-                    f"{self.rounds - 1} later rounds; lower it or raise --labels"
-                )
+            raise ValueError(
+                f"first_round_labels {self.first_round_labels} leaves {later} labels for the "
+                f"{self.rounds - 1} later rounds; lower it or raise --labels"
+            )
         if self.reward_disagreement < 0:
             raise ValueError("reward_disagreement must be 0 or more (a penalty; 0 turns it off)")
         if self.query_strategy not in ("disagreement", "uniform"):
@@ -424,6 +425,14 @@ def labels_schedule(total: int, rounds: int, first_share: float = 0.0) -> list[i
         return even
     first = max(even[0], round(total * first_share))
     return [first] + labels_schedule(total - first, rounds - 1)
+
+
+def first_round_share_fits(total: int, rounds: int, first_share: float) -> bool:
+    """Whether asking for ``first_share`` of ``total`` labels in round 1 still leaves every
+    later round at least one label."""
+    if first_share <= 0 or rounds <= 1:
+        return True
+    return total - labels_schedule(total, rounds, first_share)[0] >= rounds - 1
 
 
 # --------------------------------------------------------------------------- the loop

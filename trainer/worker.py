@@ -10,7 +10,8 @@ the last complete step when started again:
              (idempotent by key) → comparison rows (idempotent by clip pair), ranked by
              the ensemble's disagreement once a reward model exists
 ``wait``     until ≥ ``labels_per_round`` new usable labels (``first_round_labels`` on
-             the cloned policy's clips, if set; or the timeout with at least
+             the cloned policy's clips: on Hopper-v5 a quarter of a ``max_rounds``
+             experiment's labels, unless set; or the timeout with at least
              ``min_labels``), topping the queue up from the current clips meanwhile
 ``fit``      refit the reward ensemble on every usable label up to a frozen label id, then
              score policies 0..r by it over deterministic whole episodes (rolled once
@@ -46,7 +47,14 @@ from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, lr_anneal_setting, product_setting
+from trainer.defaults import (
+    LEARNED,
+    PRODUCT_PPO_LR,
+    fallen_reward_setting,
+    first_round_labels_setting,
+    lr_anneal_setting,
+    product_setting,
+)
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, preference_target
 from trainer.types import Segment
@@ -125,11 +133,13 @@ class WorkerConfig:
     labels_per_pair: int = 1
     labels_per_round: int = 30
     """New usable labels (left/right/equal) that trigger a refit."""
-    first_round_labels: int = 0
+    first_round_labels: int | None = None
     """New usable labels the first refit waits for, on the cloned policy's clips, before
-    PPO first moves the policy (0: ``labels_per_round``, as every later round). In the
-    grid, a quarter of the labels in round 1 (``bc_pref+lowlr+alive+fall+front``) is
-    measured in docs/trainer.md."""
+    PPO first moves the policy (0: ``labels_per_round``, as every later round). None: the
+    env's product share of ``max_rounds`` × ``labels_per_round``, never fewer than
+    ``labels_per_round`` and at most what the first round's clips can pair (a quarter on
+    Hopper-v5: 75 labels for 10 rounds of 30; ``trainer.defaults.first_round_labels_setting``);
+    an open-ended experiment waits for ``labels_per_round``. The grid's case for it is in docs/trainer.md ("Labels up front")."""
     min_labels: int = 5
     label_timeout_s: float = 900.0
     """After this long waiting, refit with at least ``min_labels`` new labels."""
@@ -843,7 +853,13 @@ class ExperimentWorker:
         waited = time.time() - float(state.get("wait_started") or time.time())
         r = int(state["round"])
         # Round 0's clips are the cloned policy's: its labels fit the reward PPO first follows.
-        need = cfg.first_round_labels if r == 0 and cfg.first_round_labels > 0 else cfg.labels_per_round
+        if r == 0:
+            pairs = cfg.segments_per_round * (cfg.segments_per_round - 1) // 2 * cfg.labels_per_pair
+            need = first_round_labels_setting(
+                self.env_id, cfg.first_round_labels, cfg.labels_per_round, cfg.max_rounds, most=pairs
+            )
+        else:
+            need = cfg.labels_per_round
         self.set_phase(
             f"round {r}: waiting for labels ({n_new}/{need})",
             lambda: min(1.0, n_new / max(1, need)),

@@ -2,7 +2,8 @@
 
 ``first_round_labels`` makes the first refit, the one fitted on the cloned policy's
 clips, wait for more labels than ``labels_per_round``; later rounds wait for
-``labels_per_round`` as before. Checked against a real database with labels submitted
+``labels_per_round`` as before. On Hopper-v5 an experiment with ``max_rounds`` asks for
+a quarter of its labels first unless told otherwise. Checked against a real database with labels submitted
 through the app's own rule (``app.labelling.submit_label``).
 """
 
@@ -67,6 +68,30 @@ def test_without_first_round_labels_the_first_refit_waits_for_labels_per_round(m
     try:
         publish_round(worker, 0)
         assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 3
+    finally:
+        db.dispose()
+
+
+def test_on_hopper_an_experiment_with_max_rounds_asks_for_a_quarter_of_its_labels_first(migrated_url, tmp_path):
+    # 8 rounds of 3 labels: the first refit waits for a quarter of the 24 (6), the next for 3.
+    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, max_rounds=8)
+    try:
+        publish_round(worker, 0)
+        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 6
+        top = worker.usable_labels_after(0)[1]
+        publish_round(worker, 1)
+        assert _waits_until(worker, db, exp_id, labeller, r=1, cursor=top) == 3
+    finally:
+        db.dispose()
+
+
+def test_told_zero_first_round_labels_an_experiment_with_max_rounds_waits_for_labels_per_round(migrated_url, tmp_path):
+    told, db, exp_id, labeller = _worker(
+        migrated_url, tmp_path / "data", labels_per_round=3, max_rounds=8, first_round_labels=0
+    )
+    try:
+        publish_round(told, 0)
+        assert _waits_until(told, db, exp_id, labeller, r=0, cursor=0) == 3
     finally:
         db.dispose()
 
