@@ -134,8 +134,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # or with PPO's learning rate falling linearly from 1e-4 to 0 over the run: of the
     # default's 22 cells at 500 labels, 10 lost ≥ 0.1 in their last round, several after
     # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07). The annealed one is
-    # what `preflab run` and the worker (with max_rounds) did on Hopper in the tenth
-    # session:
+    # what `preflab run` and the worker (with max_rounds) do on Hopper since the tenth
+    # session (trainer.defaults.ENV_PRODUCT_SETTINGS):
     "bc_pref+lowlr+alive+fall+kl": (
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_target_kl": 0.05},
@@ -146,9 +146,10 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     # ... and a quarter of the labels asked for in round 1 (as +front): at 100 labels the
     # annealed default fitted round 1's reward on 10 labels and never left BC's level, as
-    # the reward took rounds to get good while the rate halved. What `preflab run` and the
-    # worker (with max_rounds) do on Hopper since the eleventh session
-    # (trainer.defaults.ENV_PRODUCT_SETTINGS):
+    # the reward took rounds to get good while the rate halved. At 100 labels this is what
+    # `preflab run` does on Hopper since the eleventh session, whose round 1 asks for at
+    # least 25 labels (trainer.defaults.ENV_PRODUCT_SETTINGS); from 25 a round up it is
+    # the annealed default above:
     "bc_pref+lowlr+alive+fall+anneal+front": (
         "bc_pref",
         {
@@ -217,8 +218,8 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
     "bc_pref+lowlr+alive+fall+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward and a quarter of the labels in round 1",
     "bc_pref+lowlr+alive+fall+kl": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, KL limit 0.05 per PPO update",
-    "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default until labels came up front)",
-    "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1 (preflab's default)",
+    "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default where a round has 25 labels or more)",
+    "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1 (at 100 labels preflab's default: 25 in round 1)",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -255,8 +256,8 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive+cons": "#BC80BD",
     "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
     "bc_pref+lowlr+alive+fall+kl": "#984EA3",
-    "bc_pref+lowlr+alive+fall+anneal": "#A65628",
-    "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",  # the default
+    "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
+    "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",  # the default at 100 labels
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",

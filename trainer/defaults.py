@@ -26,14 +26,15 @@ PRODUCT_PPO_LR = 1e-4
 # (`bc_pref+lowlr+alive+fall+anneal` against `bc_pref+lowlr+alive+fall`, 500 labels).
 # At 100 labels one annealed run never left BC's level, where the constant rate's
 # climbed to 0.97 from round 5 (docs/trainer.md, "Late collapses").
-# And a quarter of the run's labels are asked for in round 1, on the cloned policy's
-# segments, before PPO first moves it (``first_round_labels``, a share): at 100 labels the
-# annealed rate alone left one of 2 seeds at BC's level for good, with 10 labels a round
-# (`bc_pref+lowlr+alive+fall+anneal+front` against `bc_pref+lowlr+alive+fall+anneal`,
-# docs/trainer.md, "Labels up front").
+# And round 1 asks for at least 25 labels, on the cloned policy's segments, before PPO
+# first moves it (``first_round_min_labels``): at 100 labels (10 a round) the annealed
+# rate left one of 2 seeds at BC's level for good; with 25 in round 1 both seeds climbed
+# (`bc_pref+lowlr+alive+fall+anneal+front` against `…+anneal`). A quarter of the labels
+# in round 1 at 500 did no better (docs/trainer.md, "Labels up front"), so from 250
+# labels (25 a round) up nothing changes.
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
-    "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0, "first_round_labels": 0.25},
+    "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0, "first_round_min_labels": 25},
 }
 
 # The word that, given for ``fallen_learned_reward`` (worker) or ``--fallen-reward``
@@ -57,23 +58,31 @@ def lr_anneal_setting(env_id: str, given: bool | None) -> bool:
     return bool(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("ppo_lr_anneal", 0.0))
 
 
-def first_round_labels_setting(
-    env_id: str, given: int | None, labels_per_round: int, max_rounds: int, most: int | None = None
-) -> int:
+def first_round_share_setting(env_id: str, given: float | None, labels: int, rounds: int) -> float:
+    """The share of a run's ``labels`` that ``preflab run`` asks for in round 1: ``given``,
+    else what lifts round 1 to the env's ``first_round_min_labels`` (0, an even split,
+    where the split already gives round 1 that many). Never so many that a later round is
+    left without a label."""
+    if given is not None:
+        return float(given)
+    least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
+    even = -(-labels // max(1, rounds))  # an even split's round 1 (trainer.run.labels_schedule)
+    first = min(least, labels - (rounds - 1))
+    if rounds <= 1 or first <= even:
+        return 0.0
+    return first / labels
+
+
+def first_round_labels_setting(env_id: str, given: int | None, labels_per_round: int, most: int | None = None) -> int:
     """The labels the worker's first refit waits for: ``given`` (0: ``labels_per_round``),
-    else the env's product share of the experiment's ``max_rounds`` × ``labels_per_round``
-    labels, at most ``most`` (the labels the first round's clips can give: its pairs ×
-    labels per pair) and never fewer than ``labels_per_round``. An open-ended experiment
-    (no ``max_rounds``) has no budget to take a share of and waits for ``labels_per_round``."""
+    else ``labels_per_round`` lifted to the env's ``first_round_min_labels``, but not past
+    ``most`` (the labels the first round's clips can give: their pairs × labels per pair)."""
     if given is not None:
         return int(given) if given > 0 else labels_per_round
-    share = float(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_labels", 0.0))
-    if share <= 0 or max_rounds <= 1:
-        return labels_per_round
-    need = round(share * max_rounds * labels_per_round)
+    least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
     if most is not None:
-        need = min(need, most)
-    return max(labels_per_round, need)
+        least = min(least, most)
+    return max(labels_per_round, least)
 
 
 def product_setting(env_id: str, name: str, given: float | None, fallback: float | None = 0.0) -> float | None:

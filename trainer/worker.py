@@ -10,9 +10,9 @@ the last complete step when started again:
              (idempotent by key) → comparison rows (idempotent by clip pair), ranked by
              the ensemble's disagreement once a reward model exists
 ``wait``     until ≥ ``labels_per_round`` new usable labels (``first_round_labels`` on
-             the cloned policy's clips: on Hopper-v5 a quarter of a ``max_rounds``
-             experiment's labels, unless set; or the timeout with at least
-             ``min_labels``), topping the queue up from the current clips meanwhile
+             the cloned policy's clips: on Hopper-v5 at least 25 unless set; or the
+             timeout with at least ``min_labels``), topping the queue up from the
+             current clips meanwhile
 ``fit``      refit the reward ensemble on every usable label up to a frozen label id, then
              score policies 0..r by it over deterministic whole episodes (rolled once
              per policy) → ``best_policy.json``
@@ -135,11 +135,10 @@ class WorkerConfig:
     """New usable labels (left/right/equal) that trigger a refit."""
     first_round_labels: int | None = None
     """New usable labels the first refit waits for, on the cloned policy's clips, before
-    PPO first moves the policy (0: ``labels_per_round``, as every later round). None: the
-    env's product share of ``max_rounds`` × ``labels_per_round``, never fewer than
-    ``labels_per_round`` and at most what the first round's clips can pair (a quarter on
-    Hopper-v5: 75 labels for 10 rounds of 30; ``trainer.defaults.first_round_labels_setting``);
-    an open-ended experiment waits for ``labels_per_round``. The grid's case for it is in docs/trainer.md ("Labels up front")."""
+    PPO first moves the policy (0: ``labels_per_round``, as every later round). None:
+    ``labels_per_round``, lifted to the env's ``first_round_min_labels`` (25 on Hopper-v5,
+    ``trainer.defaults.first_round_labels_setting``) but never past what the first
+    round's clips can pair. The grid's case for it is in docs/trainer.md ("Labels up front")."""
     min_labels: int = 5
     label_timeout_s: float = 900.0
     """After this long waiting, refit with at least ``min_labels`` new labels."""
@@ -854,10 +853,9 @@ class ExperimentWorker:
         r = int(state["round"])
         # Round 0's clips are the cloned policy's: its labels fit the reward PPO first follows.
         if r == 0:
-            pairs = cfg.segments_per_round * (cfg.segments_per_round - 1) // 2 * cfg.labels_per_pair
-            need = first_round_labels_setting(
-                self.env_id, cfg.first_round_labels, cfg.labels_per_round, cfg.max_rounds, most=pairs
-            )
+            clips = len(list(self.segments_dir(r).glob("*.npz")))
+            pairs = clips * (clips - 1) // 2 * cfg.labels_per_pair
+            need = first_round_labels_setting(self.env_id, cfg.first_round_labels, cfg.labels_per_round, most=pairs)
         else:
             need = cfg.labels_per_round
         self.set_phase(

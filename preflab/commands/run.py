@@ -9,7 +9,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from trainer.defaults import LEARNED, PRODUCT_PPO_LR, fallen_reward_setting, lr_anneal_setting, product_setting
+from trainer.defaults import (
+    LEARNED,
+    PRODUCT_PPO_LR,
+    fallen_reward_setting,
+    first_round_share_setting,
+    lr_anneal_setting,
+    product_setting,
+)
 
 from preflab.commands._common import number, parse_key_values
 
@@ -116,7 +123,7 @@ def register(app: typer.Typer) -> None:
                 "--first-round-labels",
                 min=0.0,
                 max=0.9,
-                help="Share of --labels asked for in round 1, on the cloned policy's segments, before PPO first moves it; the later rounds split the rest (0: an even split; default 0.25 on Hopper-v5, where it leaves each later round a label, else 0).",
+                help="Share of --labels asked for in round 1, on the cloned policy's segments, before PPO first moves it; the later rounds split the rest (0: an even split; default: on Hopper-v5 what gives round 1 at least 25 labels, e.g. 0.25 of 100, else 0).",
             ),
         ] = None,
         lr_anneal: Annotated[
@@ -148,13 +155,10 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"unknown gymnasium env id {env!r}; use e.g. Hopper-v5", param_hint="--env")
         if demos is not None and not demos.is_file():
             raise typer.BadParameter(f"demo file {demos} does not exist", param_hint="--demos")
-        from trainer.run import RunConfig, first_round_share_fits, run as run_loop
+        from trainer.run import RunConfig, run as run_loop
         from trainer.teachers import make_teacher
         from trainer.types import DemoFormatError
 
-        first_share = product_setting(env, "first_round_labels", first_round_labels, 0.0)
-        if first_round_labels is None and not first_round_share_fits(labels, rounds, first_share):
-            first_share = 0.0  # the env's share would starve a later round: an even split
         params = parse_key_values(teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True)
         try:
             make_teacher(teacher, **params)
@@ -190,7 +194,7 @@ def register(app: typer.Typer) -> None:
                 fallen_learned_reward=fallen_reward_setting(env, _fallen_reward(fallen_reward)),
                 skip_fallen_windows=skip_fallen,
                 bc_std_scaled=bc_std_scaled,
-                first_round_labels=first_share,
+                first_round_labels=first_round_share_setting(env, first_round_labels, labels, rounds),
             )
             config.check()
         except ValueError as exc:

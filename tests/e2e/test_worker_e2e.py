@@ -29,6 +29,7 @@ TINY = {
     "segments_per_round": 5,
     "pairs_per_round": 6,
     "labels_per_round": 4,
+    "first_round_labels": 0,  # round 0 too waits for 4, not Hopper's 25 (tests/trainer/test_worker_wait.py)
     "min_labels": 2,
     "max_backlog": 12,
     "min_backlog": 3,

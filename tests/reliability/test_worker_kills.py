@@ -46,12 +46,9 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
     rng = random.Random(1234)
     data_dir = tmp_path / "data"
     server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
-    # first_round_labels=0: ROUNDS is only a stop the kills never reach, and Hopper's
-    # quarter of its labels up front (50) is more than the first round's 5 clips can pair.
     exp_id, admin, teacher_token = _setup(
-        sqlite_url, data_dir, tiny_demos, max_rounds=ROUNDS, ppo_steps_per_round=1024, ppo_chunk_steps=512,
-        refit_min_labels=1, first_round_labels=0,
-    )  # fmt: skip
+        sqlite_url, data_dir, tiny_demos, max_rounds=ROUNDS, ppo_steps_per_round=1024, ppo_chunk_steps=512, refit_min_labels=1
+    )
     log = tmp_path / "worker.log"
     client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
     db = Database(Settings(), url=sqlite_url)

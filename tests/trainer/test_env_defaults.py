@@ -1,7 +1,7 @@
 """Settings the product picks per env (``trainer.defaults.ENV_PRODUCT_SETTINGS``): on
 Humanoid-v5 ``preflab run`` and the worker fine-tune with a KL limit and the BC term kept,
 which the Humanoid grid needed; on Hopper PPO sees a low reward after a fall, its
-learning rate is annealed to 0 over the run and a quarter of the labels come first; a
+learning rate is annealed to 0 over the run and round 1 asks for at least 25 labels; a
 value given explicitly wins."""
 
 from __future__ import annotations
@@ -50,14 +50,17 @@ def test_preflab_run_uses_humanoids_settings_there_and_lets_them_be_overridden(t
     assert on_humanoid["ppo_lr_anneal"] is False
     assert _run_config(tmp_path, "hop-na", "--no-lr-anneal")["ppo_lr_anneal"] is False
     assert _run_config(tmp_path, "h-a", "--env", "Humanoid-v5", "--lr-anneal")["ppo_lr_anneal"] is True
-    # A quarter of the labels in round 1 on Hopper, none elsewhere; as told; and on Hopper an
-    # even split where a quarter would leave a later round without a label (10 labels, 10
-    # rounds), where the same share given explicitly is refused.
-    assert on_hopper["first_round_labels"] == ENV_PRODUCT_SETTINGS["Hopper-v5"]["first_round_labels"] == 0.25
-    assert on_humanoid["first_round_labels"] == 0.0
-    assert _run_config(tmp_path, "hop-even", "--first-round-labels", "0")["first_round_labels"] == 0.0
+    # Round 1's labels: on Hopper at least 25 where an even split gives it fewer (100 or
+    # 200 labels over 10 rounds), never so many that a later round goes without (10
+    # labels), nothing changed from 25 a round up (the default 500); none elsewhere; as told.
+    assert ENV_PRODUCT_SETTINGS["Hopper-v5"]["first_round_min_labels"] == 25
+    assert on_hopper["first_round_labels"] == 0.0 and on_humanoid["first_round_labels"] == 0.0
+    assert _run_config(tmp_path, "hop-100", "--labels", "100")["first_round_labels"] == 0.25
+    assert _run_config(tmp_path, "hop-200", "--labels", "200")["first_round_labels"] == 0.125
+    assert _run_config(tmp_path, "hop-30", "--labels", "30")["first_round_labels"] == 0.7  # 21 + 9 × 1
     assert _run_config(tmp_path, "hop-10", "--labels", "10")["first_round_labels"] == 0.0
-    assert _run_config(tmp_path, "hop-10-3", "--labels", "10", "--rounds", "3")["first_round_labels"] == 0.25
+    assert _run_config(tmp_path, "hop-told", "--labels", "100", "--first-round-labels", "0")["first_round_labels"] == 0.0
+    assert _run_config(tmp_path, "h-100", "--env", "Humanoid-v5", "--labels", "100")["first_round_labels"] == 0.0
     for bad in ("low", "nan"):
         refused = CliRunner().invoke(app, ["run", "--out", str(tmp_path / f"bad-{bad}"), *BC_ONLY, "--fallen-reward", bad])
         flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", refused.output).split())  # typer's error box, flattened
@@ -94,16 +97,15 @@ def test_the_worker_takes_the_envs_settings_unless_the_experiment_sets_them(tmp_
         return fallen_reward_setting(worker.env_id, worker.config.fallen_learned_reward)
 
     assert fallen(hop) == -3.0 and fallen(hop_fall) == -2.0 and fallen(hop_learned) is None and fallen(walk) is None
-    # The first refit's labels: on Hopper a quarter of max_rounds × labels_per_round, at
-    # most what the first round's clips can pair and never fewer than a round's; an
-    # open-ended experiment, another env or an explicit value (0: labels_per_round) asks
-    # for what it says.
+    # The worker's first refit: on Hopper at least 25 labels, but never more than the
+    # first round's clips can pair, and never fewer than a round's; another env or an
+    # explicit value (0: labels_per_round) asks for what it says.
     from trainer.defaults import first_round_labels_setting as first
 
-    assert first("Hopper-v5", None, 30, 10) == 75 and first("Hopper-v5", None, 30, 10, most=40) == 40
-    assert first("Hopper-v5", None, 30, 10, most=12) == 30 and first("Hopper-v5", None, 30, 2) == 30
-    assert first("Hopper-v5", None, 30, 0) == 30 and first("Humanoid-v5", None, 30, 10) == 30
-    assert first("Hopper-v5", 0, 30, 10) == 30 and first("Hopper-v5", 50, 30, 10) == 50
+    assert first("Hopper-v5", None, 10) == 25 and first("Hopper-v5", None, 30) == 30
+    assert first("Hopper-v5", None, 10, most=15) == 15 and first("Hopper-v5", None, 10, most=6) == 10
+    assert first("Humanoid-v5", None, 10) == 10
+    assert first("Hopper-v5", 0, 10) == 10 and first("Hopper-v5", 50, 10) == 50
     for bad, says in (("low", "must be a number or 'learned', not 'low'"), (True, "must be a number or 'learned', not True")):
         assert says in WorkerConfig.problem({"fallen_learned_reward": bad})
     assert WorkerConfig.problem({"fallen_learned_reward": "learned"}) is None

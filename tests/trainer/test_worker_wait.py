@@ -2,8 +2,8 @@
 
 ``first_round_labels`` makes the first refit, the one fitted on the cloned policy's
 clips, wait for more labels than ``labels_per_round``; later rounds wait for
-``labels_per_round`` as before. On Hopper-v5 an experiment with ``max_rounds`` asks for
-a quarter of its labels first unless told otherwise. Checked against a real database with labels submitted
+``labels_per_round`` as before. On Hopper-v5 the first waits for at least 25 unless told
+otherwise, or for every pair its clips make where they make fewer. Checked against a real database with labels submitted
 through the app's own rule (``app.labelling.submit_label``).
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.auth import create_labeller
@@ -19,6 +20,7 @@ from app.labelling import submit_label
 from app.models import Experiment
 from app.settings import Settings
 from tests.trainer.test_publish_order import claim, publish_round
+from trainer.types import Segment
 from trainer.worker import ExperimentWorker, WorkerConfig
 
 
@@ -63,8 +65,8 @@ def test_the_first_refit_waits_for_first_round_labels_then_each_round_for_labels
         db.dispose()
 
 
-def test_without_first_round_labels_the_first_refit_waits_for_labels_per_round(migrated_url, tmp_path):
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3)
+def test_told_zero_first_round_labels_the_first_refit_waits_for_labels_per_round(migrated_url, tmp_path):
+    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, first_round_labels=0)
     try:
         publish_round(worker, 0)
         assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 3
@@ -72,12 +74,23 @@ def test_without_first_round_labels_the_first_refit_waits_for_labels_per_round(m
         db.dispose()
 
 
-def test_on_hopper_an_experiment_with_max_rounds_asks_for_a_quarter_of_its_labels_first(migrated_url, tmp_path):
-    # 8 rounds of 3 labels: the first refit waits for a quarter of the 24 (6), the next for 3.
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, max_rounds=8)
+def _publish_clips(worker: ExperimentWorker, r: int, n_clips: int) -> None:
+    """A round of ``n_clips`` clips with every pair of them open for labels."""
+    rng = np.random.default_rng([r, 5])
+    segments = [Segment.synthetic(rng, 20, round=r, start=i * 20) for i in range(n_clips)]
+    seg_dir = worker.segments_dir(r)
+    seg_dir.mkdir(parents=True, exist_ok=True)
+    files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
+    round_id = worker.round_row(r)
+    clip_ids = worker.insert_clips(r, round_id, files, segments)
+    worker.publish_pairs(r, round_id, clip_ids, segments, n_clips * (n_clips - 1) // 2)
+
+
+def test_on_hopper_the_first_refit_waits_for_25_labels_then_each_round_for_labels_per_round(migrated_url, tmp_path):
+    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3)
     try:
-        publish_round(worker, 0)
-        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 6
+        _publish_clips(worker, 0, 8)  # 28 pairs
+        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 25
         top = worker.usable_labels_after(0)[1]
         publish_round(worker, 1)
         assert _waits_until(worker, db, exp_id, labeller, r=1, cursor=top) == 3
@@ -85,13 +98,11 @@ def test_on_hopper_an_experiment_with_max_rounds_asks_for_a_quarter_of_its_label
         db.dispose()
 
 
-def test_told_zero_first_round_labels_an_experiment_with_max_rounds_waits_for_labels_per_round(migrated_url, tmp_path):
-    told, db, exp_id, labeller = _worker(
-        migrated_url, tmp_path / "data", labels_per_round=3, max_rounds=8, first_round_labels=0
-    )
+def test_on_hopper_the_first_refit_waits_for_no_more_labels_than_its_clips_can_pair(migrated_url, tmp_path):
+    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3)
     try:
-        publish_round(told, 0)
-        assert _waits_until(told, db, exp_id, labeller, r=0, cursor=0) == 3
+        _publish_clips(worker, 0, 6)  # 15 pairs: 25 labels could never come
+        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 15
     finally:
         db.dispose()
 
