@@ -58,16 +58,21 @@ def lr_anneal_setting(env_id: str, given: bool | None) -> bool:
     return bool(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("ppo_lr_anneal", 0.0))
 
 
+# The most of a run's labels that the first-round minimum takes for round 1: the share
+# the grid measured (`…+front`, 25 of 100 labels).
+FIRST_ROUND_MOST_SHARE = 0.25
+
+
 def first_round_share_setting(env_id: str, given: float | None, labels: int, rounds: int) -> float:
     """The share of a run's ``labels`` that ``preflab run`` asks for in round 1: ``given``,
     else what lifts round 1 to the env's ``first_round_min_labels`` (0, an even split,
-    where the split already gives round 1 that many). Never so many that a later round is
-    left without a label."""
+    where the split already gives round 1 that many). Never more than a quarter of the
+    labels (the most the grid measured), nor so many that a later round goes without."""
     if given is not None:
         return float(given)
     least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
     even = -(-labels // max(1, rounds))  # an even split's round 1 (trainer.run.labels_schedule)
-    first = min(least, labels - (rounds - 1))
+    first = min(least, round(labels * FIRST_ROUND_MOST_SHARE), labels - (rounds - 1))
     if rounds <= 1 or first <= even:
         return 0.0
     return first / labels

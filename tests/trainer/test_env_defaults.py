@@ -51,13 +51,14 @@ def test_preflab_run_uses_humanoids_settings_there_and_lets_them_be_overridden(t
     assert _run_config(tmp_path, "hop-na", "--no-lr-anneal")["ppo_lr_anneal"] is False
     assert _run_config(tmp_path, "h-a", "--env", "Humanoid-v5", "--lr-anneal")["ppo_lr_anneal"] is True
     # Round 1's labels: on Hopper at least 25 where an even split gives it fewer (100 or
-    # 200 labels over 10 rounds), never so many that a later round goes without (10
-    # labels), nothing changed from 25 a round up (the default 500); none elsewhere; as told.
+    # 200 labels over 10 rounds), but never more than a quarter of them (40 labels: 10)
+    # nor so many that a later round goes without (10 labels); nothing changed from 25 a
+    # round up (the default 500); none elsewhere; as told.
     assert ENV_PRODUCT_SETTINGS["Hopper-v5"]["first_round_min_labels"] == 25
     assert on_hopper["first_round_labels"] == 0.0 and on_humanoid["first_round_labels"] == 0.0
     assert _run_config(tmp_path, "hop-100", "--labels", "100")["first_round_labels"] == 0.25
     assert _run_config(tmp_path, "hop-200", "--labels", "200")["first_round_labels"] == 0.125
-    assert _run_config(tmp_path, "hop-30", "--labels", "30")["first_round_labels"] == 0.7  # 21 + 9 × 1
+    assert _run_config(tmp_path, "hop-40", "--labels", "40")["first_round_labels"] == 0.25
     assert _run_config(tmp_path, "hop-10", "--labels", "10")["first_round_labels"] == 0.0
     assert _run_config(tmp_path, "hop-told", "--labels", "100", "--first-round-labels", "0")["first_round_labels"] == 0.0
     assert _run_config(tmp_path, "h-100", "--env", "Humanoid-v5", "--labels", "100")["first_round_labels"] == 0.0
