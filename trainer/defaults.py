@@ -31,7 +31,7 @@ PRODUCT_PPO_LR = 1e-4
 # rate left one of 2 seeds at BC's level for good; with 25 in round 1 both seeds climbed
 # (`bc_pref+lowlr+alive+fall+anneal+front` against `…+anneal`). A quarter of the labels
 # in round 1 at 500 did no better (docs/trainer.md, "Labels up front"), so from 250
-# labels (25 a round) up nothing changes.
+# labels (25 a round) up nothing changes, and round 1 never takes more than a quarter.
 ENV_PRODUCT_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"ppo_target_kl": 0.03, "bc_floor": 1.0},
     "Hopper-v5": {"fallen_learned_reward": -3.0, "ppo_lr_anneal": 1.0, "first_round_min_labels": 25},
