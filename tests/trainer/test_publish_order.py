@@ -56,20 +56,22 @@ class Setup:
     data_dir: Path
 
 
-def _segments(r: int) -> list[Segment]:
+def _segments(r: int, clips: int = CLIPS) -> list[Segment]:
     rng = np.random.default_rng([r, 3])
-    return [Segment.synthetic(rng, 20, round=r, start=i * 20) for i in range(CLIPS)]
+    return [Segment.synthetic(rng, 20, round=r, start=i * 20) for i in range(clips)]
 
 
-def publish_round(worker: ExperimentWorker, r: int) -> tuple[int, list[int], list[Segment], int]:
+def publish_round(
+    worker: ExperimentWorker, r: int, *, clips: int = CLIPS, pairs: int = PAIRS_PER_ROUND
+) -> tuple[int, list[int], list[Segment], int]:
     """What the publish stage does after rendering: round row, clip rows, then pairs."""
-    segments = _segments(r)
+    segments = _segments(r, clips)
     seg_dir = worker.segments_dir(r)
     seg_dir.mkdir(parents=True, exist_ok=True)
     files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
     round_id = worker.round_row(r)
     clip_ids = worker.insert_clips(r, round_id, files, segments)
-    added = worker.publish_pairs(r, round_id, clip_ids, segments, PAIRS_PER_ROUND)
+    added = worker.publish_pairs(r, round_id, clip_ids, segments, pairs)
     return round_id, clip_ids, segments, added
 
 

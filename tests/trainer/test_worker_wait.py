@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from app.auth import create_labeller
@@ -20,7 +19,6 @@ from app.labelling import submit_label
 from app.models import Experiment
 from app.settings import Settings
 from tests.trainer.test_publish_order import claim, publish_round
-from trainer.types import Segment
 from trainer.worker import ExperimentWorker, WorkerConfig
 
 
@@ -53,56 +51,26 @@ def _waits_until(worker: ExperimentWorker, db: Database, exp_id: int, labeller: 
     raise AssertionError("the wait stage never let go")
 
 
-def test_the_first_refit_waits_for_first_round_labels_then_each_round_for_labels_per_round(migrated_url, tmp_path):
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, first_round_labels=7)
+@pytest.mark.parametrize(
+    ("config", "clips", "pairs", "first"),
+    [
+        ({"first_round_labels": 7}, 6, 12, 7),
+        ({"first_round_labels": 0}, 6, 12, 3),  # told 0: labels_per_round, as every later round
+        ({}, 8, 28, 25),  # unset on Hopper: at least 25
+        ({}, 6, 15, 15),  # ... but never more than the clips' 15 pairs: 25 could never come
+    ],
+    ids=["told-7", "told-0", "hopper-25", "hopper-every-pair"],
+)
+def test_the_first_refit_waits_for_its_labels_then_each_round_for_labels_per_round(
+    migrated_url, tmp_path, config, clips, pairs, first
+):
+    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, **config)
     try:
-        publish_round(worker, 0)
-        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 7
+        publish_round(worker, 0, clips=clips, pairs=pairs)
+        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == first
         top = worker.usable_labels_after(0)[1]
         publish_round(worker, 1)
         assert _waits_until(worker, db, exp_id, labeller, r=1, cursor=top) == 3
-    finally:
-        db.dispose()
-
-
-def test_told_zero_first_round_labels_the_first_refit_waits_for_labels_per_round(migrated_url, tmp_path):
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3, first_round_labels=0)
-    try:
-        publish_round(worker, 0)
-        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 3
-    finally:
-        db.dispose()
-
-
-def _publish_clips(worker: ExperimentWorker, r: int, n_clips: int) -> None:
-    """A round of ``n_clips`` clips with every pair of them open for labels."""
-    rng = np.random.default_rng([r, 5])
-    segments = [Segment.synthetic(rng, 20, round=r, start=i * 20) for i in range(n_clips)]
-    seg_dir = worker.segments_dir(r)
-    seg_dir.mkdir(parents=True, exist_ok=True)
-    files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
-    round_id = worker.round_row(r)
-    clip_ids = worker.insert_clips(r, round_id, files, segments)
-    worker.publish_pairs(r, round_id, clip_ids, segments, n_clips * (n_clips - 1) // 2)
-
-
-def test_on_hopper_the_first_refit_waits_for_25_labels_then_each_round_for_labels_per_round(migrated_url, tmp_path):
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3)
-    try:
-        _publish_clips(worker, 0, 8)  # 28 pairs
-        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 25
-        top = worker.usable_labels_after(0)[1]
-        publish_round(worker, 1)
-        assert _waits_until(worker, db, exp_id, labeller, r=1, cursor=top) == 3
-    finally:
-        db.dispose()
-
-
-def test_on_hopper_the_first_refit_waits_for_no_more_labels_than_its_clips_can_pair(migrated_url, tmp_path):
-    worker, db, exp_id, labeller = _worker(migrated_url, tmp_path / "data", labels_per_round=3)
-    try:
-        _publish_clips(worker, 0, 6)  # 15 pairs: 25 labels could never come
-        assert _waits_until(worker, db, exp_id, labeller, r=0, cursor=0) == 15
     finally:
         db.dispose()
 
