@@ -8,6 +8,8 @@ few rounds; 1e-4 kept it (docs/results.md: ``bc_pref`` against ``bc_pref+lowlr``
 docs/trainer.md, "Why PPO loses the policy it found").
 """
 
+from trainer.labels import labels_schedule
+
 PRODUCT_PPO_LR = 1e-4
 
 # Settings ``preflab run`` and the worker use on one env unless told otherwise, each
@@ -71,9 +73,10 @@ def first_round_share_setting(env_id: str, given: float | None, labels: int, rou
     if given is not None:
         return float(given)
     least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
-    even = -(-labels // max(1, rounds))  # an even split's round 1 (trainer.run.labels_schedule)
+    if rounds <= 1:
+        return 0.0
     first = min(least, round(labels * FIRST_ROUND_MOST_SHARE), labels - (rounds - 1))
-    if rounds <= 1 or first <= even:
+    if first <= labels_schedule(labels, rounds)[0]:
         return 0.0
     return first / labels
 

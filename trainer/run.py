@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from trainer.files import atomic_write_bytes
-from trainer.labels import CHOICES, preference_target
+from trainer.labels import CHOICES, first_round_share_fits, labels_schedule, preference_target
 from trainer.types import Demos, Segment
 
 METHODS = ("bc_pref", "pref_only", "bc_only", "true_reward")
@@ -412,27 +412,6 @@ def segments_per_round(config: RunConfig, pairs_per_round: int) -> int:
         return config.segments_per_round
     need = math.ceil((1 + math.sqrt(1 + 8 * config.candidates_factor * pairs_per_round)) / 2) + 1
     return max(20, need)
-
-
-def labels_schedule(total: int, rounds: int, first_share: float = 0.0) -> list[int]:
-    """Labels per round 1..R: even split, the remainder to the earliest rounds.
-
-    With ``first_share`` > 0, round 1 gets that share of ``total`` (rounded, and never
-    less than an even split would give it) and the later rounds split the rest evenly."""
-    base, extra = divmod(total, rounds)
-    even = [base + (1 if r < extra else 0) for r in range(rounds)]
-    if first_share <= 0 or rounds == 1:
-        return even
-    first = max(even[0], round(total * first_share))
-    return [first] + labels_schedule(total - first, rounds - 1)
-
-
-def first_round_share_fits(total: int, rounds: int, first_share: float) -> bool:
-    """Whether asking for ``first_share`` of ``total`` labels in round 1 still leaves every
-    later round at least one label."""
-    if first_share <= 0 or rounds <= 1:
-        return True
-    return total - labels_schedule(total, rounds, first_share)[0] >= rounds - 1
 
 
 # --------------------------------------------------------------------------- the loop

@@ -6,7 +6,8 @@ import pytest
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.run import METRIC_FIELDS, RunConfig, labels_schedule, run
+from trainer.labels import labels_schedule
+from trainer.run import METRIC_FIELDS, RunConfig, run
 
 TINY = [
     "--labels", "16", "--steps", "2048", "--rounds", "2", "--n-envs", "2", "--ppo-n-steps", "256", "--value-warmup", "512",
