@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 
 from typer.testing import CliRunner
 
@@ -110,3 +112,14 @@ def test_the_worker_takes_the_envs_settings_unless_the_experiment_sets_them(tmp_
     for bad, says in (("low", "must be a number or 'learned', not 'low'"), (True, "must be a number or 'learned', not True")):
         assert says in WorkerConfig.problem({"fallen_learned_reward": bad})
     assert WorkerConfig.problem({"fallen_learned_reward": "learned"}) is None
+
+
+def test_the_product_settings_load_without_torch():
+    """The worker's poll loop and the CLI read these settings before any training starts;
+    importing them (and the label budget they use) must not pull in torch or numpy."""
+    code = (
+        "import sys, trainer.defaults, trainer.labels; "
+        "print(sorted(m for m in ('torch', 'numpy', 'stable_baselines3') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
