@@ -47,6 +47,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from trainer.defaults import first_round_share_for
 from trainer.files import atomic_write_bytes
 from trainer.run import (
     EVAL_SEED,
@@ -160,6 +161,20 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
             "first_round_labels": 0.25,
         },
     ),
+    # ... with round 1 lifted to at least 25 labels (a share of at most a quarter, worked
+    # out per label budget: ``first_round_min_labels``, see ``GridSpec.run_config``), the
+    # rule `preflab run` follows on Hopper since the eleventh session: at 100 labels it is
+    # `…+anneal+front`, from 250 up `…+anneal`; it measures the budgets in between:
+    "bc_pref+lowlr+alive+fall+anneal+min25": (
+        "bc_pref",
+        {
+            "ppo_lr": 1e-4,
+            "skip_fallen_windows": True,
+            "fallen_learned_reward": -3.0,
+            "ppo_lr_anneal": True,
+            "first_round_min_labels": 25,
+        },
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -220,6 +235,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive+fall+kl": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, KL limit 0.05 per PPO update",
     "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default where a round has 25 labels or more)",
     "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1 (at 100 labels preflab's default: 25 in round 1)",
+    "bc_pref+lowlr+alive+fall+anneal+min25": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, at least 25 labels in round 1 (preflab's default on Hopper at any label budget)",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -258,6 +274,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive+fall+kl": "#984EA3",
     "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
     "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",  # the default at 100 labels
+    "bc_pref+lowlr+alive+fall+anneal+min25": "#17BECF",  # the default's rule at any budget
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",
@@ -378,7 +395,13 @@ class GridSpec:
             eval_episodes=self.eval_episodes,
             **REGIMES.get(cell.regime, {}),
         )
-        return replace(config, **{**self.overrides, **method_overrides})
+        overrides = {**self.overrides, **method_overrides}
+        # A method may ask for a least number of labels in round 1; the share that gives
+        # it depends on the cell's budget (trainer.defaults.first_round_share_for).
+        least = overrides.pop("first_round_min_labels", None)
+        if least is not None:
+            overrides["first_round_labels"] = first_round_share_for(int(least), config.labels, config.rounds)
+        return replace(config, **overrides)
 
 
 _CELL_FIELDS = {"env_id", "method", "teacher", "teacher_params", "labels", "steps", "rounds", "seed", "eval_episodes"}

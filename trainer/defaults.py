@@ -67,12 +67,18 @@ FIRST_ROUND_MOST_SHARE = 0.25
 
 def first_round_share_setting(env_id: str, given: float | None, labels: int, rounds: int) -> float:
     """The share of a run's ``labels`` that ``preflab run`` asks for in round 1: ``given``,
-    else what lifts round 1 to the env's ``first_round_min_labels`` (0, an even split,
-    where the split already gives round 1 that many). Never more than a quarter of the
-    labels (the most the grid measured), nor so many that a later round goes without."""
+    else what lifts round 1 to the env's ``first_round_min_labels``
+    (:func:`first_round_share_for`)."""
     if given is not None:
         return float(given)
     least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
+    return first_round_share_for(least, labels, rounds)
+
+
+def first_round_share_for(least: int, labels: int, rounds: int) -> float:
+    """The share of ``labels`` that gives round 1 at least ``least`` labels: 0 (an even
+    split) where the split already gives round 1 that many. Never more than a quarter of
+    the labels (the most the grid measured), nor so many that a later round goes without."""
     if rounds <= 1:
         return 0.0
     first = min(least, round(labels * FIRST_ROUND_MOST_SHARE), labels - (rounds - 1))

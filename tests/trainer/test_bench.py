@@ -13,7 +13,9 @@ import pytest
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.bench import GridSpec, cell_dir, load_spec
+from trainer.bench import Cell, GridSpec, cell_dir, load_spec
+from trainer.defaults import first_round_share_setting
+from trainer.labels import labels_schedule
 from trainer.run import normalized_return
 
 TINY = [
@@ -423,6 +425,20 @@ def test_the_label_sweep_runs_the_methods_asked_for(tmp_path):
     swept = [line for line in would if " 40 labels" in line or " 80 labels" in line]
     assert len(swept) == 2 and all("bc_pref+lowlr few oracle" in line for line in swept)
     assert not out.exists() or not (out / "grid.json").exists()  # a dry run writes nothing
+
+
+@pytest.mark.parametrize(
+    ("labels", "first", "later"), [(100, 25, [9, 9, 9, 8, 8, 8, 8, 8, 8]), (200, 25, [20] * 4 + [19] * 5), (500, 50, [50] * 9)]
+)
+def test_the_min25_method_asks_round_1_for_what_preflab_run_does(labels, first, later):
+    """`…+anneal+min25` works its first-round share out per label budget, as `preflab run`
+    does on Hopper: 25 labels in round 1 where an even split gives fewer."""
+    spec = GridSpec()
+    cell = Cell("Hopper-v5", "bc_pref+lowlr+alive+fall+anneal+min25", "few", "oracle", labels, 0)
+    config = spec.run_config(cell)
+    assert labels_schedule(labels, config.rounds, config.first_round_labels) == [first, *later]
+    assert config.first_round_labels == first_round_share_setting("Hopper-v5", None, labels, config.rounds)
+    assert config.ppo_lr_anneal and config.skip_fallen_windows and config.fallen_learned_reward == -3.0
 
 
 @pytest.mark.slow
