@@ -847,6 +847,21 @@ def _describe(cell: Cell) -> str:
     return " ".join(p for p in [*parts, labels, f"seed {cell.seed}"] if p)
 
 
+def _missing_lines(missing: Sequence[Cell], most: int = 80) -> list[str]:
+    """One line per (method, regime, teacher, label budget) with its unfinished seeds, in
+    the grid's order (the first ``most``)."""
+    seeds: dict[Cell, list[int]] = {}
+    for c in missing:
+        seeds.setdefault(replace(c, seed=0), []).append(c.seed)
+    out = []
+    for key, missed in seeds.items():
+        head = _describe(key).rsplit(" seed ", 1)[0]
+        out.append(f"- {head}: seed{'s' if len(missed) > 1 else ''} {', '.join(map(str, sorted(missed)))}")
+    if len(out) > most:
+        out = out[:most] + [f"- … and {len(out) - most} more"]
+    return out
+
+
 def _tail(path: Path, lines: int = 8) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
@@ -1525,10 +1540,7 @@ def _report_lines(root: Path, doc: Path, title: str) -> tuple[list[str], GridSpe
     lines.append(_round_table(data))
     missing = [c for c, ok in data.complete.items() if not ok]
     if missing:
-        lines += ["", f"## Not finished ({len(missing)} cells)", ""]
-        lines += [f"- {_describe(c)}" for c in missing[:60]]
-        if len(missing) > 60:
-            lines.append(f"- … and {len(missing) - 60} more")
+        lines += ["", f"## Not finished ({len(missing)} cells)", ""] + _missing_lines(missing)
     return lines, spec, data, figures
 
 

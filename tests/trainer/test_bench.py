@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.bench import Cell, GridSpec, cell_dir, load_spec
+from trainer.bench import Cell, GridSpec, _missing_lines, cell_dir, load_spec
 from trainer.defaults import first_round_share_setting
 from trainer.labels import labels_schedule
 from trainer.run import normalized_return
@@ -515,3 +515,20 @@ def test_a_stopped_bench_paper_leaves_no_cell_running(tmp_path, how):
     (lock,) = out.glob("runs/**/cell.lock")
     with lock.open("a") as f:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anything still holds it
+
+
+def test_the_reports_unfinished_list_names_each_setting_once_with_its_missing_seeds():
+    missing = [
+        Cell("Hopper-v5", "bc_pref", "few", "oracle", 500, 1),
+        Cell("Hopper-v5", "pref_only", "none", "oracle", 500, 1),
+        Cell("Hopper-v5", "bc_pref", "few", "oracle", 500, 3),
+        Cell("Hopper-v5", "bc_only", "few", "none", 0, 2),
+        Cell("Hopper-v5", "bc_pref", "few", "oracle", 100, 0),
+    ]
+    assert _missing_lines(missing) == [
+        "- bc_pref few oracle 500 labels: seeds 1, 3",
+        "- pref_only oracle 500 labels: seed 1",
+        "- bc_only few: seed 2",
+        "- bc_pref few oracle 100 labels: seed 0",
+    ]
+    assert _missing_lines(missing, most=2)[-1] == "- … and 2 more"
