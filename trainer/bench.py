@@ -175,6 +175,20 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
             "first_round_min_labels": 25,
         },
     ),
+    # ... with training episodes (PPO's and the clips') of 1,000 steps, the true env's
+    # limit, instead of 400: the default's drops in the `some` regime were gaits that fell
+    # at a steady step of their evaluation episodes, some past step 400, where neither PPO
+    # nor the teacher ever saw them:
+    "bc_pref+lowlr+alive+fall+anneal+h1000": (
+        "bc_pref",
+        {
+            "ppo_lr": 1e-4,
+            "skip_fallen_windows": True,
+            "fallen_learned_reward": -3.0,
+            "ppo_lr_anneal": True,
+            "training_horizon": 1000,
+        },
+    ),
     "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
     # ... and after the env would have ended the episode PPO sees a fixed low reward (as
     # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
@@ -236,6 +250,7 @@ METHOD_LABELS = {
     "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default where a round has 25 labels or more)",
     "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1 (at 100 labels preflab's default: 25 in round 1)",
     "bc_pref+lowlr+alive+fall+anneal+min25": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, at least 25 labels in round 1 (preflab's default on Hopper at any label budget)",
+    "bc_pref+lowlr+alive+fall+anneal+h1000": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, 1,000-step training episodes",
     "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
     "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
     "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
@@ -275,6 +290,7 @@ METHOD_COLORS = {
     "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
     "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",  # the default at 100 labels
     "bc_pref+lowlr+alive+fall+anneal+min25": "#17BECF",  # the default's rule at any budget
+    "bc_pref+lowlr+alive+fall+anneal+h1000": "#BCBD22",
     "bc_pref+lowlr+std": "#A6CEE3",
     "bc_pref+lowlr+std+fall": "#FF7F00",
     "bc_pref+lr3e-5+std": "#1B9E77",

@@ -85,12 +85,15 @@ LATER_SETTINGS: dict[str, Any] = {
     "true_reward_bc_term": False,
     "reward_disagreement": 0.0,
     "first_round_labels": 0.0,
+    "training_horizon": 0,
 }
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
     """A run config as compared on resume: later settings at their neutral value dropped."""
     return {k: v for k, v in config.items() if not (k in LATER_SETTINGS and v == LATER_SETTINGS[k])}
+
+
 # Every evaluation uses the same episode seeds, so rounds differ only by the policy.
 EVAL_SEED = 10_000
 
@@ -187,6 +190,10 @@ class RunConfig:
     later rounds (0: an even split over all rounds). With 100 labels in 10 rounds, the
     Hopper default until 2026-12-18 fitted round 1's reward on 10 labels, and its PPO round
     took the cloned policy from 0.11 to 0.01 for good."""
+    training_horizon: int = 0
+    """Steps per training episode (PPO's and the segments' no-termination env; 0: its
+    default, ``trainer.envs.TRAINING_HORIZON``, 400). The true env runs 1,000: a gait that
+    falls after step 400 is never seen by PPO or the teacher at 400."""
     demo_prefs: int = 0
     """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
     the demos BC trains on against an equally long window of a policy segment, the demo
@@ -213,6 +220,8 @@ class RunConfig:
                 f"first_round_labels {self.first_round_labels} leaves {later} labels for the "
                 f"{self.rounds - 1} later rounds; lower it or raise --labels"
             )
+        if self.training_horizon < 0:
+            raise ValueError("training_horizon must be 0 (the env's default, 400 steps) or a number of steps")
         if self.reward_disagreement < 0:
             raise ValueError("reward_disagreement must be 0 or more (a penalty; 0 turns it off)")
         if self.query_strategy not in ("disagreement", "uniform"):
@@ -513,11 +522,13 @@ class Run:
         return self.out / "metrics.csv"
 
     def _ppo_config(self) -> Any:
+        from trainer.envs import TRAINING_HORIZON
         from trainer.ppo import PPOConfig
 
         cfg = self.config
         n_steps = cfg.ppo_n_steps or max(64, 2048 // cfg.n_envs)
         return PPOConfig(
+            horizon=cfg.training_horizon or TRAINING_HORIZON,
             n_envs=cfg.n_envs,
             n_steps=n_steps,
             learning_rate=cfg.ppo_lr,

@@ -293,6 +293,27 @@ def test_ppo_epochs_and_minibatch_reach_ppo_and_survive_a_resume(demos_file, tmp
     assert [r["round"] for r in _rows(out / "metrics.csv")] == ["0", "1", "2"]
 
 
+def test_a_longer_training_horizon_reaches_ppo_and_the_segments_to_label(demos_file, tmp_path):
+    """At 400 steps a gait that falls later is never seen in training; at 1,000 (the true
+    env's limit) PPO's episodes and the clips to label run that long."""
+    import json
+
+    from trainer.ppo import load_bundle
+    from trainer.types import Segment
+
+    out = tmp_path / "long"
+    run(_config(demos_file, rounds=1, labels=8, training_horizon=1000), out)
+    assert json.loads((out / "config.json").read_text())["training_horizon"] == 1000
+    starts = [Segment.load(p).meta["start_step"] for p in (out / "segments").rglob("*.npz")]
+    assert starts and max(starts) >= 400  # no clip could start there on the 400-step default
+    bundle = load_bundle(out / "checkpoints" / "round_001", "Hopper-v5", seed=0)
+    assert bundle.config.horizon == 1000
+    assert bundle.vecnorm.venv.envs[0].spec.max_episode_steps == 1000
+    bundle.close()
+    with pytest.raises(ValueError, match="training_horizon"):
+        RunConfig(training_horizon=-1).check()
+
+
 def test_impossible_ppo_settings_are_refused_before_anything_runs():
     with pytest.raises(ValueError, match="ppo_n_epochs"):
         RunConfig(ppo_n_epochs=0).check()
