@@ -176,9 +176,9 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
         },
     ),
     # ... with training episodes (PPO's and the clips') of 1,000 steps, the true env's
-    # limit, instead of 400: the default's drops in the `some` regime were gaits that fell
-    # at a steady step of their evaluation episodes, some past step 400, where neither PPO
-    # nor the teacher ever saw them:
+    # limit, instead of 400: the default's mid-run drops were faster, lower gaits that
+    # fell at a steady step of their evaluation episodes, most at steps 290-345, one at
+    # 455, past the 400 steps where PPO and the teacher could see a fall:
     "bc_pref+lowlr+alive+fall+anneal+h1000": (
         "bc_pref",
         {
