@@ -71,7 +71,7 @@ def first_round_share_setting(env_id: str, given: float | None, labels: int, rou
     (:func:`first_round_share_for`)."""
     if given is not None:
         return float(given)
-    least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
+    least = int(product_setting(env_id, "first_round_min_labels", None) or 0)
     return first_round_share_for(least, labels, rounds)
 
 
@@ -93,7 +93,7 @@ def first_round_labels_setting(env_id: str, given: int | None, labels_per_round:
     ``most`` (the labels the first round's clips can give: their pairs × labels per pair)."""
     if given is not None:
         return int(given) if given > 0 else labels_per_round
-    least = int(ENV_PRODUCT_SETTINGS.get(env_id, {}).get("first_round_min_labels", 0))
+    least = int(product_setting(env_id, "first_round_min_labels", None) or 0)
     if most is not None:
         least = min(least, most)
     return max(labels_per_round, least)

@@ -296,8 +296,6 @@ def test_ppo_epochs_and_minibatch_reach_ppo_and_survive_a_resume(demos_file, tmp
 def test_a_longer_training_horizon_reaches_ppo_and_the_segments_to_label(demos_file, tmp_path):
     """At 400 steps a gait that falls later is never seen in training; at 1,000 (the true
     env's limit) PPO's episodes and the clips to label run that long."""
-    import json
-
     from trainer.ppo import load_bundle
     from trainer.types import Segment
 
