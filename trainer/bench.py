@@ -47,7 +47,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from trainer.defaults import first_round_share_for
+from app.contract.budget import first_round_share_for
+from app.contract.settings import LearningSettings
 from trainer.files import atomic_write_bytes
 from trainer.run import (
     EVAL_SEED,
@@ -55,7 +56,6 @@ from trainer.run import (
     PPO_STATS_FILE,
     SELECTION_FILE,
     STATE_FILE,
-    RunConfig,
     config_identity,
     normalized_return,
     selection_missing,
@@ -71,7 +71,7 @@ Log = Callable[[str], None]
 # The Humanoid variants' shared base: lr 1e-4, std scaled to the action range, and a KL
 # limit of 0.03 per PPO update (bc_pref+lowlr+std+kl and the variants of it below).
 _KL: dict[str, Any] = {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}
-# method name → (trainer.run method, RunConfig overrides). "imitation" is the peer.
+# method name → (trainer.run method, LearningSettings overrides). "imitation" is the peer.
 # A variant of the product's method is a new name here, so that a change to the method
 # is measured against the one before it in the same grid.
 METHODS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -95,7 +95,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # while without one single updates reached KL 0.5-5:
     "bc_pref+kl0.1": ("bc_pref", {"ppo_target_kl": 0.1}),
     # A third of PPO's learning rate (1e-4): what `preflab run` and the worker use
-    # (trainer.defaults.PRODUCT_PPO_LR); "bc_pref" keeps RunConfig's SB3 default 3e-4:
+    # (the product preset, app/contract/presets.toml); "bc_pref" keeps LearningSettings's SB3 default 3e-4:
     "bc_pref+lowlr": ("bc_pref", {"ppo_lr": 1e-4}),
     # The BC term on the demos never decays below 0.3 of its starting weight:
     "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
@@ -136,7 +136,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # default's 22 cells at 500 labels, 10 lost ≥ 0.1 in their last round, several after
     # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07). The annealed one is
     # what `preflab run` and the worker (with max_rounds) do on Hopper since the tenth
-    # session (trainer.defaults.ENV_PRODUCT_SETTINGS):
+    # session (app/contract/presets.toml):
     "bc_pref+lowlr+alive+fall+kl": (
         "bc_pref",
         {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_target_kl": 0.05},
@@ -149,7 +149,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     # annealed default fitted round 1's reward on 10 labels and never left BC's level, as
     # the reward took rounds to get good while the rate halved. At 100 labels this is what
     # `preflab run` does on Hopper since the eleventh session, whose round 1 asks for at
-    # least 25 labels (trainer.defaults.ENV_PRODUCT_SETTINGS); from 25 a round up it is
+    # least 25 labels (app/contract/presets.toml); from 25 a round up it is
     # the annealed default above:
     "bc_pref+lowlr+alive+fall+anneal+front": (
         "bc_pref",
@@ -304,7 +304,7 @@ METHOD_COLORS = {
     "true_reward+lowlr+std+kl+floor1": "#8DD3C7",
 }
 BC_COLOR = "#B22222"
-# Demo regimes: the RunConfig settings of the demos BC trains on.
+# Demo regimes: the LearningSettings settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
     "few": {"demo_episodes": 0, "n_demo_segments": 5, "demo_segment_len": 60},  # 5 windows of 60 steps
     "some": {"demo_episodes": 4, "n_demo_segments": 0},  # 4 whole expert episodes
@@ -348,7 +348,7 @@ class GridSpec:
     rounds: int = 10
     eval_episodes: int = 10
     overrides: dict[str, Any] = field(default_factory=dict)
-    """RunConfig settings applied to every run cell (e.g. smaller nets for a quick grid)."""
+    """LearningSettings settings applied to every run cell (e.g. smaller nets for a quick grid)."""
 
     def check(self) -> None:
         unknown = [m for m in (*self.methods, *self.sweep_methods) if m not in METHODS]
@@ -362,7 +362,7 @@ class GridSpec:
             raise ValueError(f"unknown teacher(s) {', '.join(unknown)}; choose from {', '.join(TEACHERS)}")
         if not self.seeds:
             raise ValueError("the grid needs at least one seed")
-        names = {f.name for f in fields(RunConfig)}
+        names = set(LearningSettings.model_fields)
         bad = [k for k in self.overrides if k not in names or k in _CELL_FIELDS]
         if bad:
             raise ValueError(f"cannot set {', '.join(bad)}: not a run setting, or one the grid sets per cell")
@@ -396,10 +396,10 @@ class GridSpec:
                     out.append(Cell(self.env_id, method, regime, self.teachers[0], budget, seed))
         return out
 
-    def run_config(self, cell: Cell) -> RunConfig:
+    def run_config(self, cell: Cell) -> LearningSettings:
         base_method, method_overrides = METHODS[cell.method]
         teacher, teacher_params = TEACHERS.get(cell.teacher, ("oracle", {}))
-        config = RunConfig(
+        config = dict(
             env_id=cell.env_id,
             method=base_method if base_method != "imitation" else "pref_only",
             teacher=teacher,
@@ -413,11 +413,11 @@ class GridSpec:
         )
         overrides = {**self.overrides, **method_overrides}
         # A method may ask for a least number of labels in round 1; the share that gives
-        # it depends on the cell's budget (trainer.defaults.first_round_share_for).
+        # it depends on the cell's budget (app.contract.budget.first_round_share_for).
         least = overrides.pop("first_round_min_labels", None)
         if least is not None:
-            overrides["first_round_labels"] = first_round_share_for(int(least), config.labels, config.rounds)
-        return replace(config, **overrides)
+            overrides["first_round_labels"] = first_round_share_for(int(least), config["labels"], config["rounds"])
+        return LearningSettings(**{**config, **overrides})
 
 
 _CELL_FIELDS = {"env_id", "method", "teacher", "teacher_params", "labels", "steps", "rounds", "seed", "eval_episodes"}
@@ -479,7 +479,7 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
             "seed": cell.seed,
             "eval_episodes": spec.eval_episodes,
         }
-    return {"kind": "run", "config": config_identity(asdict(spec.run_config(cell)))}
+    return {"kind": "run", "config": config_identity(spec.run_config(cell).dump())}
 
 
 def cell_dir(root: Path, spec: GridSpec, cell: Cell) -> Path:
@@ -509,7 +509,7 @@ def needs_selection(directory: Path, method: str, rounds: int) -> bool:
         return False
     if not (directory / "checkpoints" / f"round_{rounds:03d}" / "reward_model" / "reward_model.json").exists():
         return False
-    return selection_missing(directory, replace(RunConfig(), rounds=rounds, **METHODS[method][1]))
+    return selection_missing(directory, LearningSettings(rounds=rounds, **METHODS[method][1]))
 
 
 def peer_available() -> bool:
@@ -564,7 +564,7 @@ def _run_cell_main(directory: Path) -> int:
     _sample_speed(directory / SPEED_FILE)
 
     settings = json.loads((directory / "cell.json").read_text())
-    config = RunConfig(**settings["config"])
+    config = LearningSettings(**settings["config"])
     run(config, directory, log=lambda line: print(line, flush=True))
     return 0
 
@@ -936,7 +936,7 @@ def reference(root: Path, spec: GridSpec) -> dict[str, float | None]:
             return saved
     from trainer.run import reference_returns
 
-    expert, rand = reference_returns(RunConfig(env_id=spec.env_id, eval_episodes=spec.eval_episodes))
+    expert, rand = reference_returns(LearningSettings(env_id=spec.env_id, eval_episodes=spec.eval_episodes))
     data = {
         "env_id": spec.env_id,
         "eval_episodes": spec.eval_episodes,

@@ -3,9 +3,7 @@
 A label is stored against clip ids (which clip was shown left, which right, and the
 choice), never as a bare "left"/"right", so the meaning survives re-randomised layouts.
 ``app/`` does not import this module (the web server loads no trainer code); it mirrors
-the choice names in ``CHOICES`` and must keep them identical. It also says how a run's
-label budget splits over its rounds (``labels_schedule``), for ``trainer.run`` and the
-light ``trainer.defaults``.
+the choice names in ``CHOICES`` and must keep them identical.
 
 Kept free of numpy/torch so it stays importable anywhere.
 """
@@ -45,25 +43,3 @@ def preference_target(choice: str, left_clip_id: int, right_clip_id: int) -> tup
     if target is None:
         return None
     return left_clip_id, right_clip_id, target
-
-
-# --------------------------------------------------------------------------- budgets
-def labels_schedule(total: int, rounds: int, first_share: float = 0.0) -> list[int]:
-    """Labels per round 1..R: even split, the remainder to the earliest rounds.
-
-    With ``first_share`` > 0, round 1 gets that share of ``total`` (rounded, and never
-    less than an even split would give it) and the later rounds split the rest evenly."""
-    base, extra = divmod(total, rounds)
-    even = [base + (1 if r < extra else 0) for r in range(rounds)]
-    if first_share <= 0 or rounds == 1:
-        return even
-    first = max(even[0], round(total * first_share))
-    return [first] + labels_schedule(total - first, rounds - 1)
-
-
-def first_round_share_fits(total: int, rounds: int, first_share: float) -> bool:
-    """Whether asking for ``first_share`` of ``total`` labels in round 1 still leaves every
-    later round at least one label."""
-    if first_share <= 0 or rounds <= 1:
-        return True
-    return total - labels_schedule(total, rounds, first_share)[0] >= rounds - 1

@@ -29,11 +29,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from app.contract.settings import METHODS, LearningSettings
 from trainer.files import atomic_write_bytes
-from trainer.labels import CHOICES, first_round_share_fits, labels_schedule, preference_target
+from trainer.labels import CHOICES, USABLE_CHOICES, preference_target
 from trainer.types import Demos, Segment
 
-METHODS = ("bc_pref", "pref_only", "bc_only", "true_reward")
 METRIC_FIELDS = [
     "round",
     "method",
@@ -86,150 +86,31 @@ LATER_SETTINGS: dict[str, Any] = {
     "reward_disagreement": 0.0,
     "first_round_labels": 0.0,
     "training_horizon": 0,
+    "first_round_min_labels": 0,
+    "bc_batch_size": 10_000,
 }
+# Settings that decide how clips are shown and labels gathered, not what is learned: a run
+# resumes with them changed (an operator may lengthen a timeout mid-run).
+HANDLING_SETTINGS = frozenset(
+    name for name, f in LearningSettings.model_fields.items() if (f.json_schema_extra or {}).get("group") == "labelling"
+)
 
 
 def config_identity(config: dict[str, Any]) -> dict[str, Any]:
     """A run config as compared on resume: later settings at their neutral value dropped."""
-    return {k: v for k, v in config.items() if not (k in LATER_SETTINGS and v == LATER_SETTINGS[k])}
+    return {
+        k: v
+        for k, v in config.items()
+        if k not in HANDLING_SETTINGS and not (k in LATER_SETTINGS and v == LATER_SETTINGS[k])
+    }
 
 
 # Every evaluation uses the same episode seeds, so rounds differ only by the policy.
 EVAL_SEED = 10_000
 
 
-@dataclass
-class RunConfig:
-    """Everything that defines a run; saved to ``OUT/config.json`` and checked on resume."""
-
-    env_id: str = "Hopper-v5"
-    demos: str | None = None
-    """Demo file (``Demos`` npz); default: the bundled demos of ``env_id``."""
-    teacher: str = "oracle"
-    teacher_params: dict[str, float] = field(default_factory=dict)
-    labels: int = 500
-    steps: int = 1_000_000
-    rounds: int = 10
-    seed: int = 0
-    method: str = "bc_pref"
-    demo_episodes: int = 0
-    """Whole demo episodes kept, drawn by ``seed`` (0: all); applied before the windows."""
-    n_demo_segments: int = 5
-    """Demo windows BC trains on (0: every transition of the kept episodes)."""
-    demo_segment_len: int = 60
-    segments_per_round: int = 0
-    """Segments rolled out per round (0: enough for 10× candidate pairs)."""
-    query_strategy: str = "disagreement"
-    candidates_factor: int = 10
-    val_fraction: float = 0.2
-    ensemble_size: int = 3
-    reward_epochs: int = 40
-    eval_episodes: int = 10
-    bc_updates: int = 1000
-    bc_coef: float = 1.0
-    """Weight of the BC term during PPO (bc_pref only), decaying to 0 over bc_decay_fraction."""
-    bc_decay_fraction: float = 0.25
-    value_warmup_timesteps: int = 20_000
-    """Critic-only PPO steps before the first policy update (round 1)."""
-    value_rewarmup_timesteps: int = 2048
-    """Critic-only steps at the start of later rounds (the reward was refitted)."""
-    n_envs: int = 8
-    ppo_n_steps: int = 0
-    """Steps per env per PPO update (0: 2048 / n_envs)."""
-    ppo_lr: float = 3e-4
-    """SB3's default, kept here as the benchmark grid's baseline (its cells are named by
-    these settings); ``preflab run`` and the worker use ``trainer.defaults.PRODUCT_PPO_LR``
-    (1e-4), the grid's ``bc_pref+lowlr``."""
-    ppo_lr_anneal: bool = False
-    """PPO's learning rate falls linearly from ``ppo_lr`` to 0 over the run's ``steps``
-    (one schedule across rounds, as rl-zoo's MuJoCo settings anneal within one run)."""
-    ppo_target_kl: float = 0.0
-    """PPO stops an update's epochs early once the approximate KL between the old and new
-    policy passes 1.5 × this (SB3's ``target_kl``; 0: no limit)."""
-    true_reward_bc_term: bool = False
-    """``true_reward`` only: keep the BC term during PPO as ``bc_pref`` does (same
-    ``bc_coef``/``bc_floor``), so the true-reward ceiling of a BC-regularised method is
-    measured with the same regulariser."""
-    ppo_n_epochs: int = 10
-    """Passes over each PPO rollout (SB3's default). Fewer passes move the policy less per
-    update at the same sample cost."""
-    ppo_batch_size: int = 64
-    """PPO minibatch size (SB3's default); a larger one takes fewer, less noisy gradient
-    steps per update."""
-    bc_floor: float = 0.0
-    """The BC term's weight during PPO never decays below ``bc_floor × bc_coef`` (0: it
-    decays to nothing over ``bc_decay_fraction`` of the steps, as before)."""
-    fallen_learned_reward: float | None = None
-    """PPO's reward on the steps after the training env would have terminated, in the
-    learned reward's normalised units (None: the learned reward as it is); see
-    ``trainer.ppo.PPOConfig.fallen_reward``."""
-    reward_disagreement: float = 0.0
-    """PPO's learned reward is the ensemble mean less this many times the members'
-    disagreement on the step (``RewardModel.step_rewards``): 0, the mean as before."""
-    bc_std_scaled: bool = False
-    """The policy's std after BC is 0.37 × each action's half range, not 0.37
-    (``trainer.bc.BCConfig.log_std_scaled``): the same on Hopper, 0.15 on Humanoid, whose
-    cloned policy acted almost at random when sampled with a std of 0.37."""
-    skip_fallen_windows: bool = False
-    """No segment to label starts after the step the true env would have ended the
-    episode on (the one the fall happens in is kept): on Humanoid, a policy that falls
-    within 50-100 of the 400 training steps otherwise gives mostly segments of a body
-    lying still, which the true reward pays 0, and the oracle labels their pairs ties."""
-    norm_random_steps: int = 0
-    """Random-action training-env steps whose states join the demos' in the policy's frozen
-    observation statistics (0: the demos alone). A handful of demo windows give a very
-    narrow normaliser: off-demo states (a fall) then reach the policy as huge inputs."""
-    rollback: bool = False
-    """Before a round's PPO, score this round's segments and the previous round's under the
-    freshly refitted reward model; if this round's policy is clearly worse (by more than two
-    standard errors), continue from the previous policy instead. Uses only the learned
-    reward; the steps the discarded round spent still count."""
-    first_round_labels: float = 0.0
-    """Share of the label budget asked for in round 1, on the first policy's segments (the
-    cloned one for bc_pref), before PPO first moves it; the rest is split evenly over the
-    later rounds (0: an even split over all rounds). With 100 labels in 10 rounds, the
-    Hopper default until 2026-12-18 fitted round 1's reward on 10 labels, and its PPO round
-    took the cloned policy from 0.11 to 0.01 for good."""
-    training_horizon: int = 0
-    """Steps per training episode (PPO's and the segments' no-termination env; 0: its
-    default, ``trainer.envs.TRAINING_HORIZON``, 400). The true env runs 1,000: a gait that
-    falls after step 400 is never seen by PPO or the teacher at 400."""
-    demo_prefs: int = 0
-    """Automatic "demo beats policy" comparisons added per round (bc_pref): a window of
-    the demos BC trains on against an equally long window of a policy segment, the demo
-    preferred. They do not count as labels."""
-
-    def check(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        if self.rounds < 1:
-            raise ValueError("--rounds must be at least 1")
-        if self.method in ("bc_pref", "pref_only") and self.labels < self.rounds:
-            raise ValueError(f"--labels {self.labels} is fewer than one per round (--rounds {self.rounds})")
-        if self.demo_episodes < 0 or self.n_demo_segments < 0:
-            raise ValueError("--demo-episodes and --n-demo-segments must be 0 or more")
-        if self.ppo_n_epochs < 1 or self.ppo_batch_size < 2:
-            raise ValueError("ppo_n_epochs must be at least 1 and ppo_batch_size at least 2")
-        if not 0.0 <= self.first_round_labels < 1.0:
-            raise ValueError("first_round_labels must be a share of the labels, from 0 up to (not including) 1")
-        if self.method in ("bc_pref", "pref_only") and not first_round_share_fits(
-            self.labels, self.rounds, self.first_round_labels
-        ):
-            later = self.labels - labels_schedule(self.labels, self.rounds, self.first_round_labels)[0]
-            raise ValueError(
-                f"first_round_labels {self.first_round_labels} leaves {later} labels for the "
-                f"{self.rounds - 1} later rounds; lower it or raise --labels"
-            )
-        if self.training_horizon < 0:
-            raise ValueError("training_horizon must be 0 (the env's default, 400 steps) or a number of steps")
-        if self.reward_disagreement < 0:
-            raise ValueError("reward_disagreement must be 0 or more (a penalty; 0 turns it off)")
-        if self.query_strategy not in ("disagreement", "uniform"):
-            raise ValueError("--query must be 'disagreement' or 'uniform'")
-
-
 # --------------------------------------------------------------------------- pieces
-def load_demos(config: RunConfig) -> tuple[Demos, Demos, float | None]:
+def load_demos(config: LearningSettings) -> tuple[Demos, Demos, float | None]:
     """(all demos, the part BC trains on, expert return) for a run's settings."""
     from trainer.demos import bundled_demos_path, slice_demos
 
@@ -286,13 +167,15 @@ def choose_pairs(
     rng: np.random.Generator,
     strategy: str = "disagreement",
     candidates_factor: int = 10,
+    exclude: set[tuple[int, int]] | None = None,
 ) -> list[tuple[int, int]]:
     """Pairs (indices into ``segments``) to label: most-disagreed, or uniform without a model."""
     from trainer.reward_model import select_pairs
 
     return select_pairs(
-        reward_model, segments, n_pairs, rng=rng, candidates_factor=candidates_factor, strategy=strategy
-    )
+        reward_model, segments, n_pairs, rng=rng, candidates_factor=candidates_factor, strategy=strategy,
+        exclude=exclude or None,
+    )  # fmt: skip
 
 
 def label_pairs(
@@ -399,7 +282,7 @@ def normalized_return(mean: float, expert: float | None, random: float | None) -
     return (mean - base) / (expert - base) if expert != base else ""
 
 
-def reference_returns(config: RunConfig) -> tuple[float | None, float]:
+def reference_returns(config: LearningSettings) -> tuple[float | None, float]:
     """The expert's return (1.0) and a random policy's (0.0) for ``config``'s env."""
     from trainer.rollout import random_policy_return
 
@@ -415,7 +298,7 @@ def evaluate_bundle(bundle: Any, env_id: str, n_episodes: int, seed: int) -> tup
     return evaluate(bundle.model, env_id, n_episodes, seed, obs_normalizer=bundle.vecnorm, deterministic=True)
 
 
-def segments_per_round(config: RunConfig, pairs_per_round: int) -> int:
+def segments_per_round(config: LearningSettings, pairs_per_round: int) -> int:
     """Enough segments that 10× candidate pairs exist, and at least 20."""
     if config.segments_per_round > 0:
         return config.segments_per_round
@@ -425,19 +308,33 @@ def segments_per_round(config: RunConfig, pairs_per_round: int) -> int:
 
 # --------------------------------------------------------------------------- the loop
 class Run:
-    """One run directory: config, metrics.csv, labels, checkpoints; resumable by round."""
+    """One run directory: config, metrics.csv, labels, checkpoints; resumable by round.
 
-    def __init__(self, config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> None:
-        config.check()
+    ``labels`` is where a round's labels come from (default: the in-process teacher the
+    settings name, ``TeacherLabels``; the worker passes the database's). ``events`` hears
+    of every finished round and of the run's end (the worker mirrors them to the
+    database); both leave the algorithm alone."""
+
+    def __init__(
+        self,
+        config: LearningSettings,
+        out: str | Path,
+        log: Callable[[str], None] = print,
+        *,
+        labels: "LabelSource | None" = None,
+        events: "RunEvents | None" = None,
+    ) -> None:
         self.config = config
         self.out = Path(out)
         self.log = log
         self.segments_dir = self.out / "segments"
         self.ckpt_dir = self.out / "checkpoints"
+        self.labels = labels if labels is not None else TeacherLabels(config)
+        self.events = events if events is not None else RunEvents()
 
     # -- persistence
     def _config_dict(self) -> dict[str, Any]:
-        return asdict(self.config)
+        return self.config.dump()
 
     def _check_resume(self) -> dict[str, Any] | None:
         state_path = self.out / STATE_FILE
@@ -446,6 +343,11 @@ class Run:
                 raise RuntimeError(f"{self.out} holds metrics but no {STATE_FILE}; pass a new --out")
             return None
         state = json.loads(state_path.read_text())
+        if "completed_round" not in state:
+            raise RuntimeError(
+                f"{self.out} holds a run of an earlier preflab version (its {STATE_FILE} has no completed "
+                "round); start a new experiment (or pass a new --out) to train with this one"
+            )
         saved = config_identity(json.loads((self.out / "config.json").read_text()))
         current = config_identity(json.loads(json.dumps(self._config_dict())))
         if saved != current:
@@ -510,15 +412,17 @@ class Run:
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
         state = self._check_resume()
-        (self.out / "config.json").write_text(json.dumps(self._config_dict(), indent=2))
+        atomic_write_bytes(self.out / "config.json", json.dumps(self._config_dict(), indent=2).encode())
         bundle, reward_model, bc_demos, state = self._start(state)
+        self.labels.restore(state)
         if cfg.method != "bc_only":
             data = self._load_labelled()
             for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
                 bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)
         bundle.close()
-        if cfg.method in ("bc_pref", "pref_only") and selection_missing(self.out, cfg):
+        if cfg.uses_labels and selection_missing(self.out, cfg):
             select_by_learned_reward(self.out, cfg, log=self.log)
+        self.events.finished(self.out, state)
         return self.out / "metrics.csv"
 
     def _ppo_config(self) -> Any:
@@ -577,7 +481,7 @@ class Run:
                 cfg.env_id,
                 self.ckpt_dir / "round_000",
                 seed=cfg.seed,
-                config=BCConfig(n_updates=cfg.bc_updates, log_std_scaled=cfg.bc_std_scaled),
+                config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled),
                 ppo_config=self._ppo_config(),
                 extra_obs=extra,
             )
@@ -599,6 +503,7 @@ class Run:
         self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
         state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert, "random_return": rand}
         self._write_state(state)
+        self.events.round_done(0, row, state)
         return bundle, None, bc_demos, state
 
     def _label_and_fit(
@@ -612,10 +517,9 @@ class Run:
     ) -> tuple[Any, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
         """Segments of the current policy → pairs → teacher labels → reward refit."""
         from trainer.reward_model import return_correlation
-        from trainer.teachers import make_teacher
 
         cfg = self.config
-        n_pairs = labels_schedule(cfg.labels, cfg.rounds, cfg.first_round_labels)[r - 1]
+        n_pairs = cfg.round_labels()[r - 1]
         round_segs = make_round_segments(
             bundle,
             cfg.env_id,
@@ -625,15 +529,10 @@ class Run:
             checkpoint=f"round_{r - 1:03d}",
             skip_fallen=cfg.skip_fallen_windows,
         )
-        strategy = cfg.query_strategy if reward_model is not None else "uniform"
-        pairs = choose_pairs(
-            reward_model, round_segs, n_pairs, rng=rng, strategy=strategy, candidates_factor=cfg.candidates_factor
-        )
-        teacher = make_teacher(cfg.teacher, **cfg.teacher_params)
-        # B-Pref's margin: the expected return of one segment under the current policy.
-        teacher.set_margin(float(np.mean([s.true_return for s in round_segs])))
-        choices = label_pairs(teacher, round_segs, pairs, rng)
-        label_rows = data.add_round(r, round_segs, pairs, choices, rng, cfg.val_fraction, self.segments_dir)
+        answers = self.labels.collect(r, round_segs, n_pairs, reward_model, rng)
+        choices = [a.choice for a in answers]
+        label_rows = data.add_answers(r, answers, rng, cfg.val_fraction, self.segments_dir)
+        round_segs = self.labels.round_segments(r, round_segs)
         auto_rows: list[dict[str, Any]] = []
         if cfg.demo_prefs > 0 and bc_demos is not None:
             segs, auto_pairs = demo_comparisons(bc_demos, round_segs, cfg.demo_prefs, rng)
@@ -686,7 +585,7 @@ class Run:
         row: dict[str, Any] = {"round": r, "method": cfg.method}
         label_rows: list[dict[str, Any]] = []
         auto_rows: list[dict[str, Any]] = []
-        uses_prefs = cfg.method in ("bc_pref", "pref_only")
+        uses_prefs = cfg.uses_labels
         if uses_prefs:
             reward_model, fit_row, label_rows, auto_rows = self._label_and_fit(
                 r, bundle, reward_model, data, rng, bc_demos if cfg.method == "bc_pref" else None
@@ -702,7 +601,7 @@ class Run:
             bundle,
             reward_model if uses_prefs else None,
             cfg.env_id,
-            max(1, cfg.steps // cfg.rounds),
+            cfg.round_steps(),
             seed=cfg.seed + r,
             value_warmup_timesteps=cfg.value_warmup_timesteps if r == 1 else cfg.value_rewarmup_timesteps,
             bc_demos=bc_demos if bc_term else None,
@@ -731,8 +630,9 @@ class Run:
         if auto_rows:
             self._append_labels(auto_rows, "auto_labels.csv")
         self._append_metrics(row)
-        state.update(completed_round=r, wall_time_s=row["wall_time_s"])
+        state.update(completed_round=r, wall_time_s=row["wall_time_s"], **self.labels.state())
         self._write_state(state)
+        self.events.round_done(r, row, state)
         self.log(f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} ({row['wall_time_s']:.0f}s)")
         return bundle, reward_model
 
@@ -819,36 +719,139 @@ class LabelledData:
         prefix: str = "",
         counted: bool = True,
     ) -> list[dict[str, Any]]:
-        """Add a round's labels (saving their segments); returns the ``labels.csv`` rows.
+        """Add labels of pairs of ``round_segs`` (named ``r<round>_<prefix><index>``)."""
+        answers = [
+            Answer(
+                f"r{r:03d}_{prefix}{i:03d}.npz", f"r{r:03d}_{prefix}{j:03d}.npz", choice, round_segs[i], round_segs[j]
+            )
+            for (i, j), choice in zip(pairs, choices)
+        ]
+        return self.add_answers(r, answers, rng, val_fraction, segments_dir, counted=counted)
 
-        Whether a label is held out for validation is drawn here, once, and kept.
-        ``counted=False`` adds preferences that are not labels (automatic ones).
-        """
+    def add_answers(
+        self,
+        r: int,
+        answers: Sequence["Answer"],
+        rng: np.random.Generator,
+        val_fraction: float,
+        segments_dir: Path,
+        *,
+        counted: bool = True,
+    ) -> list[dict[str, Any]]:
+        """Add a round's answers (saving segments not saved yet); returns the ``labels.csv`` rows.
+
+        The validation rule, the one both paths follow: each label is held out with
+        probability ``val_fraction``, drawn here from the round's generator in the order
+        the labels came, once, and kept. ``counted=False`` adds preferences that are not
+        labels (automatic ones)."""
         rows = []
-        for (i, j), choice in zip(pairs, choices):
-            names = []
-            for k in (i, j):
-                name = f"r{r:03d}_{prefix}{k:03d}.npz"
+        for answer in answers:
+            segs = []
+            for name, seg in ((answer.left, answer.left_segment), (answer.right, answer.right_segment)):
                 if name not in self.index:
-                    round_segs[k].save(segments_dir / name)
+                    path = segments_dir / name
+                    if seg is None:
+                        seg = Segment.load(path)
+                    elif not path.exists():
+                        seg.save(path)
                     self.index[name] = len(self.segments)
-                    self.segments.append(round_segs[k])
-                names.append(name)
+                    self.segments.append(seg)
+                segs.append(self.segments[self.index[name]])
             is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
-            target = self._add_label(names[0], names[1], choice, is_val, counted)
+            target = self._add_label(answer.left, answer.right, answer.choice, is_val, counted)
             rows.append(
                 {
                     "round": r,
-                    "left": names[0],
-                    "right": names[1],
-                    "choice": choice,
+                    "left": answer.left,
+                    "right": answer.right,
+                    "choice": answer.choice,
                     "target": "" if target is None else target,
                     "is_val": int(is_val),
-                    "left_true_return": round_segs[i].true_return,
-                    "right_true_return": round_segs[j].true_return,
+                    "left_true_return": segs[0].true_return,
+                    "right_true_return": segs[1].true_return,
                 }
             )
         return rows
+
+
+@dataclass
+class Answer:
+    """One label as the loop sees it: the two segments by name (relative to the run's
+    ``segments/``), the left one first, and the choice. A segment not given is loaded."""
+
+    left: str
+    right: str
+    choice: str
+    left_segment: Segment | None = None
+    right_segment: Segment | None = None
+
+
+class LabelSource:
+    """Where a round's labels come from. ``collect`` gets the round's segments (rolled
+    from the policy the previous round left) and the number of usable labels the round
+    asks for, and returns the answers; ``state``/``restore`` carry what the source must
+    remember across rounds into the run's state file."""
+
+    def collect(
+        self, r: int, segments: list[Segment], n: int, reward_model: Any, rng: np.random.Generator
+    ) -> list[Answer]:
+        raise NotImplementedError
+
+    def round_segments(self, r: int, rolled: list[Segment]) -> list[Segment]:
+        """The segments round ``r``'s labels are about (what ``collect`` was given)."""
+        return rolled
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Called once at the start with the run's state (after its last complete round)."""
+
+
+class TeacherLabels(LabelSource):
+    """The in-process source: pairs chosen among the round's segments (where the reward
+    ensemble disagrees most), labelled at once by a synthetic teacher. Pairs are asked
+    until the round has its usable labels (a teacher that skips gets more pairs)."""
+
+    def __init__(self, config: LearningSettings) -> None:
+        from trainer.teachers import make_teacher
+
+        self.config = config
+        self.teacher = make_teacher(config.teacher, **config.teacher_params)
+
+    def collect(
+        self, r: int, segments: list[Segment], n: int, reward_model: Any, rng: np.random.Generator
+    ) -> list[Answer]:
+        cfg = self.config
+        strategy = cfg.query_strategy if reward_model is not None else "uniform"
+        # B-Pref's margin: the expected return of one segment under the current policy.
+        self.teacher.set_margin(float(np.mean([s.true_return for s in segments])))
+        pairs: list[tuple[int, int]] = []
+        choices: list[str] = []
+        while sum(c in USABLE_CHOICES for c in choices) < n:
+            want = n - sum(c in USABLE_CHOICES for c in choices)
+            new = choose_pairs(
+                reward_model, segments, want, rng=rng, strategy=strategy, candidates_factor=cfg.candidates_factor,
+                exclude=set(pairs),
+            )  # fmt: skip
+            if not new:
+                break  # every pair of the round asked: the round goes on with what it has
+            pairs += new
+            choices += label_pairs(self.teacher, segments, new, rng)
+        return [
+            Answer(f"r{r:03d}_{i:03d}.npz", f"r{r:03d}_{j:03d}.npz", c, segments[i], segments[j])
+            for (i, j), c in zip(pairs, choices)
+        ]
+
+
+class RunEvents:
+    """What a run tells the world besides its files (the worker: database rows)."""
+
+    def round_done(self, r: int, row: dict[str, Any], state: dict[str, Any]) -> None:
+        """Round ``r`` (0: the starting policy) is complete: its metrics row and the state."""
+
+    def finished(self, out: Path, state: dict[str, Any]) -> None:
+        """Every round is done and the policy to ship is picked (``selection.json``)."""
 
 
 def ppo_reward_returns(
@@ -880,7 +883,7 @@ def whole_episodes(bundle: Any, env_id: str, n_episodes: int, *, seed: int, step
     )  # fmt: skip
 
 
-def ppo_pick_differs(config: RunConfig) -> bool:
+def ppo_pick_differs(config: LearningSettings) -> bool:
     """Whether the reward PPO saw can rank checkpoints otherwise than the model's raw
     return does: with the same horizon for every episode, normalising alone cannot."""
     return config.fallen_learned_reward is not None or config.reward_disagreement > 0
@@ -899,7 +902,7 @@ def pick_episode_steps(env_id: str, horizon: int) -> int:
     return max(horizon, true_episode_steps(env_id) or horizon)
 
 
-def selection_missing(out: str | Path, config: RunConfig) -> bool:
+def selection_missing(out: str | Path, config: LearningSettings) -> bool:
     """A finished preference run's choice of policy is not (fully) made: no
     ``selection.json``, or one from before the pick by PPO's reward where that pick
     can differ. Either is made only where every round's policy is here to replay."""
@@ -921,7 +924,7 @@ def selection_missing(out: str | Path, config: RunConfig) -> bool:
 
 
 def select_by_learned_reward(
-    out: str | Path, config: RunConfig, *, n_episodes: int = 5, log: Callable[[str], None] = print
+    out: str | Path, config: LearningSettings, *, n_episodes: int = 5, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Pick the run's policy without the true reward: every round's checkpoint plays
     ``n_episodes`` deterministic training-env episodes (the fixed horizon, falls
@@ -1049,6 +1052,6 @@ def demo_comparisons(
     return demo_segs + policy_segs, [(i, n + i) for i in range(n)]
 
 
-def run(config: RunConfig, out: str | Path, log: Callable[[str], None] = print) -> Path:
+def run(config: LearningSettings, out: str | Path, log: Callable[[str], None] = print) -> Path:
     """Run or resume ``config`` in ``out``; returns the metrics CSV path."""
     return Run(config, out, log=log).run()

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from preflab.commands._common import parse_key_values
+from preflab.commands._common import json_value, parse_key_values
 
 bench_app = typer.Typer(help="Benchmarks: the paper's comparison grid and its report.", no_args_is_help=True)
 
@@ -48,29 +48,11 @@ def _split(value: Optional[str], cast: Any = str) -> tuple[Any, ...] | None:
 
 
 def _parse_set(items: list[str]) -> dict[str, Any]:
-    """``--set`` items as RunConfig overrides, each VALUE cast to its field's type."""
-    from dataclasses import fields
+    """``--set`` items as setting overrides (VALUE read as JSON where it parses); the
+    settings model checks them when the grid makes its cells."""
+    from app.contract.settings import LearningSettings
 
-    from trainer.run import RunConfig
-
-    types = {f.name: str(f.type) for f in fields(RunConfig)}
-
-    def typed(key: str, raw: str) -> Any:
-        kind = types[key]
-        if kind == "bool":
-            if raw.lower() in ("true", "1", "yes", "on"):
-                return True
-            if raw.lower() in ("false", "0", "no", "off"):
-                return False
-            raise ValueError(f"{raw!r} is not true or false")
-        try:
-            if "int" in kind and "float" not in kind:
-                return int(raw)
-            return float(raw) if "float" in kind else raw
-        except ValueError:
-            raise ValueError(f"{raw!r} is not a valid {kind}") from None
-
-    return parse_key_values(items, "--set", keys=types, value=typed, dashes=True)
+    return parse_key_values(items, "--set", keys=set(LearningSettings.model_fields), value=json_value, dashes=True)
 
 
 @bench_app.command("paper")

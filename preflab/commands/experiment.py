@@ -51,10 +51,10 @@ def create(
 
     from app.models import Experiment
 
-    from trainer.worker import WorkerConfig
+    from app.contract.settings import experiment_problem
 
     cfg = parse_config(config, sets)
-    if problem := WorkerConfig.problem(cfg):
+    if problem := experiment_problem(env, cfg):
         fail(f"Bad --config/--set: {problem}")
     with database() as db, db.session() as s:
         if s.scalar(select(Experiment.id).where(Experiment.name == name)) is not None:

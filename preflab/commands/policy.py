@@ -1,9 +1,9 @@
 """``preflab policy export`` / ``preflab policy eval``: get a trained policy out of the worker.
 
-The worker keeps every round's policy under ``<data>/experiments/<id>/policies`` and,
-after each reward fit, records in ``best_policy.json`` which one the learned reward
-prefers (trainer/worker.py, ``pick_policy``). The last round is not always the one to
-ship: PPO on a learned reward can walk off after reaching expert level.
+The worker keeps every round's policy under ``<data>/experiments/<id>/checkpoints`` and,
+when the experiment finishes, records in ``best_policy.json`` which one the learned
+reward prefers (``trainer.run.select_by_learned_reward``). The last round is not always
+the one to ship: PPO on a learned reward can walk off after reaching expert level.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
 def trained_rounds(root: Path) -> list[int]:
     """Rounds whose policy directory is complete (the worker renames it into place whole)."""
     rounds = []
-    for d in (root / "policies").glob("round_*"):
+    for d in (root / "checkpoints").glob("round_*"):
         suffix = d.name.removeprefix("round_")
         if suffix.isdigit() and all((d / f).is_file() for f in REQUIRED):
             rounds.append(int(suffix))
@@ -96,7 +96,7 @@ def export(
             rounds = trained_rounds(root)
             if not rounds:
                 fail(
-                    f"Experiment {name!r} has no trained policy yet (looked in {root / 'policies'}); "
+                    f"Experiment {name!r} has no trained policy yet (looked in {root / 'checkpoints'}); "
                     f"start its trainer: preflab worker --experiment {name}"
                 )
             pick = None
@@ -114,8 +114,8 @@ def export(
                 if pick is None:
                     chosen, how = rounds[-1], "the last trained round (no learned-reward pick yet)"
                     typer.echo(
-                        f"No learned-reward pick yet for {name!r} (the worker makes one after each reward "
-                        f"fit); exporting the last trained round, {chosen}.",
+                        f"No learned-reward pick yet for {name!r} (the worker makes it when the experiment "
+                        f"finishes); exporting the last trained round, {chosen}.",
                         err=True,
                     )
                 elif pick["round"] not in rounds:

@@ -106,9 +106,9 @@ def up(
                         bundled_demos_path(env)
                     except Exception as exc:
                         fail(f"{exc}\nPass --demos FILE (see `preflab demos collect`).")
-                from trainer.worker import WorkerConfig
+                from app.contract.settings import experiment_problem
 
-                if problem := WorkerConfig.problem(config):
+                if problem := experiment_problem(env, config):
                     fail(f"Bad --set: {problem}")
                 exp = Experiment(name=experiment, env_id=env, description=description, config=config)
                 s.add(exp)

@@ -39,7 +39,7 @@ def find_experiment(session: Any, who: str) -> Any:
 def worker(
     experiment: str = typer.Option(None, "--experiment", "-e", help="Experiment name or id."),
     all_: bool = typer.Option(False, "--all", help="Train every active experiment (one process each)."),
-    max_rounds: int = typer.Option(None, help="Stop after this many PPO rounds (overrides the experiment)."),
+    max_rounds: int = typer.Option(None, help="Stop after this many complete rounds (a later start goes on)."),
     max_seconds: float = typer.Option(None, help="Stop after this long (for tests and cron)."),
     verbose: bool = typer.Option(True, help="Log each phase."),
 ) -> None:
@@ -60,8 +60,7 @@ def worker(
             w = ExperimentWorker(db, exp_id)
         except ValueError as exc:
             fail(f"Experiment {experiment!r} has bad settings: {exc}")
-        if max_rounds is not None:
-            w.config.max_rounds = max_rounds
+        w.max_rounds = max_rounds
         # SIGTERM (docker stop, Ctrl-C in `up`) finishes the current poll/stage boundary.
         signal.signal(signal.SIGTERM, lambda *_: w.stop())
         try:
@@ -150,7 +149,7 @@ def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Expe
                     r, v = latest[name]
                     where = f" (round {r})" if r is not None else ""
                     typer.echo(f"  {name}: {v:.3f}{where}")
-            if "best_round" in latest:  # the worker's pick after its newest reward fit
+            if "best_round" in latest:  # the policy the finished experiment ships
                 best = int(latest["best_round"][1])
                 typer.echo(
                     f"  best policy by learned reward: round {best} "

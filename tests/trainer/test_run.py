@@ -6,12 +6,14 @@ import pytest
 from typer.testing import CliRunner
 
 from preflab.cli import app
-from trainer.labels import labels_schedule
-from trainer.run import METRIC_FIELDS, RunConfig, run
+from app.contract.budget import labels_schedule
+from app.contract.settings import LearningSettings as RunConfig
+from trainer.run import METRIC_FIELDS, run
 
 TINY = [
-    "--labels", "16", "--steps", "2048", "--rounds", "2", "--n-envs", "2", "--ppo-n-steps", "256", "--value-warmup", "512",
-    "--reward-epochs", "5", "--bc-updates", "50", "--eval-episodes", "2", "--segments-per-round", "12",
+    "--labels", "16", "--steps", "2048", "--rounds", "2", "--set", "n_envs=2", "--set", "ppo_n_steps=256",
+    "--set", "value_warmup_timesteps=512", "--set", "reward_epochs=5", "--set", "bc_updates=50",
+    "--set", "eval_episodes=2", "--set", "segments_per_round=12", "--set", "n_demo_segments=5",
 ]
 
 
@@ -111,17 +113,17 @@ def test_a_run_asks_for_the_first_rounds_share_of_labels_up_front(demos_file, tm
     assert [r["labels"] for r in _rows(out / "metrics.csv")] == ["0", "12", "16"]
     # A share that leaves a later round without a label is refused before anything runs.
     with pytest.raises(ValueError, match="later rounds"):
-        RunConfig(labels=10, rounds=10, first_round_labels=0.25).check()
+        RunConfig(labels=10, rounds=10, first_round_labels=0.25)
     with pytest.raises(ValueError, match="first_round_labels"):
-        RunConfig(first_round_labels=1.0).check()
-    # `preflab run --first-round-labels` saves the share; one that starves later rounds
-    # is refused with exit 2 and writes nothing.
-    told = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "cli"), "--method", "bc_only", "--bc-updates", "5",
-                                    "--eval-episodes", "1", "--first-round-labels", "0.3"])  # fmt: skip
+        RunConfig(first_round_labels=1.0)
+    # `preflab run --set first_round_labels=…` saves the share; one that starves later
+    # rounds is refused with exit 2 and writes nothing.
+    told = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "cli"), "--method", "bc_only", "--set", "bc_updates=5",
+                                    "--set", "eval_episodes=1", "--set", "first_round_labels=0.3"])  # fmt: skip
     assert told.exit_code == 0, told.output
     assert json.loads((tmp_path / "cli" / "config.json").read_text())["first_round_labels"] == 0.3
     starved = CliRunner().invoke(app, ["run", "--out", str(tmp_path / "starved"), "--labels", "10",
-                                       "--first-round-labels", "0.3"])  # fmt: skip
+                                       "--set", "first_round_labels=0.3"])  # fmt: skip
     flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", starved.output).split())  # typer's error box, flattened
     assert starved.exit_code == 2 and "for the 9 later rounds" in flat and not (tmp_path / "starved").exists()
 
@@ -309,16 +311,16 @@ def test_a_longer_training_horizon_reaches_ppo_and_the_segments_to_label(demos_f
     assert bundle.vecnorm.venv.envs[0].spec.max_episode_steps == 1000
     bundle.close()
     with pytest.raises(ValueError, match="training_horizon"):
-        RunConfig(training_horizon=-1).check()
+        RunConfig(training_horizon=-1)
 
 
 def test_impossible_ppo_settings_are_refused_before_anything_runs():
     with pytest.raises(ValueError, match="ppo_n_epochs"):
-        RunConfig(ppo_n_epochs=0).check()
+        RunConfig(ppo_n_epochs=0)
     with pytest.raises(ValueError, match="ppo_batch_size"):
-        RunConfig(ppo_batch_size=1).check()
+        RunConfig(ppo_batch_size=1)
     with pytest.raises(ValueError, match="reward_disagreement"):
-        RunConfig(reward_disagreement=-0.5).check()
+        RunConfig(reward_disagreement=-0.5)
 
 
 def test_the_true_reward_baseline_keeps_the_bc_term_only_when_asked(demos_file, tmp_path):

@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import AdminUser, Caller, CurrentLabeller, ReadSessionDep, SessionDep
 from app.api.schemas import ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
+from app.contract.settings import experiment_problem
 from app.errors import unprocessable
 from app.models import Experiment
 
@@ -23,14 +24,12 @@ def get_experiment(session: Session, experiment_id: int, labeller: Caller | None
     return experiment
 
 
-def check_config(config: dict) -> None:
-    """422 naming every unknown or out-of-range trainer setting (the worker's own check),
-    so a bad config is refused when it is sent, not when a worker first starts on it."""
-    from trainer.worker import WorkerConfig
-
-    if problem := WorkerConfig.problem(config):
+def check_config(env_id: str, config: dict) -> None:
+    """422 naming every unknown or out-of-range learning setting (the settings model the
+    worker runs from), so a bad config is refused when it is sent, not when a worker
+    first starts on it."""
+    if problem := experiment_problem(env_id, config):
         raise unprocessable(("body", "config"), problem)
-
 
 
 @router.get("")
@@ -48,7 +47,7 @@ def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: Sessio
     """Create an experiment (name must be new)."""
     if session.scalar(select(func.count()).where(Experiment.name == body.name)):
         raise HTTPException(status.HTTP_409_CONFLICT, f"An experiment named {body.name!r} exists; pick another name.")
-    check_config(body.config)
+    check_config(body.env_id, body.config)
     experiment = Experiment(name=body.name, env_id=body.env_id, description=body.description, config=body.config)
     session.add(experiment)
     session.flush()
@@ -69,7 +68,7 @@ def update_experiment(experiment_id: int, body: ExperimentUpdate, _admin: AdminU
     """Change description, status (active/paused/done) or config (replaced whole)."""
     experiment = get_experiment(session, experiment_id)
     if body.config is not None:
-        check_config(body.config)
+        check_config(experiment.env_id, body.config)
     for field in body.model_fields_set:
         value = getattr(body, field)
         if value is None:
