@@ -88,6 +88,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "training_horizon": 0,
     "first_round_min_labels": 0,
     "bc_batch_size": 10_000,
+    "segment_seconds": 1.5,
 }
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).
@@ -141,9 +142,11 @@ def make_round_segments(
     round_index: int,
     checkpoint: str | None = None,
     skip_fallen: bool = False,
+    seconds: float | None = None,
 ) -> list[Segment]:
     """Roll the bundle's current policy (sampled actions) and cut 1.5 s segments
     (``skip_fallen``: none that starts after a fall; ``trainer.rollout.collect_segments``)."""
+    from trainer.envs import segment_steps
     from trainer.rollout import collect_segments
 
     return collect_segments(
@@ -153,6 +156,7 @@ def make_round_segments(
         seed=seed,
         obs_normalizer=bundle.vecnorm,
         deterministic=False,
+        seg_len=segment_steps(env_id, seconds) if seconds is not None else None,
         horizon=bundle.config.horizon,
         meta={"round": round_index, "checkpoint": checkpoint},
         skip_fallen=skip_fallen,
@@ -528,6 +532,7 @@ class Run:
             round_index=r,
             checkpoint=f"round_{r - 1:03d}",
             skip_fallen=cfg.skip_fallen_windows,
+            seconds=cfg.segment_seconds,
         )
         answers = self.labels.collect(r, round_segs, n_pairs, reward_model, rng)
         choices = [a.choice for a in answers]
@@ -597,6 +602,7 @@ class Run:
         if cfg.ppo_lr_anneal:
             anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
         bc_term = cfg.method == "bc_pref" or (cfg.method == "true_reward" and cfg.true_reward_bc_term)
+        self.log(f"round {r}: PPO for {cfg.round_steps()} steps")
         bundle = ppo_round(
             bundle,
             reward_model if uses_prefs else None,

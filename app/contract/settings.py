@@ -18,9 +18,9 @@ import math
 import tomllib
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 PRESETS_FILE = Path(__file__).with_name("presets.toml")
 PRODUCT = "product"
@@ -32,6 +32,8 @@ LEARNED = "learned"
 
 METHODS = ("bc_pref", "pref_only", "bc_only", "true_reward")
 Method = Literal["bc_pref", "pref_only", "bc_only", "true_reward"]
+Flag = Annotated[bool, Strict()]
+"""A switch: true or false only (not "yes", 1 or "on")."""
 
 # Settings that only an in-process run (``preflab run``, the grid) uses; an experiment
 # gets its labels from people or a teacher over REST and its env from its own column.
@@ -92,7 +94,7 @@ class LearningSettings(BaseModel):
     demo_segment_len: int = setting(60, "Steps per demo window.", "bc", ge=2)
     bc_updates: int = setting(1000, "BC gradient steps.", "bc", ge=1)
     bc_batch_size: int = setting(10_000, "BC minibatch size (transitions).", "bc", ge=1)
-    bc_std_scaled: bool = setting(
+    bc_std_scaled: Flag = setting(
         False, "After BC the policy samples with std 0.37 × each action's half range (false: 0.37).", "bc"
     )
     norm_random_steps: int = setting(
@@ -100,6 +102,7 @@ class LearningSettings(BaseModel):
     )
 
     # ---------------------------------------------------------------- clips and queries
+    segment_seconds: float = setting(1.5, "Length of a segment to label (a clip), in seconds.", "clips", gt=0.0, le=60.0)
     segments_per_round: int = setting(
         0, "Segments rolled out per round (0: enough for candidates_factor × the round's pairs, at least 20).", "clips", ge=0
     )
@@ -107,7 +110,7 @@ class LearningSettings(BaseModel):
         "disagreement", "Pairs to label: where the reward ensemble disagrees most, or uniform.", "clips"
     )
     candidates_factor: int = setting(10, "Candidate pairs scored per pair asked.", "clips", ge=1)
-    skip_fallen_windows: bool = setting(False, "No clip starts after the policy has fallen.", "clips")
+    skip_fallen_windows: Flag = setting(False, "No clip starts after the policy has fallen.", "clips")
     training_horizon: int = setting(0, "Steps per training episode (0: 400).", "clips", ge=0)
     demo_prefs: int = setting(0, "Automatic 'demo beats policy' pairs per round (not labels).", "clips", ge=0)
 
@@ -123,7 +126,7 @@ class LearningSettings(BaseModel):
     n_envs: int = setting(8, "Envs stepped together in PPO.", "ppo", ge=1)
     ppo_n_steps: int = setting(0, "Steps per env per PPO update (0: 2048 / n_envs).", "ppo", ge=0)
     ppo_lr: float = setting(3e-4, "PPO learning rate.", "ppo", gt=0.0)
-    ppo_lr_anneal: bool = setting(False, "PPO's learning rate falls linearly to 0 over the run's steps.", "ppo")
+    ppo_lr_anneal: Flag = setting(False, "PPO's learning rate falls linearly to 0 over the run's steps.", "ppo")
     ppo_target_kl: float = setting(
         0.0, "Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit).", "ppo", ge=0.0
     )
@@ -144,8 +147,8 @@ class LearningSettings(BaseModel):
         "normalised units (null or 'learned': the learned reward as it is).",
         "ppo",
     )
-    true_reward_bc_term: bool = setting(False, "true_reward only: keep the BC term during PPO.", "ppo")
-    rollback: bool = setting(
+    true_reward_bc_term: Flag = setting(False, "true_reward only: keep the BC term during PPO.", "ppo")
+    rollback: Flag = setting(
         False, "Continue from the previous policy when the learned reward scores the new one clearly worse.", "ppo"
     )
 
@@ -302,3 +305,54 @@ def experiment_problem(env_id: str, config: dict[str, Any]) -> str | None:
     except SettingsError as exc:
         return str(exc)
     return None
+
+
+GROUPS = {
+    "run": "What runs",
+    "budget": "Budgets",
+    "bc": "Demos and behavioural cloning",
+    "clips": "Clips and queries",
+    "reward": "Reward model",
+    "ppo": "PPO fine-tuning",
+    "evaluation": "Evaluation",
+    "labelling": "Labelling (experiments; a run resumes with these changed)",
+}
+
+
+def reference_markdown() -> str:
+    """``docs/configuration.md``: every setting with its type, default, presets and meaning."""
+    envs = sorted(k for k in presets() if k != PRODUCT)
+    lines = [
+        "# Configuration",
+        "",
+        "<!-- Generated from app/contract/settings.py and presets.toml by `preflab config docs`; do not edit. -->",
+        "",
+        "Every learning setting of preflab, in one model (`app.contract.settings.LearningSettings`).",
+        "An experiment's `config` (`preflab experiment create --set KEY=VALUE`, the REST API) and",
+        "`preflab run --set KEY=VALUE` set any of them; the rest come from the presets",
+        "(`app/contract/presets.toml`): the model's default, then `product`, then the env's own.",
+        "`preflab config show --env ENV` (or `--experiment NAME`) prints what a run resolves to, and",
+        "every run saves it as `config.json`.",
+        "",
+    ]
+    fields = LearningSettings.model_fields
+    for group, title in GROUPS.items():
+        lines += [f"## {title}", "", "| setting | type | default | product | " + " | ".join(envs) + " | meaning |"]
+        lines.append("|---" * (5 + len(envs)) + "|")
+        for name, f in fields.items():
+            if (f.json_schema_extra or {}).get("group") != group:
+                continue
+            kind = str(f.annotation).replace("typing.", "").replace("<class '", "").replace("'>", "")
+            cells = [f"`{name}`", kind.replace("|", "or"), _show(f.default)]
+            cells.append(_show(presets()[PRODUCT][name]) if name in presets()[PRODUCT] else "")
+            cells += [_show(presets()[env][name]) if name in presets()[env] else "" for env in envs]
+            cells.append(str(f.description).replace("|", "\\|"))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _show(value: Any) -> str:
+    import json
+
+    return f"`{json.dumps(value)}`"

@@ -156,8 +156,10 @@ def up(
             for name, proc in list(procs.items()):
                 code = proc.poll()
                 if code is not None:
-                    if name == "teacher" and code == 0:
+                    if name in ("teacher", "worker") and code == 0:
                         procs.pop(name)
+                        if name == "worker":
+                            typer.echo("Training finished (preflab status says which policy it ships); the server keeps running.")
                         continue
                     typer.secho(f"The {name} exited with code {code}; stopping.", fg="red", err=True)
                     stop["now"] = True

@@ -53,12 +53,14 @@ def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
     c, h, url, _ = admin
     exp = new_experiment(c, h)
     for config, says in (
-        ({"strategy": "uniform"}, "unknown experiment setting"),
-        ({"bc_floor": 2}, "bc_floor must be at most 1"),
-        ({"n_envs": 0}, "n_envs must be at least 1"),
-        ({"ppo_lr": "fast"}, "ppo_lr must be a number"),
-        ({"skip_fallen_windows": "yes"}, "must be true or false"),
-        ({"min_backlog": 100}, "above max_backlog"),
+        ({"strategy": "uniform"}, "unknown setting(s) strategy"),
+        ({"labels_per_round": 30}, "replaced by labels, the run's budget"),
+        ({"bc_floor": 2}, "bc_floor: Input should be less than or equal to 1"),
+        ({"n_envs": 0}, "n_envs: Input should be greater than or equal to 1"),
+        ({"ppo_lr": "fast"}, "ppo_lr: Input should be a valid number"),
+        ({"skip_fallen_windows": "yes"}, "skip_fallen_windows: Input should be a valid boolean"),
+        ({"labels": 5}, "fewer than one per round"),
+        ({"env_id": "Humanoid-v5"}, "cannot be set on an experiment"),
     ):
         r = c.post("/api/v1/experiments", json={"name": "odd", "env_id": "Hopper-v5", "config": config}, headers=h)
         assert r.status_code == 422 and says in r.json()["detail"][0]["msg"], r.text
@@ -68,8 +70,8 @@ def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
     got = c.get(f"/api/v1/experiments/{exp}", headers=h).json()
     assert got["config"] == {"segment_seconds": 1.5} and got["description"] == "Hop forward."
     assert [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]] == ["hop"]
-    ok = c.patch(f"/api/v1/experiments/{exp}", json={"config": {"bc_floor": 0.5, "ppo_target_kl": None}}, headers=h)
-    assert ok.status_code == 200 and ok.json()["config"] == {"bc_floor": 0.5, "ppo_target_kl": None}
+    ok = c.patch(f"/api/v1/experiments/{exp}", json={"config": {"bc_floor": 0.5, "fallen_learned_reward": "learned"}}, headers=h)
+    assert ok.status_code == 200 and ok.json()["config"] == {"bc_floor": 0.5, "fallen_learned_reward": "learned"}
 
 
 def test_labeller_tokens_are_shown_once_rotate_and_revoke(admin):

@@ -70,11 +70,11 @@ def test_labeller_add_list_rotate_deactivate(cli_env):
 
 def test_experiment_create_with_config_and_list(cli_env):
     r = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5", "--description", "Hop forward.",
-                "--config", '{"fps": 30}', "--set", "segment_seconds=1.5", "--set", "query_strategy=uniform")
+                "--config", '{"clip_fps": 30}', "--set", "segment_seconds=1.5", "--set", "query_strategy=uniform")
     assert r.exit_code == 0, r.output
     with opened(cli_env) as db, db.read_session() as s:
         exp = s.scalar(select(Experiment))
-        assert exp.config == {"fps": 30, "segment_seconds": 1.5, "query_strategy": "uniform"}
+        assert exp.config == {"clip_fps": 30, "segment_seconds": 1.5, "query_strategy": "uniform"}
         assert exp.description == "Hop forward."
     assert "hop" in preflab("experiment", "list").output
     bad = preflab("experiment", "create", "--name", "x", "--env", "Hopper-v5", "--config", "{fps: 30}")
@@ -82,8 +82,8 @@ def test_experiment_create_with_config_and_list(cli_env):
     dup = preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5")
     assert dup.exit_code == 1 and "exists" in dup.output
     # A setting the worker would refuse is refused now, and no experiment is made of it.
-    for setting, says in (("strategy=uniform", "unknown experiment setting"), ("bc_floor=2", "bc_floor must be at most 1"),
-                          ("ppo_lr=fast", "ppo_lr must be a number")):
+    for setting, says in (("strategy=uniform", "unknown setting(s) strategy"), ("bc_floor=2", "bc_floor: Input should be less than or equal to 1"),
+                          ("ppo_lr=fast", "ppo_lr: Input should be a valid number")):
         bad = preflab("experiment", "create", "--name", "odd", "--env", "Hopper-v5", "--set", setting)
         assert bad.exit_code == 1 and says in bad.output, bad.output
     with opened(cli_env) as db, db.read_session() as s:

@@ -50,10 +50,10 @@ def test_up_serves_real_clips_and_a_teacher_labels_them(tmp_path, tiny_demos):
                 labels = len([line for line in resp.text.splitlines() if line.strip()]) if resp.status_code == 200 else 0
             except httpx.HTTPError:
                 pass
-            if labels >= TINY["labels_per_round"]:
+            if labels >= TINY["labels"] // TINY["rounds"]:
                 break
             time.sleep(1)
-        assert labels >= TINY["labels_per_round"], log.read_text()[-3000:]
+        assert labels >= TINY["labels"] // TINY["rounds"], log.read_text()[-3000:]
         # The person's link signs in and the clip the page would play is a real MP4.
         with httpx.Client(base_url=base, follow_redirects=True) as browser:
             page = browser.get(f"/t/{tokens['labeller']}")

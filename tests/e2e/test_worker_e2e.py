@@ -26,26 +26,26 @@ from tests.conftest import make_admin, server_env, start_server
 pytestmark = pytest.mark.slow
 
 TINY = {
+    "labels": 8,  # 4 a round
+    "rounds": 2,
+    "steps": 1024,
+    "first_round_min_labels": 0,  # round 1 too asks for 4, not Hopper's 25
     "segments_per_round": 5,
-    "pairs_per_round": 6,
-    "labels_per_round": 4,
-    "first_round_labels": 0,  # round 0 too waits for 4, not Hopper's 25 (tests/trainer/test_worker_wait.py)
+    "segment_seconds": 0.4,
     "min_labels": 2,
     "max_backlog": 12,
-    "min_backlog": 3,
-    "segment_seconds": 0.4,
-    "ppo_steps_per_round": 512,
     "n_envs": 1,
+    "ppo_n_steps": 256,
     "value_warmup_timesteps": 256,
     "value_rewarmup_timesteps": 0,
     "bc_updates": 20,
-    "bc_decay_timesteps": 512,
+    "bc_batch_size": 2000,
     "eval_episodes": 1,
     "reward_epochs": 5,
-    "val_every": 2,  # with a handful of labels, still some held out for validation
+    "val_fraction": 0.5,  # with a handful of labels, still some held out for validation
     "poll_seconds": 0.5,
-    "width": 160,
-    "height": 120,
+    "clip_width": 160,
+    "clip_height": 120,
 }
 
 
@@ -135,10 +135,8 @@ def _assert_no_duplicates(db: Database, exp_id: int) -> None:
 def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_demos):
     data_dir = tmp_path / "data"
     server = start_server(db_url, data_dir, tmp_path / "uvicorn.log")
-    # PPO in two chunks, refitting between them if a label landed meanwhile.
     exp_id, admin, teacher_token = _setup(
-        db_url, data_dir, tiny_demos, max_rounds=2, ppo_steps_per_round=1024, ppo_chunk_steps=512, refit_min_labels=1,
-        fallen_learned_reward=-2.5,  # not Hopper's product value (−3): the experiment's own wins
+        db_url, data_dir, tiny_demos, fallen_learned_reward=-2.5,  # not Hopper's preset (−3): the experiment's own wins
     )
     log = tmp_path / "worker.log"
     worker = _start_worker(db_url, data_dir, log)
@@ -149,7 +147,7 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         assert worker.returncode == 0, log.read_text()[-3000:]
         c = _counts(db, exp_id)
         assert c["rounds_done"] >= 2, c
-        assert c["clips"] >= 3 * TINY["segments_per_round"], c  # rounds 0, 1, 2 each published clips
+        assert c["clips"] == 2 * TINY["segments_per_round"], c  # policies 0 and 1 labelled, in rounds 1 and 2
         with db.read_session() as s:
             names = {m.name for m in s.scalars(select(Metric).where(Metric.experiment_id == exp_id))}
             rounds_with_return = s.scalars(
@@ -163,13 +161,14 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         assert sorted(rounds_with_return) == [0, 1, 2]
         assert ws.worker_id is None and ws.phase.startswith("finished")
         # The experiment's reward after a fall is saved with every round's policy (PPO uses it).
-        policies = sorted((data_dir / "experiments" / str(exp_id) / "policies").glob("round_*"))
+        policies = sorted((data_dir / "experiments" / str(exp_id) / "checkpoints").glob("round_*"))
         assert len(policies) == 3
         assert all(json.loads((p / "ppo_config.json").read_text())["fallen_reward"] == -2.5 for p in policies)
         stop.set()
         thread.join(10)
         acknowledged = {label["id"] for label in client.submitted}
-        assert len(acknowledged) >= 2 * TINY["labels_per_round"]
+        # The label budget holds: the worker asked for 8 usable labels in all, no more.
+        assert len(acknowledged) == TINY["labels"]
         assert acknowledged <= set(_export_ids(server.url, admin, exp_id))
         _assert_no_duplicates(db, exp_id)
     finally:
@@ -183,7 +182,7 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
 def test_worker_killed_mid_round_resumes_without_loss_or_duplicates(sqlite_url, tmp_path, tiny_demos):
     data_dir = tmp_path / "data"
     server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
-    exp_id, admin, teacher_token = _setup(sqlite_url, data_dir, tiny_demos, max_rounds=2, ppo_steps_per_round=2048)
+    exp_id, admin, teacher_token = _setup(sqlite_url, data_dir, tiny_demos, steps=4096)
     log = tmp_path / "worker.log"
     client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
     db = Database(Settings(), url=sqlite_url)
@@ -191,10 +190,11 @@ def test_worker_killed_mid_round_resumes_without_loss_or_duplicates(sqlite_url, 
     try:
         worker = _start_worker(sqlite_url, data_dir, log)
 
-        def in_ppo() -> bool:
-            return state_path.exists() and json.loads(state_path.read_text()).get("stage") == "ppo"
+        def in_round_1() -> bool:  # its labels are in: fitting, or in PPO
+            done = state_path.exists() and json.loads(state_path.read_text()).get("completed_round") == 0
+            return done and _counts(db, exp_id)["labels"] >= TINY["labels"] // 2
 
-        _wait(in_ppo, 300, "the worker to reach PPO", worker, log)
+        _wait(in_round_1, 300, "round 1's labels", worker, log)
         time.sleep(1.0)
         worker.send_signal(signal.SIGKILL)
         worker.wait(10)
@@ -241,14 +241,14 @@ def test_a_lone_labeller_who_skips_keeps_getting_new_pairs(sqlite_url, tmp_path,
     with one labeller who skips everything, the worker tops the queue up with new pairs."""
     data_dir = tmp_path / "data"
     server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
-    exp_id, _, token = _setup(sqlite_url, data_dir, tiny_demos, max_rounds=1, segments_per_round=6)
+    exp_id, _, token = _setup(sqlite_url, data_dir, tiny_demos, rounds=1, labels=12, segments_per_round=6)
     log = tmp_path / "worker.log"
     worker = _start_worker(sqlite_url, data_dir, log)
     seen: set[int] = set()
     try:
         with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as c:
             deadline = time.monotonic() + 120
-            # 6 clips make 15 possible pairs; the first batch is pairs_per_round = 6.
+            # 6 clips make 15 possible pairs; the round asks for 12 labels at first.
             while time.monotonic() < deadline and len(seen) < 10:
                 a = c.get(f"/api/v1/experiments/{exp_id}/next").json()["assignment"]
                 if a is None:

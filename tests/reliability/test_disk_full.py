@@ -99,7 +99,7 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
 
     data_dir = tmp_path / "data"
     server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
-    exp_id, admin, token = _setup(sqlite_url, data_dir, tiny_demos, max_rounds=1)
+    exp_id, admin, token = _setup(sqlite_url, data_dir, tiny_demos, rounds=2)
     db = Database(Settings(data_dir=data_dir), url=sqlite_url)
     stop, acked = threading.Event(), []
     labeller = _labeller_thread(server.url, exp_id, token, stop, acked)
@@ -118,13 +118,13 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
         return ExperimentWorker(db, exp_id, data_dir=data_dir, heartbeat_seconds=1.0)
 
     try:
-        # 1. Full while writing the round's reward model, in `preflab worker` itself (a
+        # 1. Full while writing round 1's policy after PPO, in `preflab worker` itself (a
         #    subprocess whose disk fills up the same way).
         code = (
             f"import sys; sys.path.insert(0, {str(HERE)!r})\n"
             "from pathlib import Path\nfrom fulldisk import FullDisk\n"
             f"disk = FullDisk(Path({str(data_dir)!r}))\n"
-            "disk.fill_when(lambda p: '/reward/.round_000.tmp' in str(p))\n"
+            "disk.fill_when(lambda p: '/checkpoints/round_001/.policy.zip' in str(p))\n"
             "from preflab.cli import app\n"
             "app(['worker', '--experiment', 'hop'])\n"
         )
@@ -134,35 +134,34 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
         assert result.returncode == 1, out[-3000:]
         assert "disk is full" in out and "Free space" in out and "start the worker again" in out, out[-3000:]
         assert "Traceback" not in out, out[-3000:]
-        assert str(data_dir) in out and "fitting the reward model" in out  # where, and in which step
-        assert state()["stage"] == "fit" and state()["round"] == 0
-        assert not (root / "reward" / "round_000").exists()
-        load_bundle(root / "policies" / "round_000", "Hopper-v5", seed=0).close()  # the last checkpoint
+        assert str(data_dir) in out and "round 1: PPO" in out  # where, and in which step
+        assert state()["completed_round"] == 0
+        assert not (root / "checkpoints" / "round_001" / "policy.zip").exists()
+        load_bundle(root / "checkpoints" / "round_000", "Hopper-v5", seed=0).close()  # the last checkpoint
         text, holder = phase()
         assert "disk full" in text and "restart the worker" in text and holder is None, text
 
-        # 2. Space back; full again while writing the next policy (after PPO).
-        disk.fill_when(lambda p: "/policies/.round_001.tmp" in str(p))
+        # 2. Space back; full again while writing the round's reward model (after the policy).
+        disk.fill_when(lambda p: "/checkpoints/round_001/reward_model/." in str(p))
         with pytest.raises(DiskFullError, match="disk is full"):
             worker().run()
         assert any("disk is full" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
-        assert state()["stage"] == "ppo"
-        assert RewardModel.load(root / "reward" / "round_000").n_fits >= 1  # written whole last time
-        assert not (root / "policies" / "round_001").exists()
-        load_bundle(root / "policies" / "round_000", "Hopper-v5", seed=0).close()
+        assert state()["completed_round"] == 0
+        load_bundle(root / "checkpoints" / "round_000", "Hopper-v5", seed=0).close()
         assert "disk full" in phase()[0]
 
-        # 3. Space back; full while writing state.json after the policy was saved.
+        # 3. Space back; full while writing state.json after the round's files were saved.
         disk.fill_when(lambda p: p.name.startswith(".state.json"))
         with pytest.raises(DiskFullError, match="state.json"):
             worker().run()
-        assert state()["stage"] == "ppo" and state()["round"] == 0  # the old state, whole
-        load_bundle(root / "policies" / "round_001", "Hopper-v5", seed=0).close()
+        assert state()["completed_round"] == 0  # the old state, whole
+        load_bundle(root / "checkpoints" / "round_001", "Hopper-v5", seed=0).close()
+        RewardModel.load(root / "checkpoints" / "round_001" / "reward_model")
 
-        # 4. Space back for good: the worker finishes the round and publishes the next.
+        # 4. Space back for good: the worker redoes the round and finishes the run.
         disk.free()
         worker().run()
-        assert state()["round"] == 1 and state()["stage"] == "wait"
+        assert state()["completed_round"] == 2
         assert phase()[0].startswith("finished"), phase()
         assert _no_temporaries(root) == []
         assert len(disk.failed) >= 2
@@ -181,7 +180,7 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
             )
             done = s.scalars(select(Round.index).where(Round.experiment_id == exp_id, Round.status == "done")).all()
         assert per_round == {0: TINY["segments_per_round"], 1: TINY["segments_per_round"]}, per_round
-        assert list(done) == [0]
+        assert list(done) == [0, 1]
     finally:
         stop.set()
         disk.free()

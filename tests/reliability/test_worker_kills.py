@@ -47,7 +47,7 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
     data_dir = tmp_path / "data"
     server = start_server(sqlite_url, data_dir, tmp_path / "uvicorn.log")
     exp_id, admin, teacher_token = _setup(
-        sqlite_url, data_dir, tiny_demos, max_rounds=ROUNDS, ppo_steps_per_round=1024, ppo_chunk_steps=512, refit_min_labels=1
+        sqlite_url, data_dir, tiny_demos, rounds=ROUNDS, labels=4 * ROUNDS, steps=1024 * ROUNDS
     )
     log = tmp_path / "worker.log"
     client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
@@ -67,7 +67,7 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
             state = data_dir / "experiments" / str(exp_id) / "state.json"
             if state.exists():
                 st = json.loads(state.read_text())
-                stages_killed_in.append(f"{st['stage']}@{st['round']}")
+                stages_killed_in.append(f"after round {st['completed_round']}")
             else:
                 stages_killed_in.append("start")
             worker.send_signal(signal.SIGKILL)
@@ -81,7 +81,7 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
                     row.lease_until = row.heartbeat_at
         assert kills == KILLS, f"the run finished after {kills} kills; make it longer"
         state = json.loads((data_dir / "experiments" / str(exp_id) / "state.json").read_text())
-        final = int(state["round"]) + 1
+        final = int(state["completed_round"]) + 1
         worker = _start_worker(sqlite_url, data_dir, log, "--max-rounds", str(final))
         worker.wait(timeout=600)
         assert worker.returncode == 0, log.read_text()[-3000:]
@@ -99,10 +99,10 @@ def test_worker_survives_twenty_random_sigkills(sqlite_url, tmp_path, tiny_demos
                 .where(Round.experiment_id == exp_id)
                 .group_by(Round.index)
             ).all()
-        assert sorted(i for i, _ in per_round) == list(range(final + 1))
+        assert sorted(i for i, _ in per_round) == list(range(final))  # policies 0..final-1 were labelled
         assert all(n == TINY["segments_per_round"] for _, n in per_round), per_round
         print(f"killed {kills} times, in stages: {stages_killed_in}")
-        assert len(set(stages_killed_in)) >= 3, f"the kills hit too few distinct stages: {stages_killed_in}"
+        assert len(set(stages_killed_in)) >= 3, f"the kills hit too few distinct rounds: {stages_killed_in}"
     finally:
         stop.set()
         if worker is not None and worker.poll() is None:

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from preflab.cli import app
 from trainer.bench import Cell, GridSpec, _missing_lines, cell_dir, load_spec
-from trainer.defaults import first_round_share_setting
-from trainer.labels import labels_schedule
+from app.contract.budget import labels_schedule
+from app.contract.settings import resolve
 from trainer.run import normalized_return
 
 TINY = [
@@ -431,13 +431,14 @@ def test_the_label_sweep_runs_the_methods_asked_for(tmp_path):
     ("labels", "first", "later"), [(100, 25, [9, 9, 9, 8, 8, 8, 8, 8, 8]), (200, 25, [20] * 4 + [19] * 5), (500, 50, [50] * 9)]
 )
 def test_the_min25_method_asks_round_1_for_what_preflab_run_does(labels, first, later):
-    """`…+anneal+min25` works its first-round share out per label budget, as `preflab run`
-    does on Hopper: 25 labels in round 1 where an even split gives fewer."""
+    """`…+anneal+min25` works its first-round share out per label budget, as the Hopper
+    preset does: 25 labels in round 1 where an even split gives fewer."""
     spec = GridSpec()
     cell = Cell("Hopper-v5", "bc_pref+lowlr+alive+fall+anneal+min25", "few", "oracle", labels, 0)
     config = spec.run_config(cell)
     assert labels_schedule(labels, config.rounds, config.first_round_labels) == [first, *later]
-    assert config.first_round_labels == first_round_share_setting("Hopper-v5", None, labels, config.rounds)
+    product = resolve("Hopper-v5", {"labels": labels})
+    assert config.round_labels() == product.round_labels()
     assert config.ppo_lr_anneal and config.skip_fallen_windows and config.fallen_learned_reward == -3.0
 
 

@@ -38,7 +38,7 @@ from trainer.worker import ExperimentWorker
 
 CLIPS = 6  # 15 possible pairs a round
 MAX_BACKLOG = 10
-PAIRS_PER_ROUND = 12  # more than the room, so the bound decides how many go in
+PAIRS_ASKED = 12  # the pairs a round asks publish_pairs for: more than the room, so the bound decides
 LEASE_S = 60
 
 
@@ -62,16 +62,17 @@ def _segments(r: int, clips: int = CLIPS) -> list[Segment]:
 
 
 def publish_round(
-    worker: ExperimentWorker, r: int, *, clips: int = CLIPS, pairs: int = PAIRS_PER_ROUND
+    worker: ExperimentWorker, r: int, *, clips: int = CLIPS, pairs: int = PAIRS_ASKED
 ) -> tuple[int, list[int], list[Segment], int]:
-    """What the publish stage does after rendering: round row, clip rows, then pairs."""
+    """What the publish stage does after rendering: round row, clip rows, then ``pairs``
+    pairs ranked by no reward model (uniform), as ``ExperimentWorker.collect`` does."""
     segments = _segments(r, clips)
     seg_dir = worker.segments_dir(r)
     seg_dir.mkdir(parents=True, exist_ok=True)
     files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
     round_id = worker.round_row(r)
     clip_ids = worker.insert_clips(r, round_id, files, segments)
-    added = worker.publish_pairs(r, round_id, clip_ids, segments, pairs)
+    added = worker.publish_pairs(r, round_id, clip_ids, segments, pairs, model=None)
     return round_id, clip_ids, segments, added
 
 
@@ -84,8 +85,7 @@ def setup(migrated_url: str, tmp_path: Path) -> Iterator[Setup]:
         exp = Experiment(
             name="publish-order",
             env_id="Hopper-v5",
-            config={"labels_per_pair": 1, "max_backlog": MAX_BACKLOG, "pairs_per_round": PAIRS_PER_ROUND,
-                    "query_strategy": "uniform"},
+            config={"labels_per_pair": 1, "max_backlog": MAX_BACKLOG, "query_strategy": "uniform"},
         )
         s.add(exp)
         s.flush()

@@ -46,7 +46,7 @@ def trained(tmp_path_factory, tiny_demos) -> Trained:
     tmp = tmp_path_factory.mktemp("pick")
     url, data_dir = f"sqlite:///{tmp / 'preflab.db'}", tmp / "data"
     server = start_server(url, data_dir, tmp / "uvicorn.log")
-    exp_id, admin, teacher = _setup(url, data_dir, tiny_demos, max_rounds=ROUNDS, ppo_lr_anneal=True)
+    exp_id, admin, teacher = _setup(url, data_dir, tiny_demos, rounds=ROUNDS)
     _, stop, thread = _teacher_thread(server.url, exp_id, teacher, admin, data_dir)
     db = Database(Settings(data_dir=data_dir), url=url)
     try:
@@ -100,44 +100,26 @@ def clean_failure(result, code: int = 1) -> str:  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.slow
-def test_worker_picks_the_policy_its_newest_reward_model_prefers(trained):
-    from trainer.reward_model import RewardModel
-    from trainer.types import Segment
+def test_the_finished_worker_ships_the_runs_learned_reward_pick(trained):
+    """The worker's experiment directory is an ordinary run directory: the same pick as
+    ``preflab run`` makes (``selection.json``: every policy scored by the final reward
+    model over whole deterministic episodes), and ``best_policy.json`` says which one the
+    experiment ships, for ``preflab policy export`` and the dashboard."""
     from trainer.worker import ExperimentWorker
 
+    selection = json.loads((trained.root / "selection.json").read_text())
+    chosen = selection.get("ppo_reward_pick") or selection
     pick = json.loads((trained.root / "best_policy.json").read_text())
-    # Policies 0..ROUNDS all scored (the last one, never followed by a fit, by the newest model).
-    assert len(pick["scores"]) == ROUNDS + 1 and all(np.isfinite(pick["scores"]))
-    assert pick["reward_model_round"] == ROUNDS - 1
+    assert len(chosen["scores"]) == ROUNDS + 1 and all(np.isfinite(chosen["scores"]))
+    assert pick["round"] == chosen["round"] == int(np.argmax(chosen["scores"]))
+    assert pick["scores"] == chosen["scores"] and pick["reward_model_round"] == ROUNDS
     assert pick["method"] == "learned reward PPO trains on, over whole deterministic episodes"
-    assert pick["round"] == int(np.argmax(pick["scores"]))
-    # Each policy's score: that reward model's normalised reward over its 5 deterministic
-    # whole episodes (1,000 steps, Hopper's limit), and Hopper's fallen reward (−3) from
-    # the step the true env would have ended the episode on.
-    assert pick["episode_steps"] == 1000 and pick["episodes_per_policy"] == 5 and pick["fallen_reward"] == -3.0
-    model = RewardModel.load(trained.root / "reward" / f"round_{ROUNDS - 1:03d}")
-    for r, score in enumerate(pick["scores"]):
-        episodes = [Segment.load(p) for p in sorted((trained.root / "pick_episodes" / f"round_{r:03d}").glob("*.npz"))]
-        assert len(episodes) == 5 and all(e.n_steps == 1000 for e in episodes)
-        assert pick["falls_per_policy"][r] == sum("fell_at" in e.meta for e in episodes)
-        expected = []
-        for e in episodes:
-            rewards = model.step_rewards(e.obs, e.actions)
-            if "fell_at" in e.meta:
-                rewards[e.meta["fell_at"] :] = -3.0
-            expected.append(rewards.sum())
-        assert score == pytest.approx(float(np.mean(expected)), rel=1e-4)
-        # The pick before: the mean predicted return of the round's own clips, kept beside it.
-        segs = [Segment.load(p) for p in sorted((trained.root / "segments" / f"round_{r:03d}").glob("*.npz"))]
-        assert pick["segment_scores"][r] == pytest.approx(float(np.mean(model.predicted_returns(segs))), rel=1e-5)
-    # The dashboard and API see the same numbers.
-    assert metrics(trained, "learned_score") == pytest.approx({r: v for r, v in enumerate(pick["scores"])})
+    # Hopper's fallen reward makes the pick by PPO's reward differ from the raw one: made.
+    assert chosen is selection["ppo_reward_pick"] and chosen["episode_steps"] == 1000
     assert metrics(trained, "best_round") == {None: float(pick["round"])}
-
-    # Lost (a crash before it was written): a restarted worker writes it again, the same,
-    # rolling a policy's lost episodes again as they were.
+    # Lost (a crash before it was written): a restarted worker finds the run complete and
+    # writes it again, the same.
     (trained.root / "best_policy.json").unlink()
-    shutil.rmtree(trained.root / "pick_episodes" / "round_000")
     db = Database(Settings(data_dir=trained.data_dir), url=trained.url)
     try:
         ExperimentWorker(db, trained.exp_id, data_dir=trained.data_dir, heartbeat_seconds=1.0).run(max_seconds=60)
@@ -147,17 +129,17 @@ def test_worker_picks_the_policy_its_newest_reward_model_prefers(trained):
 
 
 @pytest.mark.slow
-def test_an_annealed_learning_rate_falls_over_the_experiments_rounds(trained):
-    """With ``ppo_lr_anneal`` and ``max_rounds``, each round's PPO updates at the rate
-    ``ppo_lr`` × (1 − steps so far ÷ (max_rounds × ppo_steps_per_round)): the optimiser
-    state saved with each policy shows the rate of its last update."""
+def test_an_annealed_learning_rate_falls_over_the_experiments_steps(trained):
+    """With ``ppo_lr_anneal`` each round's PPO updates at ``ppo_lr`` × (1 − steps so far ÷
+    the run's step budget): the optimiser state saved with each policy shows the rate of
+    its last update."""
     from tests.e2e.test_worker_e2e import TINY
     from trainer.ppo import load_bundle
 
-    total = ROUNDS * TINY["ppo_steps_per_round"]
+    total = TINY["steps"]
     rates = []
     for r in range(1, ROUNDS + 1):
-        bundle = load_bundle(trained.root / "policies" / f"round_{r:03d}", "Hopper-v5", seed=0)
+        bundle = load_bundle(trained.root / "checkpoints" / f"round_{r:03d}", "Hopper-v5", seed=0)
         rates.append(bundle.model.policy.optimizer.param_groups[0]["lr"])
         expected = 1e-4 * max(0.0, 1.0 - bundle.model.num_timesteps / total)
         bundle.close()
@@ -183,7 +165,7 @@ def test_export_the_best_policy_then_evaluate_it(trained, cli, tmp_path):
     result = cli("policy", "export", "--experiment", "hop", "--out", str(out))
     assert result.exit_code == 0, result.output
     assert f"exported round {best} of 'hop'" in result.output
-    source = trained.root / "policies" / f"round_{best:03d}"
+    source = trained.root / "checkpoints" / f"round_{best:03d}"
     assert sorted(p.name for p in out.iterdir()) == ["policy.json", "policy.zip", "ppo_config.json", "vecnormalize.pkl"]
     assert (out / "policy.zip").read_bytes() == (source / "policy.zip").read_bytes()
     info = json.loads((out / "policy.json").read_text())
@@ -263,18 +245,21 @@ def test_bad_input_says_what_to_do_and_writes_nothing(trained, cli, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_worker_fine_tunes_at_the_product_learning_rate(trained):
-    """SB3's 3e-4 lost the policy in the benchmark grid; the worker trains at 1e-4, every
-    round, as the grid's measured default (trainer.defaults)."""
-    from trainer.defaults import PRODUCT_PPO_LR
+def test_the_worker_runs_the_experiments_resolved_settings(trained):
+    """The worker runs the product preset (PPO at 1e-4, ``app/contract/presets.toml``) with
+    the experiment's own settings on top, saved whole as the run's config.json."""
+    from app.contract.settings import resolve
+    from tests.e2e.test_worker_e2e import TINY
     from trainer.ppo import load_bundle
 
-    assert PRODUCT_PPO_LR == 1e-4
+    saved = json.loads((trained.root / "config.json").read_text())
+    assert saved == resolve("Hopper-v5", {**TINY, "rounds": ROUNDS, "demos": saved["demos"]}).dump()
+    assert saved["ppo_lr"] == 1e-4 and saved["fallen_learned_reward"] == -3.0
     for r in range(ROUNDS + 1):
-        saved = json.loads((trained.root / "policies" / f"round_{r:03d}" / "ppo_config.json").read_text())
-        assert saved["learning_rate"] == PRODUCT_PPO_LR
-    bundle = load_bundle(trained.root / "policies" / f"round_{ROUNDS:03d}", "Hopper-v5", seed=0)
+        ppo = json.loads((trained.root / "checkpoints" / f"round_{r:03d}" / "ppo_config.json").read_text())
+        assert ppo["learning_rate"] == 1e-4
+    bundle = load_bundle(trained.root / "checkpoints" / f"round_{ROUNDS:03d}", "Hopper-v5", seed=0)
     try:
-        assert bundle.model.learning_rate == PRODUCT_PPO_LR
+        assert bundle.model.learning_rate == 1e-4
     finally:
         bundle.close()
