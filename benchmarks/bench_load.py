@@ -86,8 +86,11 @@ class LoadConfig:
     """Round 0, published before the load starts."""
     clips_per_round: int = 40
     pairs_per_round: int = 200
+    """Pairs each publish (a new round, a top-up) asks ``publish_pairs`` for; the backlog
+    bound decides how many go in. A load knob, not a worker setting (a real round asks
+    for the pairs its labels need)."""
     max_backlog: int = 400
-    """The worker's cap on open pairs (``WorkerConfig.max_backlog``)."""
+    """The worker's cap on open pairs (``LearningSettings.max_backlog``)."""
     round_every: float = 2.0
     topup_every: float = 0.25
 
@@ -119,7 +122,7 @@ def publish_round(worker: Any, r: int, n_clips: int, n_pairs: int, mp4: Path) ->
             os.link(mp4, video)
     round_id = worker.round_row(r)
     clip_ids = worker.insert_clips(r, round_id, files, segments)
-    added = worker.publish_pairs(r, round_id, clip_ids, segments, n_pairs)
+    added = worker.publish_pairs(r, round_id, clip_ids, segments, n_pairs, model=None)  # uniform
     return round_id, clip_ids, segments, added
 
 
@@ -151,7 +154,9 @@ def inserter_main(spec_path: Path) -> None:
     round_id = w.round_row(0)
     with w.db.read_session() as s:
         clip_ids = list(s.scalars(select(Clip.id).where(Clip.round_id == round_id).order_by(Clip.key)))
-    segments = w.round_segments(0)
+    from trainer.types import Segment
+
+    segments = [Segment.load(f) for f in sorted(w.segments_dir(0).glob("*.npz"))]  # clip-key order
     out: dict[str, Any] = {"rounds": 1, "clips": len(clip_ids), "pairs": 0, "round_s": [], "topup_s": [], "errors": []}
     (run_dir / "worker.ready").write_text("ready\n")
     next_round = time.monotonic() + cfg.round_every
@@ -167,7 +172,7 @@ def inserter_main(spec_path: Path) -> None:
                 out["clips"] += len(clip_ids)
                 next_round = time.monotonic() + cfg.round_every
             else:
-                added = w.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round)
+                added = w.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round, model=None)
                 out["topup_s"].append(time.perf_counter() - t0)
             out["pairs"] += added
             if time.monotonic() - last_beat > 1.0:
@@ -221,8 +226,7 @@ def seed(url: str, data_dir: Path, cfg: LoadConfig) -> tuple[int, list[tuple[int
     db = Database(Settings(data_dir=data_dir), url=url)
     with db.session() as s:
         exp = Experiment(name="load", env_id="Hopper-v5", description="Hop forward.",
-                         config={"labels_per_pair": 1, "max_backlog": cfg.max_backlog,
-                                 "pairs_per_round": cfg.pairs_per_round, "query_strategy": "uniform"})
+                         config={"labels_per_pair": 1, "max_backlog": cfg.max_backlog, "query_strategy": "uniform"})
         s.add(exp)
         s.flush()
         exp_id = exp.id

@@ -1,12 +1,15 @@
 """How fast does a label reach the reward model, and where does the worker's time go?
 
 Runs the real server and the real worker (separate processes) on a fresh SQLite database
-with the product's default round settings and the bundled Hopper demos, while an oracle
+with the product's default settings (``--set`` changes any) and the bundled Hopper demos, while an oracle
 teacher labels over HTTP as fast as pairs appear. After ``--rounds`` PPO rounds it prints,
 per round, the seconds from the label that completed the round to the refitted reward
 model (mean, p90 and max over every label the round used), and the share of worker wall time per stage.
 
-    .venv/bin/python benchmarks/bench_worker.py --rounds 2 [--set ppo_steps_per_round=50000]
+    .venv/bin/python benchmarks/bench_worker.py --rounds 2 [--set steps=100000 --set labels=100]
+
+``--rounds`` is the experiment's ``rounds`` setting: the run's label and step budgets
+(``labels``, ``steps``) are split over that many rounds.
 """
 
 from __future__ import annotations
@@ -46,14 +49,20 @@ def main() -> None:
     from preflab.commands._common import parse_key_values
     from trainer.teacher_client import TeacherClient
 
-    overrides = parse_key_values(args.set, "--set", example="--set clip_seconds=1.5")
+    from app.contract.settings import experiment_problem
+
+    overrides = parse_key_values(args.set, "--set", example="--set segment_seconds=1.5")
+    config = {**overrides, "rounds": args.rounds}
+    problem = experiment_problem("Hopper-v5", config)
+    if problem:  # before a server starts: the worker would refuse the experiment anyway
+        raise SystemExit(problem)
     tmp = Path(tempfile.mkdtemp(prefix="preflab-bench-worker-"))
     url = f"sqlite:///{tmp / 'preflab.db'}"
     data = tmp / "data"
     server_proc, server_url = start_server(url, data, tmp / "uvicorn.log")
     db = Database(Settings(), url=url)
     with db.session() as s:
-        exp = Experiment(name="hopper", env_id="Hopper-v5", description="hop", config=dict(max_rounds=args.rounds, **overrides))
+        exp = Experiment(name="hopper", env_id="Hopper-v5", description="hop", config=config)
         s.add(exp)
         s.flush()
         exp_id = exp.id

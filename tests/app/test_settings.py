@@ -1,0 +1,96 @@
+"""The one configuration (``app.contract.settings``): presets resolved in one place,
+validated with one model that the server imports without the trainer, documented from
+that model."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from app.contract.settings import LearningSettings, SettingsError, experiment_problem, resolve
+from preflab.cli import app
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_product_presets_apply_per_env_and_what_a_user_sets_wins():
+    hopper, humanoid, other = resolve("Hopper-v5"), resolve("Humanoid-v5"), resolve("Walker2d-v5")
+    for s in (hopper, humanoid, other):  # the product layer: every env
+        assert s.ppo_lr == 1e-4 and s.skip_fallen_windows and s.bc_std_scaled and s.n_demo_segments == 0
+    assert hopper.fallen_learned_reward == -3.0 and hopper.ppo_lr_anneal and humanoid.fallen_learned_reward is None
+    assert humanoid.ppo_target_kl == 0.03 and humanoid.bc_floor == 1.0 and hopper.ppo_target_kl == 0.0
+    # Round 1 on Hopper asks for 25 of 100 labels (an even split gives 10), none extra at 500.
+    assert resolve("Hopper-v5", {"labels": 100}).round_labels() == [25, 9, 9, 9, 8, 8, 8, 8, 8, 8]
+    assert hopper.round_labels() == [50] * 10 and other.round_labels() == [50] * 10
+    mine = resolve("Hopper-v5", {"ppo_lr": 3e-5, "fallen_learned_reward": "learned"})
+    assert mine.ppo_lr == 3e-5 and mine.fallen_learned_reward is None
+    # The baseline (the grid's) is the model's own defaults, no preset.
+    assert resolve("Hopper-v5", preset="baseline") == LearningSettings(env_id="Hopper-v5")
+
+
+@pytest.mark.parametrize(
+    ("config", "says"),
+    [
+        ({"labels_per_round": 30}, "replaced by labels"),
+        ({"ppo_lr": float("nan")}, "ppo_lr"),
+        ({"bc_floor": 1.5}, "bc_floor"),
+        ({"skip_fallen_windows": 1}, "skip_fallen_windows"),
+        ({"labels": 5, "rounds": 10}, "fewer than one per round"),
+        ({"labels": 10, "first_round_labels": 0.5}, "later rounds"),
+        ({"teacher": "oracle"}, "cannot be set on an experiment"),
+        ("not an object", "must be an object"),
+    ],
+)
+def test_an_experiment_config_the_worker_could_not_run_is_named(config, says):
+    problem = experiment_problem("Hopper-v5", config)
+    assert problem is not None and says in problem
+    if isinstance(config, dict) and "teacher" not in config:
+        with pytest.raises(SettingsError, match=says.split()[0]):
+            resolve("Hopper-v5", config)
+
+
+def test_the_server_side_imports_no_trainer_and_no_torch():
+    """``app/`` never imports ``trainer/``; validating settings loads neither torch nor numpy."""
+    offenders = []
+    for path in (ROOT / "app").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            offenders += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] == "trainer"]
+    assert offenders == []
+    code = (
+        "import sys; from app.contract.settings import experiment_problem; "
+        "assert experiment_problem('Hopper-v5', {'labels': 300}) is None; "
+        "print(sorted(m for m in ('torch', 'numpy', 'gymnasium', 'trainer') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_config_show_prints_what_a_run_resolves_to_and_refuses_bad_settings():
+    runner = CliRunner()
+    shown = runner.invoke(app, ["config", "show", "--env", "Humanoid-v5", "--set", "labels=250"])
+    assert shown.exit_code == 0, shown.output
+    assert json.loads(shown.output) == resolve("Humanoid-v5", {"labels": 250}).dump()
+    bad = runner.invoke(app, ["config", "show", "--env", "Hopper-v5", "--set", "n_envs=0"])
+    assert bad.exit_code == 2 and "n_envs" in bad.output
+    neither = runner.invoke(app, ["config", "show"])
+    assert neither.exit_code == 2 and "exactly one of" in neither.output
+
+
+def test_the_configuration_reference_is_generated_from_the_model(tmp_path):
+    runner = CliRunner()
+    assert runner.invoke(app, ["config", "docs", "--check"]).exit_code == 0, "run `preflab config docs`"
+    text = (ROOT / "docs" / "configuration.md").read_text()
+    for name, field in LearningSettings.model_fields.items():
+        assert f"`{name}`" in text and str(field.description).split("(")[0].strip()[:30] in text
+    stale = tmp_path / "configuration.md"
+    stale.write_text("old")
+    assert runner.invoke(app, ["config", "docs", "--check", "--out", str(stale)]).exit_code == 1
