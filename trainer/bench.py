@@ -48,7 +48,9 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from app.contract.budget import first_round_share_for
-from app.contract.settings import LearningSettings
+from pydantic import ValidationError
+
+from app.contract.settings import LearningSettings, describe
 from trainer.files import atomic_write_bytes
 from trainer.run import (
     EVAL_SEED,
@@ -366,6 +368,10 @@ class GridSpec:
         bad = [k for k in self.overrides if k not in names or k in _CELL_FIELDS]
         if bad:
             raise ValueError(f"cannot set {', '.join(bad)}: not a run setting, or one the grid sets per cell")
+        try:
+            LearningSettings(env_id=self.env_id, **self.overrides)
+        except ValidationError as exc:
+            raise ValueError(describe(exc)) from None
         for budget in (self.labels, *self.sweep):
             if budget < self.rounds:
                 raise ValueError(f"a budget of {budget} labels is fewer than one per round (--rounds {self.rounds})")

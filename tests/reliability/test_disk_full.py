@@ -142,7 +142,7 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
         assert "disk full" in text and "restart the worker" in text and holder is None, text
 
         # 2. Space back; full again while writing the round's reward model (after the policy).
-        disk.fill_when(lambda p: "/checkpoints/round_001/reward_model/." in str(p))
+        disk.fill_when(lambda p: "/checkpoints/round_001/reward_model/reward_model.pt" in str(p))
         with pytest.raises(DiskFullError, match="disk is full"):
             worker().run()
         assert any("disk is full" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)

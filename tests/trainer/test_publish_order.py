@@ -65,7 +65,7 @@ def publish_round(
     worker: ExperimentWorker, r: int, *, clips: int = CLIPS, pairs: int = PAIRS_ASKED
 ) -> tuple[int, list[int], list[Segment], int]:
     """What the publish stage does after rendering: round row, clip rows, then ``pairs``
-    pairs ranked by no reward model (uniform), as ``ExperimentWorker.collect`` does."""
+    pairs, uniform (no reward model to rank by)."""
     segments = _segments(r, clips)
     seg_dir = worker.segments_dir(r)
     seg_dir.mkdir(parents=True, exist_ok=True)
