@@ -14,6 +14,7 @@ Kept free of torch, numpy and gymnasium: the web server imports it.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from functools import lru_cache
@@ -223,6 +224,26 @@ class LearningSettings(BaseModel):
         return LearningSettings.model_validate({**self.model_dump(), **updates})
 
 
+_TRUE = ("true", "1", "yes", "on")
+_FALSE = ("false", "0", "no", "off")
+
+
+def text_value(name: str, raw: str) -> Any:
+    """A setting's value as typed on a command line (``--set name=raw``): a switch from
+    true/false/yes/no/on/off/1/0, anything else read as JSON where it parses (3, 1e-4,
+    null), else the text itself; the model then checks it."""
+    field = LearningSettings.model_fields.get(name)
+    if field is not None and field.annotation in (bool, Flag):
+        low = raw.strip().lower()
+        if low in _TRUE or low in _FALSE:
+            return low in _TRUE
+        raise ValueError(f"{raw!r} is not true or false")
+    try:
+        return json.loads(raw)
+    except ValueError:
+        return raw
+
+
 class SettingsError(ValueError):
     """Settings that do not validate; the message names each bad one and why."""
 
@@ -353,6 +374,4 @@ def reference_markdown() -> str:
 
 
 def _show(value: Any) -> str:
-    import json
-
     return f"`{json.dumps(value)}`"

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from preflab.commands._common import json_value, parse_key_values
+from preflab.commands._common import parse_key_values
 
 bench_app = typer.Typer(help="Benchmarks: the paper's comparison grid and its report.", no_args_is_help=True)
 
@@ -50,9 +50,9 @@ def _split(value: Optional[str], cast: Any = str) -> tuple[Any, ...] | None:
 def _parse_set(items: list[str]) -> dict[str, Any]:
     """``--set`` items as setting overrides (VALUE read as JSON where it parses); the
     settings model checks them when the grid makes its cells."""
-    from app.contract.settings import LearningSettings
+    from app.contract.settings import LearningSettings, text_value
 
-    return parse_key_values(items, "--set", keys=set(LearningSettings.model_fields), value=json_value, dashes=True)
+    return parse_key_values(items, "--set", keys=set(LearningSettings.model_fields), value=text_value, dashes=True)
 
 
 @bench_app.command("paper")

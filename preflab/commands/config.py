@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from preflab.commands._common import database, fail, json_value, parse_key_values
+from preflab.commands._common import database, fail, parse_key_values
 
 config_app = typer.Typer(help="Learning settings: what a run resolves to, and the reference.", no_args_is_help=True)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
@@ -25,11 +25,11 @@ def show(
     preset: str = typer.Option("product", help="product (the default) or baseline (the model's own defaults)."),
 ) -> None:
     """Print every setting a run would use, as JSON (the run's config.json)."""
-    from app.contract.settings import LearningSettings, SettingsError, resolve
+    from app.contract.settings import LearningSettings, SettingsError, resolve, text_value
 
     if (env is None) == (experiment is None):
         fail("Give exactly one of --env ENV or --experiment NAME.", code=2)
-    given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=json_value, dashes=True)
+    given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
     if experiment is not None:
         from preflab.commands.worker import find_experiment
 

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from preflab.commands._common import json_value, number, parse_key_values
+from preflab.commands._common import number, parse_key_values
 
 
 def register(app: typer.Typer) -> None:
@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         import gymnasium as gym
 
-        from app.contract.settings import LearningSettings, SettingsError, resolve
+        from app.contract.settings import LearningSettings, SettingsError, resolve, text_value
 
         if env not in gym.registry:
             raise typer.BadParameter(f"unknown gymnasium env id {env!r}; use e.g. Hopper-v5", param_hint="--env")
@@ -53,7 +53,7 @@ def register(app: typer.Typer) -> None:
         from trainer.types import DemoFormatError
 
         params = parse_key_values(teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True)
-        given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=json_value, dashes=True)
+        given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
         given.update(teacher=teacher, teacher_params=params, seed=seed, method=method)
         given.update({k: v for k, v in (("labels", labels), ("steps", steps), ("rounds", rounds)) if v is not None})
         if demos is not None:

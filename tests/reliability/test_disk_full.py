@@ -194,7 +194,8 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
 def test_a_full_disk_while_writing_the_run_state_keeps_the_old_state(tmp_path, monkeypatch):
     """``preflab run`` commits each round with state.json (temporary name + rename): a full
     disk while writing it leaves the previous state, from which the run resumes."""
-    from trainer.run import STATE_FILE, Run, RunConfig
+    from app.contract.settings import LearningSettings as RunConfig
+    from trainer.run import STATE_FILE, Run
 
     out = tmp_path / "run"
     out.mkdir()

@@ -176,7 +176,7 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     bad = _bench(out, "--set", "n_envs=many")
     assert bad.exit_code == 2 and "n_envs: Input should be a valid integer" in _text(bad)
     bad = _bench(out, "--set", "skip_fallen_windows=maybe")
-    assert bad.exit_code == 2 and "skip_fallen_windows: Input should be a valid boolean" in _text(bad)
+    assert bad.exit_code == 2 and "'maybe' is not true or false" in _text(bad)
     bad = _bench(out, "--env", "Walker2d-v5")  # no bundled demos: said so, with how to get some
     assert bad.exit_code == 2 and "bundles no demos for 'Walker2d-v5'" in _text(bad) and "demos collect" in _text(bad)
     assert not out.exists()
