@@ -50,7 +50,7 @@ import numpy as np
 from app.contract.budget import first_round_share_for
 from pydantic import ValidationError
 
-from app.contract.settings import LearningSettings, describe
+from app.contract.settings import LearningSettings, describe, preset_values
 from trainer.files import atomic_write_bytes
 from trainer.run import (
     EVAL_SEED,
@@ -77,6 +77,9 @@ _KL: dict[str, Any] = {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0
 # A variant of the product's method is a new name here, so that a change to the method
 # is measured against the one before it in the same grid.
 METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    # The product: BC + preferences with the env's preset (app/contract/presets.toml), as
+    # `preflab up` and the worker run it; the demos are the cell's regime.
+    "default": ("bc_pref", {}),
     "bc_only": ("bc_only", {}),
     "pref_only": ("pref_only", {}),
     "bc_pref": ("bc_pref", {}),
@@ -226,6 +229,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "true_reward+lowlr": ("true_reward", {"ppo_lr": 1e-4}),
 }
 METHOD_LABELS = {
+    "default": "preflab's default (the env's product preset)",
     "bc_only": "BC only",
     "pref_only": "preferences only",
     "bc_pref": "BC + preferences (SB3's PPO lr 3e-4)",
@@ -267,6 +271,7 @@ METHOD_LABELS = {
 }
 # One colour per method in every figure (Okabe-Ito first, then two more).
 METHOD_COLORS = {
+    "default": "#332288",
     "bc_pref": "#0072B2",
     "pref_only": "#D55E00",
     "imitation": "#000000",
@@ -310,7 +315,9 @@ BC_COLOR = "#B22222"
 REGIMES: dict[str, dict[str, int]] = {
     "few": {"demo_episodes": 0, "n_demo_segments": 5, "demo_segment_len": 60},  # 5 windows of 60 steps
     "some": {"demo_episodes": 4, "n_demo_segments": 0},  # 4 whole expert episodes
+    "bundled": {"demo_episodes": 0, "n_demo_segments": 0},  # every bundled demo (what `preflab up` uses)
 }
+PATHS = ("in-process", "product")
 TEACHERS: dict[str, tuple[str, dict[str, float]]] = {
     "oracle": ("oracle", {}),
     "mistake": ("mistake", {"eps_mistake": 0.1}),
@@ -350,7 +357,13 @@ class GridSpec:
     rounds: int = 10
     eval_episodes: int = 10
     overrides: dict[str, Any] = field(default_factory=dict)
-    """LearningSettings settings applied to every run cell (e.g. smaller nets for a quick grid)."""
+    """Settings applied to every run cell (e.g. smaller nets for a quick grid)."""
+    path: str = "in-process"
+    """Where preference cells run: ``in-process`` (``trainer.run`` with the synthetic
+    teacher) or ``product`` (server + worker + the teacher over REST,
+    ``trainer.product_cell``). Cells without labels always run in-process."""
+    teacher_pace: float = 0.0
+    """Product path: seconds the teacher waits before each answer (3: a person's pace)."""
 
     def check(self) -> None:
         unknown = [m for m in (*self.methods, *self.sweep_methods) if m not in METHODS]
@@ -364,6 +377,10 @@ class GridSpec:
             raise ValueError(f"unknown teacher(s) {', '.join(unknown)}; choose from {', '.join(TEACHERS)}")
         if not self.seeds:
             raise ValueError("the grid needs at least one seed")
+        if self.path not in PATHS:
+            raise ValueError(f"unknown path {self.path!r}; choose one of {', '.join(PATHS)}")
+        if self.teacher_pace < 0 or (self.teacher_pace > 0 and self.path != "product"):
+            raise ValueError("--pace is seconds per answer (0 or more), on the product path only")
         names = set(LearningSettings.model_fields)
         bad = [k for k in self.overrides if k not in names or k in _CELL_FIELDS]
         if bad:
@@ -417,15 +434,18 @@ class GridSpec:
             eval_episodes=self.eval_episodes,
             **REGIMES.get(cell.regime, {}),
         )
+        if cell.method == "default":  # the product's preset for this env, as the worker resolves it
+            method_overrides = {k: v for k, v in preset_values(cell.env_id).items() if k not in _DEMO_FIELDS}
         overrides = {**self.overrides, **method_overrides}
         # A method may ask for a least number of labels in round 1; the share that gives
         # it depends on the cell's budget (app.contract.budget.first_round_share_for).
-        least = overrides.pop("first_round_min_labels", None)
+        least = overrides.pop("first_round_min_labels", None) if cell.method != "default" else None
         if least is not None:
             overrides["first_round_labels"] = first_round_share_for(int(least), config["labels"], config["rounds"])
         return LearningSettings(**{**config, **overrides})
 
 
+_DEMO_FIELDS = {"demo_episodes", "n_demo_segments", "demo_segment_len"}  # the regime's, not the preset's
 _CELL_FIELDS = {"env_id", "method", "teacher", "teacher_params", "labels", "steps", "rounds", "seed", "eval_episodes"}
 
 
@@ -436,7 +456,7 @@ def merge_specs(saved: GridSpec, new: GridSpec) -> GridSpec:
     """One results directory holds one budget; a later run may add methods, regimes,
     teachers, seeds or label budgets to it (the union is what the report covers)."""
     differ = [
-        k for k in ("env_id", "labels", "steps", "rounds", "eval_episodes", "overrides")
+        k for k in ("env_id", "labels", "steps", "rounds", "eval_episodes", "overrides", "path", "teacher_pace")
         if getattr(saved, k) != getattr(new, k)
     ]  # fmt: skip
     if differ:
@@ -485,7 +505,10 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
             "seed": cell.seed,
             "eval_episodes": spec.eval_episodes,
         }
-    return {"kind": "run", "config": config_identity(spec.run_config(cell).dump())}
+    config = config_identity(spec.run_config(cell).dump())
+    if spec.path == "product" and uses_labels(cell.method):
+        return {"kind": "product", "config": config, "pace": spec.teacher_pace}
+    return {"kind": "run", "config": config}
 
 
 def cell_dir(root: Path, spec: GridSpec, cell: Cell) -> Path:
@@ -540,6 +563,8 @@ def _cell_command(settings: dict[str, Any], directory: Path) -> list[str]:
             "--rounds", str(settings["rounds"]), "--teacher", settings["teacher"],
             "--eval-episodes", str(settings["eval_episodes"]), *teacher_args,
         ]  # fmt: skip
+    if settings["kind"] == "product":
+        return [sys.executable, "-m", "trainer.bench", "run-product-cell", str(directory)]
     return [sys.executable, "-m", "trainer.bench", "run-cell", str(directory)]
 
 
@@ -1706,8 +1731,19 @@ def _display_path(path: Path) -> str:
         return str(path)
 
 
-if __name__ == "__main__":  # python -m trainer.bench run-cell DIR (the grid's subprocesses)
+def _run_product_cell_main(directory: Path) -> int:
+    """Entry point of one product-path cell's subprocess (``trainer.product_cell``)."""
+    from trainer.product_cell import run_product_cell
+
+    _exit_with_parent()
+    _sample_speed(directory / SPEED_FILE)
+    return run_product_cell(directory, json.loads((directory / "cell.json").read_text()))
+
+
+if __name__ == "__main__":  # python -m trainer.bench run-cell|run-product-cell DIR (the grid's subprocesses)
     if len(sys.argv) == 3 and sys.argv[1] == "run-cell":
         sys.exit(_run_cell_main(Path(sys.argv[2])))
-    print("usage: python -m trainer.bench run-cell DIR", file=sys.stderr)
+    if len(sys.argv) == 3 and sys.argv[1] == "run-product-cell":
+        sys.exit(_run_product_cell_main(Path(sys.argv[2])))
+    print("usage: python -m trainer.bench run-cell|run-product-cell DIR", file=sys.stderr)
     sys.exit(2)

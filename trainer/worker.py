@@ -134,7 +134,10 @@ class ExperimentWorker(LabelSource, RunEvents):
         worker_id: str | None = None,
         lease_seconds: float = 60.0,
         heartbeat_seconds: float = 5.0,
+        root: Path | None = None,
     ) -> None:
+        """``root``: the run directory (default ``<data>/experiments/<id>``); it must lie
+        under the data dir, which clip and segment paths are relative to."""
         self.db = db
         self.experiment_id = experiment_id
         self.data_dir = Path(data_dir or db.settings.data_dir).resolve()
@@ -148,7 +151,7 @@ class ExperimentWorker(LabelSource, RunEvents):
             self.env_id = exp.env_id
             self.name = exp.name
             self.config: LearningSettings = resolve(exp.env_id, dict(exp.config or {}))
-        self.root = experiment_dir(self.data_dir, experiment_id)
+        self.root = Path(root).resolve() if root is not None else experiment_dir(self.data_dir, experiment_id)
         self.state_path = self.root / "state.json"
         self.stop_event = threading.Event()
         self.lost_lease = threading.Event()

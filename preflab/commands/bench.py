@@ -67,7 +67,7 @@ def paper(
     methods: Annotated[
         Optional[str], typer.Option("--methods", help="Comma-separated: bc_only,bc_pref,pref_only,imitation,true_reward.")
     ] = None,
-    regimes: Annotated[Optional[str], typer.Option("--regimes", help="Demo regimes: few,some.")] = None,
+    regimes: Annotated[Optional[str], typer.Option("--regimes", help="Demo regimes: few,some,bundled.")] = None,
     teachers: Annotated[Optional[str], typer.Option("--teachers", help="Synthetic teachers: oracle,mistake.")] = None,
     seeds: Annotated[Optional[str], typer.Option("--seeds", help="Comma-separated seeds, e.g. 0,1,2.")] = None,
     labels: Annotated[Optional[int], typer.Option("--labels", min=1, help="Headline label budget.")] = None,
@@ -86,6 +86,13 @@ def paper(
     ] = [],
     doc: Annotated[
         Optional[Path], typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
+    ] = None,
+    path: Annotated[
+        Optional[str],
+        typer.Option("--path", help="in-process (default) or product: server + worker + the teacher over REST."),
+    ] = None,
+    pace: Annotated[
+        Optional[float], typer.Option("--pace", min=0.0, help="Product path: seconds the teacher takes per answer.")
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List the cells that would run, run nothing.")] = False,
     setup_peer: Annotated[
@@ -116,6 +123,8 @@ def paper(
         ("steps", steps),
         ("rounds", rounds),
         ("eval_episodes", eval_episodes),
+        ("path", path),
+        ("teacher_pace", pace),
     ):
         if value is not None:
             changes[name] = value
