@@ -202,3 +202,7 @@ def report(
     write_report(DEFAULT_OUT, main_doc, others=others)  # writes the others' reports too
     for path in [*(d for _, d in others), main_doc]:
         typer.echo(f"report: {path}")
+    from trainer.headline import write_headline
+
+    grids = sorted(p.parent for p in DEFAULT_OUT.parent.glob("*/grid.json"))
+    typer.echo(f"headline: {write_headline(grids)}")

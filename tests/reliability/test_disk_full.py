@@ -254,8 +254,8 @@ def test_preflab_run_on_a_full_disk_says_what_to_do_and_resumes(tmp_path, tiny_d
 
     out = tmp_path / "run"
     args = ["run", "--out", str(out), "--demos", str(tiny_demos), "--labels", "8", "--steps", "1024", "--rounds", "2",
-            "--n-envs", "1", "--ppo-n-steps", "256", "--value-warmup", "256", "--reward-epochs", "3",
-            "--bc-updates", "20", "--eval-episodes", "1", "--segments-per-round", "8", "--n-demo-segments", "0"]  # fmt: skip
+            *(f"--set={kv}" for kv in ("n_envs=1", "ppo_n_steps=256", "value_warmup_timesteps=256", "reward_epochs=3",
+                                         "bc_updates=20", "eval_episodes=1", "segments_per_round=8", "n_demo_segments=0"))]  # fmt: skip
     disk = FullDisk(out.parent, monkeypatch)
     disk.fill_when(lambda p: "round_001" in str(p) and "policy.zip" in p.name)
     runner = CliRunner(env={"COLUMNS": "400"})
