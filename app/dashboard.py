@@ -13,6 +13,7 @@ page (app/pages.py), and a labeller's session gets a 403 page.
 from __future__ import annotations
 
 import datetime as dt
+import json
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
@@ -24,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from app import stats
 from app.api.deps import DatabaseDep
+from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
 from app.plots import RefLine, Series, bar_chart, format_number, line_chart
@@ -175,6 +177,27 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
     return charts
 
 
+def settings_context(env_id: str, config: dict) -> dict:
+    """The resolved settings as (name, value, where it came from) rows, or the reason the
+    experiment's config does not resolve."""
+    try:
+        resolved = resolve(env_id, config).dump()
+    except SettingsError as exc:
+        return {"settings": [], "settings_error": str(exc), "settings_own": 0, "settings_preset": 0}
+    preset = preset_values(env_id)
+    rows = [
+        (name, json.dumps(value), "experiment" if name in config else "preset" if name in preset else "default")
+        for name, value in resolved.items()
+        if name not in RUN_ONLY
+    ]
+    return {
+        "settings": rows,
+        "settings_error": None,
+        "settings_own": sum(r[2] == "experiment" for r in rows),
+        "settings_preset": sum(r[2] == "preset" for r in rows),
+    }
+
+
 def heartbeat_text(age_s: float | None) -> str:
     """'12 s ago', '3 min ago', '2 h ago' (or 'never')."""
     if age_s is None:
@@ -278,6 +301,7 @@ def dashboard(
             "clip_url": None if clip is None else "/media/" + quote(clip.video_path, safe="/"),
             "refresh": refresh,
             "checked_at": now.strftime("%Y-%m-%d %H:%M:%S UTC"),
+            **settings_context(experiment.env_id, experiment.config or {}),
         }
         session.expunge_all()
     return render(request, "dashboard.html", context)

@@ -101,6 +101,7 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
     from trainer.worker import ExperimentWorker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # the teacher's every poll
     directory = directory.resolve()
     config = LearningSettings(**settings["config"])
     url, exp_id, tokens = _setup(directory, config)

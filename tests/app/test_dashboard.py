@@ -305,6 +305,11 @@ def test_dashboard_shows_plots_agreement_worker_and_clip(live_server):
     assert 'data-state="alive"' in html and 'id="worker-stale"' not in html
     assert f'<video src="/media/{s.newest_video}"' in html
     assert 'id="experiment-env">Hopper-v5<' in html
+    # The settings the worker runs with, resolved, each saying where it comes from.
+    table = re.search(r'<table id="settings-table">(.*?)</table>', html, re.S).group(1)
+    rows = dict((n, (v, src)) for n, v, src in re.findall(r"<tr><td><code>(\w+)</code></td><td><code>([^<]*)</code></td><td[^>]*>(\w+)</td></tr>", table))
+    assert rows["fallen_learned_reward"] == ("-3.0", "preset") and rows["ppo_lr"] == ("0.0001", "preset")
+    assert rows["labels"] == ("500", "default") and "teacher" not in rows
 
 
 def test_dashboard_warns_when_the_heartbeat_is_stale_not_when_stopped(sqlite_live_server):
