@@ -38,9 +38,10 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -70,246 +71,23 @@ PEER_SCRIPT = PEER_DIR / "run_peer.py"
 
 Log = Callable[[str], None]
 
-# The Humanoid variants' shared base: lr 1e-4, std scaled to the action range, and a KL
-# limit of 0.03 per PPO update (bc_pref+lowlr+std+kl and the variants of it below).
-_KL: dict[str, Any] = {"ppo_lr": 1e-4, "bc_std_scaled": True, "ppo_target_kl": 0.03}
-# method name → (trainer.run method, LearningSettings overrides). "imitation" is the peer.
-# A variant of the product's method is a new name here, so that a change to the method
-# is measured against the one before it in the same grid.
-METHODS: dict[str, tuple[str, dict[str, Any]]] = {
-    # The product: BC + preferences with the env's preset (app/contract/presets.toml), as
-    # `preflab up` and the worker run it; the demos are the cell's regime.
-    "default": ("bc_pref", {}),
-    "bc_only": ("bc_only", {}),
-    "pref_only": ("pref_only", {}),
-    "bc_pref": ("bc_pref", {}),
-    "true_reward": ("true_reward", {}),
-    "imitation": ("imitation", {}),
-    # Variants of the product's method, each measured against the one before it:
-    "bc_pref+demo": ("bc_pref", {"demo_prefs": 20}),  # + 20 automatic "demo beats policy" pairs per round
-    "bc_pref+anneal": ("bc_pref", {"ppo_lr_anneal": True}),  # PPO's learning rate falls linearly to 0
-    # The critic refits for 20 % of each later round (not 2 % ) after the reward was refitted:
-    "bc_pref+vwarm": ("bc_pref", {"value_rewarmup_timesteps": 20_480}),
-    # Continue from the previous policy when the learned reward scores the new one clearly worse:
-    "bc_pref+rollback": ("bc_pref", {"rollback": True}),
-    # The policy's frozen observation statistics from the demos and 4,000 random-action states:
-    "bc_pref+widenorm": ("bc_pref", {"norm_random_steps": 4000}),
-    # PPO stops an update's epochs once its KL to the policy it started from passes 0.03:
-    "bc_pref+kl": ("bc_pref", {"ppo_target_kl": 0.02}),
-    # A looser KL limit (stop an update's epochs past 0.15): the 0.02 limit stopped learning,
-    # while without one single updates reached KL 0.5-5:
-    "bc_pref+kl0.1": ("bc_pref", {"ppo_target_kl": 0.1}),
-    # A third of PPO's learning rate (1e-4): what `preflab run` and the worker use
-    # (the product preset, app/contract/presets.toml); "bc_pref" keeps LearningSettings's SB3 default 3e-4:
-    "bc_pref+lowlr": ("bc_pref", {"ppo_lr": 1e-4}),
-    # The BC term on the demos never decays below 0.3 of its starting weight:
-    "bc_pref+bcfloor": ("bc_pref", {"bc_floor": 0.3}),
-    # After the env would have ended the episode, PPO sees a fixed low reward (−3 in the
-    # learned reward's normalised units), as the true reward pays 0 there:
-    "bc_pref+fall": ("bc_pref", {"fallen_learned_reward": -3.0}),
-    # The true-reward ceiling with the same KL limit:
-    "true_reward+kl": ("true_reward", {"ppo_target_kl": 0.02}),
-    # No segment to label starting after a fall (the one the fall is in is kept): no ties
-    # of two lying bodies for the teacher. With lr 1e-4 this is what `preflab run` and the
-    # worker did on Hopper until 2026-12-18 (on Humanoid they also scale the std:
-    # bc_pref+lowlr+std):
-    "bc_pref+lowlr+alive": ("bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True}),
-    # ... and after the env would have ended the episode PPO sees a fixed low reward (as
-    # bc_pref+fall): with no segment after a fall the reward model never sees a lying body,
-    # so what it pays there is a guess that PPO can exploit. What `preflab run` and the
-    # worker did on Hopper from the eighth to the tenth session (2026-12-18):
-    "bc_pref+lowlr+alive+fall": (
-        "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0}
-    ),
-    # The default with the policy's std after BC scaled to each action's range (the same
-    # on Hopper; 0.15 on Humanoid, where 0.37 made the cloned policy act nearly at random):
-    # ... or with PPO's learned reward lowered where the reward ensemble's members disagree
-    # (mean − 1 × their std): most of the default's falls came while the reward model
-    # ranked the policy's own segments well, as if PPO left them for states it guesses on:
-    "bc_pref+lowlr+alive+cons": (
-        "bc_pref", {"ppo_lr": 1e-4, "skip_fallen_windows": True, "reward_disagreement": 1.0}
-    ),
-    # ... with a quarter of the labels asked for in round 1, on the cloned policy's
-    # segments, before PPO first moves it (at 100 labels the default until 2026-12-18
-    # fitted round 1's reward on 10 labels and lost BC's return for good):
-    "bc_pref+lowlr+alive+fall+front": (
-        "bc_pref",
-        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "first_round_labels": 0.25},
-    ),
-    # ... with PPO stopping an update's epochs once its approximate KL passes 1.5 × 0.05,
-    # or with PPO's learning rate falling linearly from 1e-4 to 0 over the run: of the
-    # default's 22 cells at 500 labels, 10 lost ≥ 0.1 in their last round, several after
-    # an update whose KL reached 0.1-0.4 (most stay at 0.02-0.07). The annealed one is
-    # what `preflab run` and the worker (with max_rounds) do on Hopper since the tenth
-    # session (app/contract/presets.toml):
-    "bc_pref+lowlr+alive+fall+kl": (
-        "bc_pref",
-        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_target_kl": 0.05},
-    ),
-    "bc_pref+lowlr+alive+fall+anneal": (
-        "bc_pref",
-        {"ppo_lr": 1e-4, "skip_fallen_windows": True, "fallen_learned_reward": -3.0, "ppo_lr_anneal": True},
-    ),
-    # ... and a quarter of the labels asked for in round 1 (as +front): at 100 labels the
-    # annealed default fitted round 1's reward on 10 labels and never left BC's level, as
-    # the reward took rounds to get good while the rate halved. At 100 labels this is what
-    # `preflab run` does on Hopper since the eleventh session, whose round 1 asks for at
-    # least 25 labels (app/contract/presets.toml); from 25 a round up it is
-    # the annealed default above:
-    "bc_pref+lowlr+alive+fall+anneal+front": (
-        "bc_pref",
-        {
-            "ppo_lr": 1e-4,
-            "skip_fallen_windows": True,
-            "fallen_learned_reward": -3.0,
-            "ppo_lr_anneal": True,
-            "first_round_labels": 0.25,
-        },
-    ),
-    # ... with round 1 lifted to at least 25 labels (a share of at most a quarter, worked
-    # out per label budget: ``first_round_min_labels``, see ``GridSpec.run_config``), the
-    # rule `preflab run` follows on Hopper since the eleventh session: at 100 labels it is
-    # `…+anneal+front`, from 250 up `…+anneal`; it measures the budgets in between:
-    "bc_pref+lowlr+alive+fall+anneal+min25": (
-        "bc_pref",
-        {
-            "ppo_lr": 1e-4,
-            "skip_fallen_windows": True,
-            "fallen_learned_reward": -3.0,
-            "ppo_lr_anneal": True,
-            "first_round_min_labels": 25,
-        },
-    ),
-    # ... with training episodes (PPO's and the clips') of 1,000 steps, the true env's
-    # limit, instead of 400: the default's mid-run drops were faster, lower gaits that
-    # fell at a steady step of their evaluation episodes, most at steps 290-345, one at
-    # 455, past the 400 steps where PPO and the teacher could see a fall:
-    "bc_pref+lowlr+alive+fall+anneal+h1000": (
-        "bc_pref",
-        {
-            "ppo_lr": 1e-4,
-            "skip_fallen_windows": True,
-            "fallen_learned_reward": -3.0,
-            "ppo_lr_anneal": True,
-            "training_horizon": 1000,
-        },
-    ),
-    "bc_pref+lowlr+std": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True}),
-    # ... and after the env would have ended the episode PPO sees a fixed low reward (as
-    # bc_pref+fall): on Humanoid most of a 400-step training episode comes after the fall:
-    "bc_pref+lowlr+std+fall": ("bc_pref", {"ppo_lr": 1e-4, "bc_std_scaled": True, "fallen_learned_reward": -3.0}),
-    # Scaled std and PPO's learning rate at 3e-5: on Humanoid, 1e-4 still gave updates with
-    # an approximate KL of 0.4-0.7 and 40-75 % of samples clipped:
-    "bc_pref+lr3e-5+std": ("bc_pref", {"ppo_lr": 3e-5, "bc_std_scaled": True}),
-    # Scaled std, lr 1e-4, and PPO stops an update's epochs once its approximate KL passes
-    # 1.5 × 0.03: on Humanoid (17 action dimensions, std 0.15) 10 full epochs gave KLs of
-    # 0.9-15 per update. With the true reward, the same, to see whether PPO from BC can
-    # improve on Humanoid at all at this budget:
-    "bc_pref+lowlr+std+kl": ("bc_pref", {**_KL}),
-    "true_reward+lowlr+std+kl": ("true_reward", {**_KL}),
-    # ... with the BC term kept at half its weight for the whole run (bc_pref+lowlr+std+kl
-    # held BC's level in round 1, while the term decayed, and lost most of it once the
-    # term was gone), or at full weight throughout, or with a low learned reward after the
-    # fall (the reward model never sees a lying body once no segment starts after a fall,
-    # so its reward there is a guess):
-    "bc_pref+lowlr+std+kl+floor": ("bc_pref", {**_KL, "bc_floor": 0.5}),
-    "bc_pref+lowlr+std+kl+floor1": ("bc_pref", {**_KL, "bc_floor": 1.0}),
-    "bc_pref+lowlr+std+kl+fall": ("bc_pref", {**_KL, "fallen_learned_reward": -3.0}),
-    # ... with 4× the samples per PPO update (8,192: 1,024 steps × 8 envs; minibatch 256,
-    # so as many gradient steps per update): PPO on the true reward lost the cloned
-    # Humanoid's return too, as if 2,048 samples gave too noisy a gradient to follow:
-    "bc_pref+lowlr+std+kl+big": ("bc_pref", {**_KL, "ppo_n_steps": 1024, "ppo_batch_size": 256}),
-    "true_reward+lowlr+std+kl+big": ("true_reward", {**_KL, "ppo_n_steps": 1024, "ppo_batch_size": 256}),
-    # The true-reward ceiling with the BC term kept as bc_pref+lowlr+std+kl+floor1 keeps it:
-    "true_reward+lowlr+std+kl+floor1": ("true_reward", {**_KL, "bc_floor": 1.0, "true_reward_bc_term": True}),
-    # Preferences only (Christiano et al.) with PPO's learning rate at 1e-4, for a fair
-    # comparison with the product's default:
-    "pref_only+lowlr": ("pref_only", {"ppo_lr": 1e-4}),
-    # The true-reward ceiling with PPO's learning rate at 1e-4:
-    "true_reward+lowlr": ("true_reward", {"ppo_lr": 1e-4}),
-}
-METHOD_LABELS = {
-    "default": "preflab's default (the env's product preset)",
-    "bc_only": "BC only",
-    "pref_only": "preferences only",
-    "bc_pref": "BC + preferences (SB3's PPO lr 3e-4)",
-    "true_reward": "PPO on true reward",
-    "imitation": "imitation (peer)",
-    "bc_pref+demo": "BC + preferences + demo pairs",
-    "bc_pref+anneal": "BC + preferences, PPO lr annealed",
-    "bc_pref+vwarm": "BC + preferences, longer critic re-warm-up",
-    "bc_pref+rollback": "BC + preferences, learned-reward rollback",
-    "bc_pref+widenorm": "BC + preferences, wider observation statistics",
-    "bc_pref+kl": "BC + preferences, PPO KL limit",
-    "bc_pref+bcfloor": "BC + preferences, BC term kept",
-    "bc_pref+kl0.1": "BC + preferences, PPO KL limit 0.1",
-    "bc_pref+lowlr": "BC + preferences, PPO lr 1e-4",
-    "bc_pref+fall": "BC + preferences, fallen steps pay a low reward",
-    "true_reward+kl": "PPO on true reward, KL limit",
-    "true_reward+lowlr": "PPO on true reward, lr 1e-4",
-    "pref_only+lowlr": "preferences only, lr 1e-4",
-    "bc_pref+lowlr+alive": "BC + preferences, lr 1e-4, no segment after a fall (preflab's default until 2026-12-18)",
-    "bc_pref+lowlr+alive+fall": "BC + preferences, lr 1e-4, no segment after a fall, fallen steps pay a low reward (preflab's default until the rate was annealed)",
-    "bc_pref+lowlr+alive+cons": "BC + preferences, lr 1e-4, no segment after a fall, reward lowered where the ensemble disagrees",
-    "bc_pref+lowlr+alive+fall+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward and a quarter of the labels in round 1",
-    "bc_pref+lowlr+alive+fall+kl": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, KL limit 0.05 per PPO update",
-    "bc_pref+lowlr+alive+fall+anneal": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0 (preflab's default where a round has 25 labels or more)",
-    "bc_pref+lowlr+alive+fall+anneal+front": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, a quarter of the labels in round 1 (at 100 labels preflab's default: 25 in round 1)",
-    "bc_pref+lowlr+alive+fall+anneal+min25": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, at least 25 labels in round 1 (preflab's default on Hopper at any label budget)",
-    "bc_pref+lowlr+alive+fall+anneal+h1000": "BC + preferences, lr 1e-4, no segment after a fall, low fallen reward, PPO lr annealed to 0, 1,000-step training episodes",
-    "bc_pref+lowlr+std": "BC + preferences, lr 1e-4, std scaled to the action range",
-    "bc_pref+lowlr+std+fall": "BC + preferences, lr 1e-4, scaled std, fallen steps pay a low reward",
-    "bc_pref+lr3e-5+std": "BC + preferences, lr 3e-5, scaled std",
-    "bc_pref+lowlr+std+kl": "BC + preferences, lr 1e-4, scaled std, KL limit 0.03",
-    "true_reward+lowlr+std+kl": "PPO on true reward, lr 1e-4, scaled std, KL limit 0.03",
-    "bc_pref+lowlr+std+kl+floor": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term kept at half",
-    "bc_pref+lowlr+std+kl+fall": "BC + preferences, lr 1e-4, scaled std, KL limit, fallen steps pay a low reward",
-    "bc_pref+lowlr+std+kl+floor1": "BC + preferences, lr 1e-4, scaled std, KL limit, BC term at full weight",
-    "bc_pref+lowlr+std+kl+big": "BC + preferences, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
-    "true_reward+lowlr+std+kl+big": "PPO on true reward, lr 1e-4, scaled std, KL limit, 8,192 samples per update",
-    "true_reward+lowlr+std+kl+floor1": "PPO on true reward, lr 1e-4, scaled std, KL limit, BC term at full weight",
-}
-# One colour per method in every figure (Okabe-Ito first, then two more).
-METHOD_COLORS = {
-    "default": "#332288",
-    "bc_pref": "#0072B2",
-    "pref_only": "#D55E00",
-    "imitation": "#000000",
-    "true_reward": "#009E73",
-    "bc_pref+demo": "#CC79A7",
-    "bc_pref+anneal": "#E69F00",
-    "bc_pref+rollback": "#56B4E9",
-    "bc_pref+widenorm": "#8C564B",
-    "bc_pref+vwarm": "#7F7F7F",
-    "bc_pref+kl": "#6A3D9A",
-    "bc_pref+bcfloor": "#B15928",
-    "bc_pref+kl0.1": "#CAB2D6",
-    "bc_pref+lowlr": "#FB9A99",
-    "bc_pref+fall": "#1F78B4",
-    "true_reward+kl": "#33A02C",
-    "true_reward+lowlr": "#B2DF8A",
-    "pref_only+lowlr": "#FDBF6F",
-    "bc_pref+lowlr+alive": "#80B1D3",
-    "bc_pref+lowlr+alive+fall": "#E31A1C",
-    "bc_pref+lowlr+alive+cons": "#BC80BD",
-    "bc_pref+lowlr+alive+fall+front": "#4DAF4A",
-    "bc_pref+lowlr+alive+fall+kl": "#984EA3",
-    "bc_pref+lowlr+alive+fall+anneal": "#A65628",  # the default
-    "bc_pref+lowlr+alive+fall+anneal+front": "#F781BF",  # the default at 100 labels
-    "bc_pref+lowlr+alive+fall+anneal+min25": "#17BECF",  # the default's rule at any budget
-    "bc_pref+lowlr+alive+fall+anneal+h1000": "#BCBD22",
-    "bc_pref+lowlr+std": "#A6CEE3",
-    "bc_pref+lowlr+std+fall": "#FF7F00",
-    "bc_pref+lr3e-5+std": "#1B9E77",
-    "bc_pref+lowlr+std+kl": "#7570B3",
-    "true_reward+lowlr+std+kl": "#66A61E",
-    "bc_pref+lowlr+std+kl+floor": "#E7298A",
-    "bc_pref+lowlr+std+kl+fall": "#A6761D",
-    "bc_pref+lowlr+std+kl+floor1": "#FB8072",
-    "bc_pref+lowlr+std+kl+big": "#666666",
-    "true_reward+lowlr+std+kl+big": "#B3DE69",
-    "true_reward+lowlr+std+kl+floor1": "#8DD3C7",
-}
+METHODS_FILE = Path(__file__).with_name("grid_methods.toml")
+
+
+def _load_methods() -> tuple[dict[str, tuple[str, dict[str, Any]]], dict[str, str], dict[str, str], frozenset[str]]:
+    """The grid's methods, as data (grid_methods.toml): (base method, settings) by name,
+    their labels and colours, and the archived ones."""
+    data = tomllib.loads(METHODS_FILE.read_text())["methods"]
+    methods = {name: (m["base"], dict(m.get("set", {}))) for name, m in data.items()}
+    labels = {name: m.get("label", name) for name, m in data.items()}
+    colors = {name: m["color"] for name, m in data.items() if "color" in m}
+    archived = frozenset(name for name, m in data.items() if m.get("archived"))
+    return methods, labels, colors, archived
+
+
+# method name → (trainer.run method, settings it changes). "imitation" is the peer;
+# "default" takes the env's product preset (GridSpec.run_config).
+METHODS, METHOD_LABELS, METHOD_COLORS, ARCHIVED = _load_methods()
 BC_COLOR = "#B22222"
 # Demo regimes: the LearningSettings settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
@@ -369,6 +147,12 @@ class GridSpec:
         unknown = [m for m in (*self.methods, *self.sweep_methods) if m not in METHODS]
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+        archived = sorted({m for m in (*self.methods, *self.sweep_methods) if m in ARCHIVED})
+        if archived:
+            raise ValueError(
+                f"archived method(s) {', '.join(archived)}: they lost their comparison (trainer/grid_methods.toml says "
+                "why); their cells stay in the reports, new ones are not run"
+            )
         unknown = [r for r in self.regimes if r not in REGIMES]
         if unknown:
             raise ValueError(f"unknown demo regime(s) {', '.join(unknown)}; choose from {', '.join(REGIMES)}")

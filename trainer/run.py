@@ -23,13 +23,13 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from app.contract.settings import METHODS, LearningSettings
+from app.contract.settings import LearningSettings
 from trainer.files import atomic_write_bytes
 from trainer.labels import CHOICES, USABLE_CHOICES, preference_target
 from trainer.types import Demos, Segment

@@ -171,6 +171,8 @@ def test_bad_grid_settings_are_refused_with_a_message(tmp_path):
     assert bad.exit_code == 2 and "unknown method(s) dagger" in _text(bad)
     bad = _bench(out, "--sweep-methods", "pref_only,dagger")
     assert bad.exit_code == 2 and "unknown method(s) dagger" in _text(bad)
+    bad = _bench(out, "--methods", "bc_pref+rollback")  # lost its comparison: its cells stay, no new ones
+    assert bad.exit_code == 2 and "archived method(s) bc_pref+rollback" in _text(bad)
     bad = _bench(out, "--set", "seed=3")
     assert bad.exit_code == 2 and "cannot set seed" in _text(bad)
     bad = _bench(out, "--set", "n_envs=many")
@@ -418,12 +420,12 @@ def test_the_recorded_command_pastes_back_as_it_ran(tmp_path, monkeypatch):
 
 def test_the_label_sweep_runs_the_methods_asked_for(tmp_path):
     out = tmp_path / "grid"
-    listed = _bench(out, "--methods", "bc_only,bc_pref+lowlr,pref_only", "--sweep", "40,80",
-                    "--sweep-methods", "bc_pref+lowlr", "--dry-run")  # fmt: skip
+    listed = _bench(out, "--methods", "bc_only,default,pref_only", "--sweep", "40,80",
+                    "--sweep-methods", "default", "--dry-run")  # fmt: skip
     assert listed.exit_code == 0, listed.output
     would = [line for line in listed.output.splitlines() if "would run" in line]
     swept = [line for line in would if " 40 labels" in line or " 80 labels" in line]
-    assert len(swept) == 2 and all("bc_pref+lowlr few oracle" in line for line in swept)
+    assert len(swept) == 2 and all("default few oracle" in line for line in swept)
     assert not out.exists() or not (out / "grid.json").exists()  # a dry run writes nothing
 
 
