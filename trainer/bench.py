@@ -124,13 +124,13 @@ class GridSpec:
     """What the grid runs; saved with the results."""
 
     env_id: str = "Hopper-v5"
-    methods: tuple[str, ...] = ("bc_only", "bc_pref", "pref_only", "imitation", "true_reward")
+    methods: tuple[str, ...] = ("default", "bc_only", "bc_pref", "pref_only", "imitation", "true_reward")
     regimes: tuple[str, ...] = ("few", "some")
     teachers: tuple[str, ...] = ("oracle", "mistake")
     seeds: tuple[int, ...] = (0, 1, 2)
     labels: int = 500
     sweep: tuple[int, ...] = (100, 250, 1000)
-    sweep_methods: tuple[str, ...] = ("pref_only", "bc_pref", "imitation")
+    sweep_methods: tuple[str, ...] = ("default", "pref_only", "bc_pref", "imitation")
     steps: int = 1_000_000
     rounds: int = 10
     eval_episodes: int = 10

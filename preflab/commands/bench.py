@@ -65,7 +65,7 @@ def paper(
     quick: Annotated[bool, typer.Option("--quick", help="A small grid that finishes in a few minutes.")] = False,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Cells run side by side (one core each).")] = 1,
     methods: Annotated[
-        Optional[str], typer.Option("--methods", help="Comma-separated: bc_only,bc_pref,pref_only,imitation,true_reward.")
+        Optional[str], typer.Option("--methods", help="Comma-separated: default,bc_only,bc_pref,pref_only,imitation,true_reward (trainer/grid_methods.toml).")
     ] = None,
     regimes: Annotated[Optional[str], typer.Option("--regimes", help="Demo regimes: few,some,bundled.")] = None,
     teachers: Annotated[Optional[str], typer.Option("--teachers", help="Synthetic teachers: oracle,mistake.")] = None,
@@ -76,7 +76,7 @@ def paper(
     ] = None,
     sweep_methods: Annotated[
         Optional[str],
-        typer.Option("--sweep-methods", help="Methods the label sweep runs (default pref_only,bc_pref,imitation)."),
+        typer.Option("--sweep-methods", help="Methods the label sweep runs (default default,pref_only,bc_pref,imitation)."),
     ] = None,
     steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="PPO env steps per run.")] = None,
     rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds per run.")] = None,
