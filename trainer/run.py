@@ -1,7 +1,8 @@
-"""The in-process trainer loop: BC → (segments → pairs → labels → reward fit → PPO →
-evaluation) per round, without a database. For benchmarks and power users; the database
-worker reuses the small pieces (``make_round_segments``, ``choose_pairs``,
-``label_pairs``, ``fit_reward``, ``ppo_round``, ``evaluate_bundle``).
+"""The learning loop, written once: BC → (segments → pairs → labels → reward fit → PPO →
+evaluation) per round, then the pick of the policy to ship. ``preflab run`` and the
+benchmark grid run it with an in-process teacher (``TeacherLabels``); the worker runs it
+with the database as its label source (``trainer.worker``). What differs is passed in:
+the ``LabelSource`` and the ``RunEvents``; the settings are ``LearningSettings``.
 
 Round 0 is the starting policy (BC, or a random one for ``pref_only``) evaluated before
 any preference; round r ≥ 1 labels segments of the policy left by round r−1, refits the
