@@ -1500,6 +1500,8 @@ def _regime_text(regime: str) -> str:
     r = REGIMES[regime]
     if r.get("n_demo_segments"):
         return f"{r['n_demo_segments']} windows of {r['demo_segment_len']} expert steps"
+    if not r.get("demo_episodes"):
+        return "every transition of the bundled demos (what `preflab up` uses)"
     return f"{r['demo_episodes']} whole expert episodes"
 
 

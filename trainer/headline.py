@@ -5,7 +5,8 @@ A row is one (env, path, demos, teacher, labels, steps, method) over its finishe
 ``final`` is the last round's normalised true return, ``shipped`` that of the policy the
 run ships (the learned reward's pick by the reward PPO trained on, else its raw pick,
 else the last round), ``worst_over_bc`` the worst round after PPO starts over the
-starting policy's return, ``cpu_min`` the CPU minutes the cell used (this machine's).
+starting policy's return, ``cpu_min`` the CPU minutes the cell used (this machine's);
+product-path rows add ``pace_s``, the teacher's seconds per answer.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
                 "teacher": teacher, "labels": labels, "steps": spec.steps, "method": method,
                 "seeds": [c.seed for c in cells], "final": finals, "shipped": shipped,
                 "worst_over_bc": worst, "cpu_min": cpu,
+                **({"pace_s": spec.teacher_pace} if spec.path == "product" and teacher != "none" else {}),
             }
         )  # fmt: skip
     return out

@@ -557,6 +557,14 @@ def test_a_product_path_cell_runs_the_server_worker_and_teacher_and_reads_like_a
     shipped = json.loads((directory / "best_policy.json").read_text())["round"]
     assert shipped == json.loads((directory / "selection.json").read_text())["ppo_reward_pick"]["round"]
     assert any(r["method"] == "default" for r in _rows(out / "rounds.csv"))
+    # The machine-readable summary: one value per seed, on the path it ran.
+    from trainer.headline import write_headline
+
+    rows = json.loads(write_headline([out], tmp_path / "headline.json").read_text())["rows"]
+    assert [(r["env"], r["path"], r["demos"], r["labels"], r["seeds"]) for r in rows] == [
+        ("Hopper-v5", "product", "bundled", 8, [0])
+    ]
+    assert len(rows[0]["final"]) == len(rows[0]["shipped"]) == len(rows[0]["cpu_min"]) == 1
     # The same grid started again finds the cell done; an in-process grid may not share the directory.
     again = _bench(out, "--methods", "default", "--regimes", "bundled", "--path", "product")
     assert again.exit_code == 0 and "0 to run" in again.output
