@@ -74,20 +74,23 @@ Log = Callable[[str], None]
 METHODS_FILE = Path(__file__).with_name("grid_methods.toml")
 
 
-def _load_methods() -> tuple[dict[str, tuple[str, dict[str, Any]]], dict[str, str], dict[str, str], frozenset[str]]:
+def _load_methods() -> tuple[
+    dict[str, tuple[str, dict[str, Any]]], dict[str, str], dict[str, str], frozenset[str], frozenset[str]
+]:
     """The grid's methods, as data (grid_methods.toml): (base method, settings) by name,
-    their labels and colours, and the archived ones."""
+    their labels and colours, the archived ones and those on the env's product preset."""
     data = tomllib.loads(METHODS_FILE.read_text())["methods"]
     methods = {name: (m["base"], dict(m.get("set", {}))) for name, m in data.items()}
+    preset = frozenset(name for name, m in data.items() if m.get("preset"))
     labels = {name: m.get("label", name) for name, m in data.items()}
     colors = {name: m["color"] for name, m in data.items() if "color" in m}
     archived = frozenset(name for name, m in data.items() if m.get("archived"))
-    return methods, labels, colors, archived
+    return methods, labels, colors, archived, preset
 
 
 # method name → (trainer.run method, settings it changes). "imitation" is the peer;
-# "default" takes the env's product preset (GridSpec.run_config).
-METHODS, METHOD_LABELS, METHOD_COLORS, ARCHIVED = _load_methods()
+# "default" and its variants take the env's product preset first (GridSpec.run_config).
+METHODS, METHOD_LABELS, METHOD_COLORS, ARCHIVED, ON_PRESET = _load_methods()
 BC_COLOR = "#B22222"
 # Demo regimes: the LearningSettings settings of the demos BC trains on.
 REGIMES: dict[str, dict[str, int]] = {
@@ -218,12 +221,14 @@ class GridSpec:
             eval_episodes=self.eval_episodes,
             **REGIMES.get(cell.regime, {}),
         )
-        if cell.method == "default":  # the product's preset for this env, as the worker resolves it
-            method_overrides = {k: v for k, v in preset_values(cell.env_id).items() if k not in _DEMO_FIELDS}
+        on_preset = cell.method in ON_PRESET
+        if on_preset:  # the product's preset for this env, as the worker resolves it, then the variant's changes
+            preset = {k: v for k, v in preset_values(cell.env_id).items() if k not in _DEMO_FIELDS}
+            method_overrides = {**preset, **method_overrides}
         overrides = {**self.overrides, **method_overrides}
         # A method may ask for a least number of labels in round 1; the share that gives
         # it depends on the cell's budget (app.contract.budget.first_round_share_for).
-        least = overrides.pop("first_round_min_labels", None) if cell.method != "default" else None
+        least = overrides.pop("first_round_min_labels", None) if not on_preset else None
         if least is not None:
             overrides["first_round_labels"] = first_round_share_for(int(least), config["labels"], config["rounds"])
         return LearningSettings(**{**config, **overrides})

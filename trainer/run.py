@@ -82,6 +82,8 @@ LATER_SETTINGS: dict[str, Any] = {
     "skip_fallen_windows": False,
     "bc_std_scaled": False,
     "ppo_n_epochs": 10,
+    "ppo_gamma": 0.99,
+    "ppo_gae_lambda": 0.95,
     "ppo_batch_size": 64,
     "true_reward_bc_term": False,
     "reward_disagreement": 0.0,
@@ -442,6 +444,8 @@ class Run:
             n_steps=n_steps,
             learning_rate=cfg.ppo_lr,
             n_epochs=cfg.ppo_n_epochs,
+            gamma=cfg.ppo_gamma,
+            gae_lambda=cfg.ppo_gae_lambda,
             batch_size=cfg.ppo_batch_size,
             target_kl=cfg.ppo_target_kl or None,
             fallen_reward=cfg.fallen_learned_reward,
@@ -524,7 +528,7 @@ class Run:
         from trainer.reward_model import return_correlation
 
         cfg = self.config
-        n_pairs = cfg.round_labels()[r - 1]
+        n_pairs = round_quota(cfg.round_labels(), r, data.n_usable)
         round_segs = make_round_segments(
             bundle,
             cfg.env_id,
@@ -535,7 +539,11 @@ class Run:
             skip_fallen=cfg.skip_fallen_windows,
             seconds=cfg.segment_seconds,
         )
-        answers = self.labels.collect(r, round_segs, n_pairs, reward_model, rng)
+
+        def preview(answers: Sequence[Answer]) -> Any:
+            return self._preview_fit(r, answers, reward_model, data, rng, self.labels.round_segments(r, round_segs))
+
+        answers = self.labels.collect(r, round_segs, n_pairs, reward_model, rng, preview)
         choices = [a.choice for a in answers]
         label_rows = data.add_answers(r, answers, rng, cfg.val_fraction, self.segments_dir)
         round_segs = self.labels.round_segments(r, round_segs)
@@ -575,6 +583,44 @@ class Run:
             f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, corr {row['return_corr']:.2f}"
         )
         return reward_model, row, label_rows, auto_rows
+
+    def _preview_fit(
+        self,
+        r: int,
+        answers: Sequence[Answer],
+        reward_model: Any,
+        data: "LabelledData",
+        rng: np.random.Generator,
+        round_segs: list[Segment],
+    ) -> Any:
+        """The fit round ``r`` would make with ``answers``, on copies: the run's labels,
+        generator, reward model and torch's random state are left as they were, so the
+        round's own fit (when its labels are in) is the one it always was."""
+        import copy
+
+        import torch
+
+        cfg = self.config
+        trial = data.copy()
+        trial_rng = copy.deepcopy(rng)
+        with torch.random.fork_rng(devices=[]):
+            trial.add_answers(r, answers, trial_rng, cfg.val_fraction, self.segments_dir)
+            if not trial.prefs:
+                return None
+            val = trial.val_mask if any(trial.val_mask) and not all(trial.val_mask) else None
+            _, fit = fit_reward(
+                copy.deepcopy(reward_model),
+                trial.segments,
+                trial.prefs,
+                rng=trial_rng,
+                val_mask=val,
+                recent_segments=round_segs,
+                ensemble_size=cfg.ensemble_size,
+                epochs=cfg.reward_epochs,
+                round_index=r,
+                seed=cfg.seed,
+            )
+        return fit
 
     def _round(
         self,
@@ -677,6 +723,14 @@ class Run:
         return restored
 
 
+def round_quota(schedule: list[int], r: int, used: int) -> int:
+    """Usable labels round ``r`` asks for: its share of the budget, less whatever earlier
+    rounds got beyond theirs (labellers answering at once can pass a round's quota), so
+    the run never uses more than its budget."""
+    over = max(0, used - sum(schedule[: r - 1]))
+    return max(0, schedule[r - 1] - over)
+
+
 @dataclass
 class LabelledData:
     """Every labelled segment and usable preference so far (what the reward model fits)."""
@@ -686,12 +740,20 @@ class LabelledData:
     prefs: list[tuple[int, int, float]] = field(default_factory=list)
     val_mask: list[bool] = field(default_factory=list)
     n_labels: int = 0
+    n_usable: int = 0  # usable labels (left, right, equal) counted against the budget
+
+    def copy(self) -> "LabelledData":
+        """A copy that can take more labels without changing this one (segments shared)."""
+        return LabelledData(
+            list(self.segments), dict(self.index), list(self.prefs), list(self.val_mask), self.n_labels, self.n_usable
+        )
 
     def _add_label(self, left: str, right: str, choice: str, is_val: bool, counted: bool = True) -> float | None:
         self.n_labels += int(counted)
         target = preference_target(choice, self.index[left], self.index[right])
         if target is None:
             return None
+        self.n_usable += int(counted)
         self.prefs.append(target)
         self.val_mask.append(is_val)
         return target[2]
@@ -793,6 +855,11 @@ class Answer:
     right_segment: Segment | None = None
 
 
+Preview = Callable[[Sequence["Answer"]], Any]
+"""Fits a copy of the reward model on the run's labels plus a round's answers so far;
+returns the fit's report (``FitReport``) or None where no answer is usable yet."""
+
+
 class LabelSource:
     """Where a round's labels come from. ``collect`` gets the round's segments (rolled
     from the policy the previous round left) and the number of usable labels the round
@@ -800,8 +867,17 @@ class LabelSource:
     remember across rounds into the run's state file."""
 
     def collect(
-        self, r: int, segments: list[Segment], n: int, reward_model: Any, rng: np.random.Generator
+        self,
+        r: int,
+        segments: list[Segment],
+        n: int,
+        reward_model: Any,
+        rng: np.random.Generator,
+        preview: "Preview | None" = None,
     ) -> list[Answer]:
+        """``preview``, where given, fits a throwaway reward model on the labels so far plus
+        the answers passed to it, leaving the run as it was: a source whose labels arrive
+        slowly calls it while it waits, so each label is used within seconds."""
         raise NotImplementedError
 
     def round_segments(self, r: int, rolled: list[Segment]) -> list[Segment]:
@@ -827,7 +903,13 @@ class TeacherLabels(LabelSource):
         self.teacher = make_teacher(config.teacher, **config.teacher_params)
 
     def collect(
-        self, r: int, segments: list[Segment], n: int, reward_model: Any, rng: np.random.Generator
+        self,
+        r: int,
+        segments: list[Segment],
+        n: int,
+        reward_model: Any,
+        rng: np.random.Generator,
+        preview: "Preview | None" = None,
     ) -> list[Answer]:
         cfg = self.config
         strategy = cfg.query_strategy if reward_model is not None else "uniform"

@@ -32,6 +32,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,7 +45,7 @@ from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, USABLE_CHOICES
-from trainer.run import SELECTION_FILE, Answer, LabelSource, Run, RunEvents
+from trainer.run import SELECTION_FILE, Answer, LabelSource, Preview, Run, RunEvents
 from trainer.types import Segment
 
 log = logging.getLogger("preflab.worker")
@@ -163,6 +164,7 @@ class ExperimentWorker(LabelSource, RunEvents):
         self._renderer: Any = None
         self._pairs_lock = threading.Lock()
         self._cursor = 0
+        self._fits: list[tuple[int, datetime]] = []  # (newest label id, when) of this round's live fits
         self._waiting: tuple[int, int, list[int], list[Segment], int] | None = None
         self._round_segments: dict[int, list[Segment]] = {}
         self.timings: dict[tuple[int, str], float] = {}
@@ -337,15 +339,22 @@ class ExperimentWorker(LabelSource, RunEvents):
         )
 
     def usable_labels_after(self, cursor: int) -> tuple[int, int]:
-        """(count of usable labels with id > cursor, max label id) for this experiment."""
+        """(count of usable labels with cursor < id ≤ top, top): top is the newest label id
+        when asked. The count is bounded by top, so a label landing between the two reads
+        is neither counted nor used before the next look."""
         with self.db.read_session() as s:
+            top = int(s.scalar(select(func.max(Label.id)).where(Label.experiment_id == self.experiment_id)) or 0)
             n = s.scalar(
                 select(func.count())
                 .select_from(Label)
-                .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.choice.in_(USABLE))
+                .where(
+                    Label.experiment_id == self.experiment_id,
+                    Label.id > cursor,
+                    Label.id <= top,
+                    Label.choice.in_(USABLE),
+                )
             )
-            top = s.scalar(select(func.max(Label.id)).where(Label.experiment_id == self.experiment_id))
-        return int(n or 0), int(top or 0)
+        return int(n or 0), top
 
     def insert_comparisons(self, round_id: int, pairs: list[tuple[int, int, float]]) -> int:
         """Insert (clip_a, clip_b, priority) pairs not already present; returns how many were new."""
@@ -531,16 +540,16 @@ class ExperimentWorker(LabelSource, RunEvents):
         return retired
 
     def _record_latency(self, r: int, cursor: int, upto: int) -> None:
-        """Seconds from each label in (cursor, upto] landing to the reward fit that uses it
-        starting (the fit follows at once)."""
+        """Seconds from each label in (cursor, upto] landing to the first reward fit that
+        used it: a live fit's end, or the round's own fit's start (it follows at once)."""
         with self.db.read_session() as s:
-            landed = s.scalars(
-                select(Label.created_at).where(
+            landed = s.execute(
+                select(Label.id, Label.created_at).where(
                     Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto
                 )
             ).all()
-        now = utcnow()
-        waits = [(now - t).total_seconds() for t in landed]
+        fits = [*self._fits, (upto, utcnow())]
+        waits = [(next(at for top, at in fits if top >= i) - t).total_seconds() for i, t in landed]
         if waits:
             self.put_metrics(
                 r,
@@ -562,7 +571,13 @@ class ExperimentWorker(LabelSource, RunEvents):
         return self._round_segments.get(r, rolled)
 
     def collect(
-        self, r: int, segments: list[Segment], n: int, reward_model: Any, rng: np.random.Generator
+        self,
+        r: int,
+        segments: list[Segment],
+        n: int,
+        reward_model: Any,
+        rng: np.random.Generator,
+        preview: Preview | None = None,
     ) -> list[Answer]:
         """Publish round ``r``'s clips and pairs, wait for its ``n`` usable labels, and
         return every label that arrived since the last round (usable or not)."""
@@ -577,8 +592,9 @@ class ExperimentWorker(LabelSource, RunEvents):
                 # The same draw as the in-process run's: the same segments give the same pairs.
                 self.publish_pairs(p, round_id, clip_ids, segments, self._pairs_for(n), reward_model, rng)
         self._waiting = (p, round_id, clip_ids, segments, n)
+        self._fits = []
         try:
-            top = self._wait_for_labels(r, n)
+            top = self._wait_for_labels(r, n, preview if self.config.preview_fits else None)
         finally:
             self._waiting = None
         answers = self._answers(self._cursor, top)
@@ -624,11 +640,14 @@ class ExperimentWorker(LabelSource, RunEvents):
             clip_ids = self.insert_clips(p, round_id, files, segments)
         return clip_ids, round_id
 
-    def _wait_for_labels(self, r: int, n: int) -> int:
+    def _wait_for_labels(self, r: int, n: int, preview: Preview | None = None) -> int:
         """Poll until ``n`` usable labels arrived after the cursor (or, after
-        ``label_timeout_s``, at least ``min_labels``); returns the newest label id."""
+        ``label_timeout_s``, at least ``min_labels``); returns the newest label id.
+        Meanwhile, whenever labels came since the last look, ``preview`` refits a copy of
+        the reward model on them (the live fit), and the next look follows at once."""
         cfg = self.config
         started = time.time()
+        previewed = self._cursor
         while True:
             self._check_stop()
             n_new, top = self.usable_labels_after(self._cursor)
@@ -638,7 +657,20 @@ class ExperimentWorker(LabelSource, RunEvents):
                 return top
             self.set_phase(f"round {r}: waiting for labels ({n_new}/{n})", lambda: min(1.0, n_new / max(1, n)))
             self.top_up()
+            if preview is not None and n_new and top > previewed:
+                self._preview(r, preview, top, n_new)
+                previewed = top
+                continue
             self.stop_event.wait(cfg.poll_seconds)
+
+    def _preview(self, r: int, preview: Preview, top: int, n_new: int) -> None:
+        """The live fit on the labels up to ``top``: its validation accuracy goes to the
+        dashboard, its time to the label → model latency."""
+        with self.timed(r - 1, "reward_preview"):
+            fit = preview(self._answers(self._cursor, top))
+        self._fits.append((top, utcnow()))
+        if fit is not None:
+            self.put_metrics(r - 1, {"preview_labels": n_new, "preview_val_acc": fit.val_acc})
 
     def top_up(self) -> int:
         """While a round waits: keep as many of its pairs open as its labels still need

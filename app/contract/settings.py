@@ -132,6 +132,8 @@ class LearningSettings(BaseModel):
         0.0, "Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit).", "ppo", ge=0.0
     )
     ppo_n_epochs: int = setting(10, "Passes over each PPO rollout.", "ppo", ge=1)
+    ppo_gamma: float = setting(0.99, "PPO's discount: how much a reward k steps ahead counts (γ^k).", "ppo", gt=0.0, le=1.0)
+    ppo_gae_lambda: float = setting(0.95, "PPO's GAE λ: bias (0) against variance (1) of advantages.", "ppo", ge=0.0, le=1.0)
     ppo_batch_size: int = setting(64, "PPO minibatch size.", "ppo", ge=2)
     value_warmup_timesteps: int = setting(20_000, "Critic-only PPO steps before the first policy update.", "ppo", ge=0)
     value_rewarmup_timesteps: int = setting(
@@ -166,6 +168,12 @@ class LearningSettings(BaseModel):
     clip_width: int = setting(320, "Clip width in pixels.", "labelling", ge=16, le=4096)
     clip_height: int = setting(240, "Clip height in pixels.", "labelling", ge=16, le=4096)
     clip_fps: float = setting(30.0, "Clip frames per second.", "labelling", gt=0.0, le=240.0)
+    preview_fits: Flag = setting(
+        True,
+        "While a round waits for labels, refit a copy of the reward model on those in so far (the dashboard's "
+        "live fit; the round's own fit is unchanged).",
+        "labelling",
+    )
     poll_seconds: float = setting(2.0, "How often a waiting worker looks for new labels.", "labelling", gt=0.0, le=3600.0)
 
     @field_validator("fallen_learned_reward", mode="before")

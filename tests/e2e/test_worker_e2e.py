@@ -77,12 +77,13 @@ def _start_worker(db_url: str, data_dir: Path, log: Path, *args: str) -> subproc
     )
 
 
-def _teacher_thread(base_url: str, exp_id: int, teacher_token: str, admin: str, data_dir: Path):
+def _teacher_thread(base_url: str, exp_id: int, teacher_token: str, admin: str, data_dir: Path, pace: float = 0.0):
     from trainer.teacher_client import TeacherClient
 
     client = TeacherClient(
-        base_url, exp_id, labeller_token=teacher_token, admin_token=admin, teacher="oracle", data_dir=data_dir
-    )
+        base_url, exp_id, labeller_token=teacher_token, admin_token=admin, teacher="oracle", data_dir=data_dir,
+        think_seconds=pace,
+    )  # fmt: skip
     stop = threading.Event()
     thread = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.3}, daemon=True)
     thread.start()
@@ -140,7 +141,8 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
     )
     log = tmp_path / "worker.log"
     worker = _start_worker(db_url, data_dir, log)
-    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir)
+    # A second an answer: slow enough that the worker fits live while a round waits.
+    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir, pace=1.0)
     db = Database(Settings(), url=db_url)
     try:
         worker.wait(timeout=400)
@@ -157,7 +159,14 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
             for path in s.scalars(select(Clip.video_path).where(Clip.experiment_id == exp_id)):
                 assert (data_dir / path).stat().st_size > 1000
             ws = s.get(WorkerState, exp_id)
+            per_round = {
+                (m.round_index, m.name): m.value for m in s.scalars(select(Metric).where(Metric.experiment_id == exp_id))
+            }
         assert {"bc_return", "true_return_mean", "reward_val_acc", "return_corr", "labels_total"} <= names
+        # Labels were used by a live fit as they came, not only once the round had them all.
+        assert "preview_val_acc" in names
+        for p in (0, 1):
+            assert per_round[(p, "label_to_model_mean_s")] < per_round[(p, "seconds_wait")] / 2, per_round
         assert sorted(rounds_with_return) == [0, 1, 2]
         assert ws.worker_id is None and ws.phase.startswith("finished")
         # The experiment's reward after a fall is saved with every round's policy (PPO uses it).

@@ -105,6 +105,71 @@ def test_labels_are_spread_over_rounds():
     assert labels_schedule(100, 10, 0.01) == [10] * 10
 
 
+class _TwoAtOnce:
+    """Labels as two labellers answering at once give them: round 1 gets 3 more than it
+    asked for (its quota was passed while the last answers were in flight)."""
+
+    def __init__(self, config):
+        from trainer.run import TeacherLabels
+
+        self.inner = TeacherLabels(config)
+        self.asked: list[int] = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def collect(self, r, segments, n, reward_model, rng, preview=None):
+        self.asked.append(n)
+        return self.inner.collect(r, segments, n + 3 if r == 1 else n, reward_model, rng)
+
+
+def test_labels_beyond_a_rounds_quota_come_off_the_next_rounds_so_the_budget_holds(demos_file, tmp_path):
+    from trainer.run import Run
+
+    config = _config(demos_file, labels=16, rounds=2)
+    source = _TwoAtOnce(config)
+    Run(config, tmp_path / "over", log=lambda _: None, labels=source).run()
+    assert source.asked == [8, 5]
+    assert len(_rows(tmp_path / "over" / "labels.csv")) == 16
+    assert [r["labels"] for r in _rows(tmp_path / "over" / "metrics.csv")] == ["0", "11", "16"]
+
+
+class _Slow:
+    """Labels that arrive one by one, the round's model refitted live after each."""
+
+    def __init__(self, config):
+        from trainer.run import TeacherLabels
+
+        self.inner = TeacherLabels(config)
+        self.fits: list[tuple[int, float]] = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def collect(self, r, segments, n, reward_model, rng, preview=None):
+        answers = self.inner.collect(r, segments, n, reward_model, rng)
+        for k in range(1, len(answers)):
+            fit = preview(answers[:k])
+            self.fits.append((k, fit.train_loss))
+        return answers
+
+
+def test_live_fits_while_labels_arrive_leave_the_run_as_it_was(demos_file, tmp_path):
+    from trainer.run import Run
+
+    config = _config(demos_file)
+    Run(config, tmp_path / "plain", log=lambda _: None).run()
+    slow = _Slow(config)
+    Run(config, tmp_path / "live", log=lambda _: None, labels=slow).run()
+    assert [k for k, _ in slow.fits] == list(range(1, 8)) * 2  # 8 labels a round: 7 live fits each
+    assert len({loss for _, loss in slow.fits}) > 1  # each fit saw the labels it was given
+    assert _rows(tmp_path / "live" / "metrics.csv") == [
+        {**row, "wall_time_s": live["wall_time_s"]}
+        for row, live in zip(_rows(tmp_path / "plain" / "metrics.csv"), _rows(tmp_path / "live" / "metrics.csv"))
+    ]
+    assert _rows(tmp_path / "live" / "labels.csv") == _rows(tmp_path / "plain" / "labels.csv")
+
+
 def test_a_run_asks_for_the_first_rounds_share_of_labels_up_front(demos_file, tmp_path):
     out = tmp_path / "front"
     run(_config(demos_file, first_round_labels=0.75), out)
