@@ -103,13 +103,16 @@ TEACHERS: dict[str, tuple[str, dict[str, float]]] = {
     "oracle": ("oracle", {}),
     "mistake": ("mistake", {"eps_mistake": 0.1}),
 }
+BASELINES = ("sb3_ppo", "sb3_ppo_bc")  # plain SB3 PPO on the true reward (trainer.baseline_ppo)
+
+
 def uses_demos(method: str) -> bool:
-    return METHODS[method][0] not in ("pref_only", "imitation")
+    return METHODS[method][0] not in ("pref_only", "imitation", "sb3_ppo")
 
 
 def uses_labels(method: str) -> bool:
     """Methods with a teacher and a label budget (the others are one cell per demo regime)."""
-    return METHODS[method][0] not in ("bc_only", "true_reward")
+    return METHODS[method][0] not in ("bc_only", "true_reward", *BASELINES)
 
 
 @dataclass(frozen=True)
@@ -294,10 +297,25 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
             "seed": cell.seed,
             "eval_episodes": spec.eval_episodes,
         }
+    if METHODS[cell.method][0] in BASELINES:
+        return {"kind": "sb3_ppo", "config": asdict(baseline_config(spec, cell))}
     config = config_identity(spec.run_config(cell).dump())
     if spec.path == "product" and uses_labels(cell.method):
         return {"kind": "product", "config": config, "pace": spec.teacher_pace}
     return {"kind": "run", "config": config}
+
+
+def baseline_config(spec: GridSpec, cell: Cell) -> Any:
+    """A plain SB3 PPO cell's settings (``trainer.baseline_ppo``): from scratch, or from a
+    clone of the cell's demo regime."""
+    from trainer.baseline_ppo import BaselineConfig
+
+    regime = REGIMES.get(cell.regime, {})
+    return BaselineConfig(
+        env_id=cell.env_id, seed=cell.seed, steps=spec.steps, rounds=spec.rounds, eval_episodes=spec.eval_episodes,
+        from_clone=METHODS[cell.method][0] == "sb3_ppo_bc", demo_episodes=regime.get("demo_episodes", 0),
+        n_demo_segments=regime.get("n_demo_segments", 0), demo_segment_len=regime.get("demo_segment_len", 60),
+    )  # fmt: skip
 
 
 def cell_dir(root: Path, spec: GridSpec, cell: Cell) -> Path:
@@ -354,6 +372,8 @@ def _cell_command(settings: dict[str, Any], directory: Path) -> list[str]:
         ]  # fmt: skip
     if settings["kind"] == "product":
         return [sys.executable, "-m", "trainer.bench", "run-product-cell", str(directory)]
+    if settings["kind"] == "sb3_ppo":
+        return [sys.executable, "-m", "trainer.bench", "run-baseline-cell", str(directory)]
     return [sys.executable, "-m", "trainer.bench", "run-cell", str(directory)]
 
 
@@ -1531,10 +1551,21 @@ def _run_product_cell_main(directory: Path) -> int:
     return run_product_cell(directory, json.loads((directory / "cell.json").read_text()))
 
 
-if __name__ == "__main__":  # python -m trainer.bench run-cell|run-product-cell DIR (the grid's subprocesses)
-    if len(sys.argv) == 3 and sys.argv[1] == "run-cell":
-        sys.exit(_run_cell_main(Path(sys.argv[2])))
-    if len(sys.argv) == 3 and sys.argv[1] == "run-product-cell":
-        sys.exit(_run_product_cell_main(Path(sys.argv[2])))
-    print("usage: python -m trainer.bench run-cell|run-product-cell DIR", file=sys.stderr)
+def _run_baseline_cell_main(directory: Path) -> int:
+    """Entry point of one plain SB3 PPO cell's subprocess (``trainer.baseline_ppo``)."""
+    from trainer.baseline_ppo import BaselineConfig, BaselineRun
+
+    _exit_with_parent()
+    _sample_speed(directory / SPEED_FILE)
+    settings = json.loads((directory / "cell.json").read_text())
+    BaselineRun(BaselineConfig(**settings["config"]), directory, log=lambda line: print(line, flush=True)).run()
+    return 0
+
+
+_CELL_MAINS = {"run-cell": _run_cell_main, "run-product-cell": _run_product_cell_main, "run-baseline-cell": _run_baseline_cell_main}
+
+if __name__ == "__main__":  # python -m trainer.bench run-cell|run-product-cell|run-baseline-cell DIR (the grid's subprocesses)
+    if len(sys.argv) == 3 and sys.argv[1] in _CELL_MAINS:
+        sys.exit(_CELL_MAINS[sys.argv[1]](Path(sys.argv[2])))
+    print(f"usage: python -m trainer.bench {'|'.join(_CELL_MAINS)} DIR", file=sys.stderr)
     sys.exit(2)
