@@ -593,9 +593,10 @@ class Run:
         rng: np.random.Generator,
         round_segs: list[Segment],
     ) -> Any:
-        """The fit round ``r`` would make with ``answers``, on copies: the run's labels,
-        generator, reward model and torch's random state are left as they were, so the
-        round's own fit (when its labels are in) is the one it always was."""
+        """A quick version of the fit round ``r`` will make with ``answers`` (a quarter of
+        its epochs, from the same start), on copies: the run's labels, generator, reward
+        model and torch's random state are left as they were, so the round's own fit
+        (when its labels are in) is the one it always was."""
         import copy
 
         import torch
@@ -616,7 +617,7 @@ class Run:
                 val_mask=val,
                 recent_segments=round_segs,
                 ensemble_size=cfg.ensemble_size,
-                epochs=cfg.reward_epochs,
+                epochs=max(1, cfg.reward_epochs // 4),
                 round_index=r,
                 seed=cfg.seed,
             )

@@ -170,7 +170,7 @@ class LearningSettings(BaseModel):
     clip_fps: float = setting(30.0, "Clip frames per second.", "labelling", gt=0.0, le=240.0)
     preview_fits: Flag = setting(
         True,
-        "While a round waits for labels, refit a copy of the reward model on those in so far (the dashboard's "
+        "While a round waits for labels, refit a copy of the reward model on those in so far, with a quarter of its epochs (the dashboard's "
         "live fit; the round's own fit is unchanged).",
         "labelling",
     )
