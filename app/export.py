@@ -151,6 +151,19 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
             remaining -= len(rows)
 
 
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+"""What a spreadsheet may read as the start of a formula (OWASP, "CSV Injection")."""
+
+
+def spreadsheet_safe(value: Any) -> Any:
+    """A CSV cell that no spreadsheet runs: text starting like a formula gets a leading
+    single quote (OWASP's advice; the csv writer quotes and escapes the rest). Numbers
+    and JSON exports are left as they are."""
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
+
+
 def iter_export(session: Session, fmt: Format, filt: ExportFilter, batch_size: int = 1000) -> Iterator[str]:
     """The export as text in ``fmt``, in chunks of about 64 kB (a chunk is one network write)."""
     if fmt not in FORMATS:
@@ -185,7 +198,7 @@ def _pieces(session: Session, fmt: Format, filt: ExportFilter, batch_size: int) 
         writer = csv.DictWriter(buf, fieldnames=FIELDS, lineterminator="\n")
         writer.writeheader()
         for row in rows:
-            writer.writerow(row)
+            writer.writerow({k: spreadsheet_safe(v) for k, v in row.items()})
             yield buf.getvalue()
             buf.seek(0)
             buf.truncate()

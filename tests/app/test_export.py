@@ -112,3 +112,24 @@ def test_route_streams_with_filters(labelled, tmp_path):
         assert naive.status_code == 422
         (error,) = naive.json()["detail"]
         assert error["loc"] == ["query", "since"] and "needs a timezone" in error["msg"]
+
+
+def test_csv_cells_never_start_a_spreadsheet_formula(migrated_url, tmp_path):
+    """A labeller named like a formula: the CSV cell is prefixed with a quote (OWASP), the
+    JSON export keeps the name as it is, numbers (negative ones too) are left alone."""
+    seeded = seed(migrated_url, 6, name="hop")
+    names = ["=HYPERLINK(\"http://x\")", "@SUM(A1)", "+1+2", "-3", "\tx"]
+    with opened(migrated_url) as db:
+        for name in names:
+            lid, _ = add_labeller(migrated_url, name)
+            with db.session() as s:
+                (a,) = next_assignments(s, lid, s.get(Experiment, seeded.experiment_id), 1, lease_seconds=600)
+                submit_label(s, lid, a.id, "left", 700)
+    _, admin = add_labeller(migrated_url, "root", "admin")
+    with client(migrated_url, tmp_path / "data") as c:
+        as_csv = c.get("/api/v1/labels/export", params={"format": "csv"}, headers=bearer(admin)).text
+        as_json = c.get("/api/v1/labels/export", params={"format": "json"}, headers=bearer(admin)).json()
+    parsed = list(csv.DictReader(io.StringIO(as_csv)))
+    assert [r["labeller"] for r in parsed] == ["'" + n for n in names]
+    assert [r["labeller"] for r in as_json] == names
+    assert all(int(r["label_id"]) > 0 and int(r["response_ms"]) == 700 for r in parsed)
