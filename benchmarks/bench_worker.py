@@ -3,8 +3,9 @@
 Runs the real server and the real worker (separate processes) on a fresh SQLite database
 with the product's default settings (``--set`` changes any) and the bundled Hopper demos, while an oracle
 teacher labels over HTTP as fast as pairs appear. After ``--rounds`` PPO rounds it prints,
-per round, the seconds from the label that completed the round to the refitted reward
-model (mean, p90 and max over every label the round used), and the share of worker wall time per stage.
+per round, the seconds from each label landing to the first reward fit that used it (a
+live fit while the round waited, or the round's own; mean, p90 and max over the round's
+labels), and the share of worker wall time per stage.
 
     .venv/bin/python benchmarks/bench_worker.py --rounds 2 [--set steps=100000 --set labels=100]
 
@@ -42,7 +43,7 @@ def main() -> None:
     from sqlalchemy import select
 
     from app.auth import create_labeller
-    from app.db import Database
+    from app.db import Database, upgrade
     from app.models import Experiment, Metric
     from app.settings import Settings
     from benchmarks._loadgen import start_server, stop_server
@@ -59,6 +60,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="preflab-bench-worker-"))
     url = f"sqlite:///{tmp / 'preflab.db'}"
     data = tmp / "data"
+    upgrade(url)
     server_proc, server_url = start_server(url, data, tmp / "uvicorn.log")
     db = Database(Settings(), url=url)
     with db.session() as s:
@@ -97,7 +99,7 @@ def main() -> None:
     per_round: dict[int, dict[str, float]] = {}
     for r, name, value in rows:
         per_round.setdefault(r if r is not None else -1, {})[name] = value
-    stages = ["bc", "rollout", "render", "database", "query_selection", "fit", "refit", "ppo", "evaluate"]
+    stages = ["bc", "rollout", "render", "database", "query_selection", "reward_preview", "fit", "ppo", "evaluate"]
     totals = {k: sum(m.get(f"seconds_{k}", 0.0) for m in per_round.values()) for k in stages}
     busy = sum(totals.values())
     waits = sum(m.get("seconds_wait", 0.0) for m in per_round.values())
@@ -105,16 +107,21 @@ def main() -> None:
         f"worker wall time {wall:.0f} s for {args.rounds} rounds; {len(client.submitted)} labels "
         f"(teacher pause {args.think_seconds} s per answer)"
     )
-    print("round  label→model mean/p90/max s   fit_s   ppo_s  refits  render_s  labels")
+    print("round  label→model mean/p90/max s   live fits s   wait_s   ppo_s  render_s  labels")
+    labelled = [r for r in sorted(k for k in per_round if k >= 0) if "label_to_model_mean_s" in per_round[r]]
     for r in sorted(k for k in per_round if k >= 0):
         m = per_round[r]
         print(
             f"{r:>5}  {m.get('label_to_model_mean_s', float('nan')):>8.1f} / {m.get('label_to_model_p90_s', float('nan')):>5.1f} / "
-            f"{m.get('label_to_model_max_s', float('nan')):>5.1f}   {m.get('seconds_fit', float('nan')):>5.1f}  "
-            f"{m.get('seconds_ppo', float('nan')):>6.1f}  {m.get('refits_during_ppo', 0):>6.0f}  "
-            f"{m.get('seconds_render', float('nan')):>8.1f}  "
-            f"{m.get('labels_total', float('nan')):>6.0f}"
+            f"{m.get('label_to_model_max_s', float('nan')):>5.1f}   {m.get('seconds_reward_preview', float('nan')):>11.1f}  "
+            f"{m.get('seconds_wait', float('nan')):>6.1f}  {m.get('seconds_ppo', float('nan')):>6.1f}  "
+            f"{m.get('seconds_render', float('nan')):>8.1f}  {m.get('labels_total', float('nan')):>6.0f}"
         )
+    if labelled:
+        # Rounds ask for about as many labels each, so the mean of the rounds' means is the run's.
+        mean = sum(per_round[r]["label_to_model_mean_s"] for r in labelled) / len(labelled)
+        worst_p90 = max(per_round[r]["label_to_model_p90_s"] for r in labelled)
+        print(f"label → model over the run: mean {mean:.1f} s; p90 at most {worst_p90:.1f} s (the worst round's)")
     print("share of busy worker time (excluding waiting for labels, %.0f s):" % waits)
     for k in stages:
         print(f"  {k:<16} {totals[k]:8.1f} s  {100 * totals[k] / busy:5.1f} %")
