@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import os
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -15,19 +16,32 @@ from app.settings import Settings, get_settings
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 
+def private_sqlite_file(url: str) -> Path | None:
+    """The SQLite file of ``url``, created readable by its owner only if it does not exist
+    (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode."""
+    path = url.split(":///", 1)[-1]
+    if not path or path == ":memory:" or path.startswith("file:"):
+        return None
+    file = Path(path)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+    except FileExistsError:
+        pass
+    return file
+
+
 def make_engine(settings: Settings | None = None, url: str | None = None, *, immediate: bool = True) -> Engine:
     """An engine for ``url``; on SQLite, ``immediate`` makes every transaction take the write lock."""
     settings = settings or get_settings()
     url = url or settings.resolved_database_url
     if url.startswith("sqlite"):
-        path = url.split(":///", 1)[-1]
-        if path and path != ":memory:":
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        private_sqlite_file(url)
         engine = create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},
         )
-        busy_ms = settings.sqlite_busy_timeout_ms
+        busy_ms, synchronous = settings.sqlite_busy_timeout_ms, settings.sqlite_synchronous
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record):  # type: ignore[no-untyped-def]
@@ -38,7 +52,7 @@ def make_engine(settings: Settings | None = None, url: str | None = None, *, imm
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute(f"PRAGMA busy_timeout={busy_ms}")
             cur.execute("PRAGMA foreign_keys=ON")
-            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.execute(f"PRAGMA synchronous={synchronous}")
             cur.close()
 
         @event.listens_for(engine, "begin")
@@ -126,7 +140,5 @@ def upgrade(url: str, revision: str = "head") -> None:
     from alembic import command
 
     if url.startswith("sqlite"):
-        path = url.split(":///", 1)[-1]
-        if path and path != ":memory:":
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        private_sqlite_file(url)
     command.upgrade(alembic_config(url), revision)

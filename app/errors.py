@@ -22,6 +22,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as PoolTimeoutError
 
+from app.labelling import LabelError
+
 log = logging.getLogger("preflab.errors")
 
 RETRY_AFTER_S = 2
@@ -62,6 +64,15 @@ def _is_connection_problem(exc: DBAPIError) -> bool:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers on ``app`` (called by ``create_app``)."""
+
+    @app.exception_handler(LabelError)
+    async def _label(_request: Request, exc: LabelError) -> JSONResponse:
+        # A refused answer, change or undo (app/labelling.py): its status, its message and,
+        # where set, a code a client acts on (e.g. keep an answer while paused).
+        body: dict[str, str] = {"detail": exc.message}
+        if exc.code:
+            body["code"] = exc.code
+        return JSONResponse(body, status_code=exc.status_code)
 
     @app.exception_handler(OverflowError)
     async def _overflow(_request: Request, exc: OverflowError) -> JSONResponse:

@@ -12,6 +12,10 @@
   has a free slot; otherwise the pair would get more answers than it wants.
 - An answer to an expired lease is accepted if the pair still has a free slot for the
   labeller; otherwise it is refused with 410 (the pair went to others meanwhile).
+- Only an active experiment takes answers, changes and undos; a paused or finished one
+  refuses them (409, code ``experiment_paused`` / ``experiment_done``) and nothing is
+  stored or changed. The labelling page keeps an answer refused for a pause and sends it
+  when the experiment is active again.
 
 Every function locks the comparison row first (``SELECT ... FOR UPDATE`` on
 PostgreSQL; on SQLite the transaction already holds the write lock), so label counts and
@@ -26,17 +30,21 @@ from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
-from app.models import CHOICES, Assignment, Comparison, Label, utcnow
+from app.models import CHOICES, Assignment, Comparison, Experiment, Label, utcnow
 
 # Choices that use up one of the comparison's labels_wanted slots.
 COUNTED_CHOICES: frozenset[str] = frozenset(c for c in CHOICES if c != "skip")
 
 
 # Built once (see app/assignment.py: statement building costs more than running it).
-_A, _C, _L = Assignment.__table__, Comparison.__table__, Label.__table__
+_A, _C, _L, _E = Assignment.__table__, Comparison.__table__, Label.__table__, Experiment.__table__
 _ASSIGNMENT_AND_LOCK = (
-    select(_A.c.comparison_id, _A.c.left_clip_id, _A.c.right_clip_id, _A.c.expires_at, _A.c.completed_at, _C.c.experiment_id)
+    select(
+        _A.c.comparison_id, _A.c.left_clip_id, _A.c.right_clip_id, _A.c.expires_at, _A.c.completed_at,
+        _C.c.experiment_id, _E.c.status,
+    )  # fmt: skip
     .join(_C, _C.c.id == _A.c.comparison_id)
+    .join(_E, _E.c.id == _C.c.experiment_id)
     .where(_A.c.id == bindparam("assignment_id"), _A.c.labeller_id == bindparam("labeller_id"))
     .with_for_update(of=_C)
 )
@@ -59,13 +67,15 @@ _OWN_LABEL = select(Label).where(Label.comparison_id == bindparam("comparison_id
 
 
 class LabelError(Exception):
-    """A refused label operation; ``status_code`` is the HTTP status the API answers with."""
+    """A refused label operation; ``status_code`` is the HTTP status the API answers with,
+    ``code`` (where set) a name a client can act on without reading the message."""
 
     status_code = 400
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, code: str | None = None) -> None:
         super().__init__(message)
         self.message = message
+        self.code = code
 
 
 class NotFound(LabelError):
@@ -78,6 +88,25 @@ class Conflict(LabelError):
 
 class Gone(LabelError):
     status_code = 410
+
+
+# Experiment status -> (code, what the labeller is told).
+_CLOSED = {
+    "paused": ("experiment_paused", "is paused: it takes no answers until an admin resumes it"),
+    "done": ("experiment_done", "is finished: it takes no more answers"),
+}
+
+
+def check_open(experiment_id: int, experiment_status: str) -> None:
+    """Refuse (409) any change of labels in an experiment that is not active."""
+    if experiment_status in _CLOSED:
+        code, why = _CLOSED[experiment_status]
+        raise Conflict(f"experiment {experiment_id} {why}; nothing was stored or changed", code)
+
+
+def _check_open_for(session: Session, comparison: Comparison) -> None:
+    experiment_status = session.scalar(select(Experiment.status).where(Experiment.id == comparison.experiment_id))
+    check_open(comparison.experiment_id, experiment_status or "")
 
 
 def _check_choice(choice: str) -> None:
@@ -131,6 +160,8 @@ def submit_label(
             f"you already answered this pair with {existing.choice!r} (label {existing.id}); "
             f"change it with PUT /api/v1/labels/{existing.id} or undo it with DELETE /api/v1/labels/{existing.id}"
         )
+    # After the repeat check: a retried answer that was stored before a pause is still a 200.
+    check_open(row.experiment_id, row.status)
     expired = row.completed_at is None and row.expires_at <= now
     if expired and choice in COUNTED_CHOICES and not has_free_slot(session, row.comparison_id, labeller_id, now):
         raise Gone(
@@ -169,6 +200,7 @@ def change_label(
     now = now or utcnow()
     label = _own_label(session, labeller_id, label_id)
     comparison = _lock_comparison(session, label.comparison_id)
+    _check_open_for(session, comparison)
     session.refresh(label)
     was, will = label.choice in COUNTED_CHOICES, choice in COUNTED_CHOICES
     if will and not was and not has_free_slot(session, comparison.id, labeller_id, now):
@@ -203,6 +235,7 @@ def undo_label(
     now = now or utcnow()
     label = _own_label(session, labeller_id, label_id)
     comparison = _lock_comparison(session, label.comparison_id)
+    _check_open_for(session, comparison)
     session.refresh(label)
     counted = label.choice in COUNTED_CHOICES
     if not counted and not has_free_slot(session, comparison.id, labeller_id, now):

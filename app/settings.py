@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -40,6 +41,12 @@ class Settings(BaseSettings):
         default=600, ge=5, description="How long a labeller holds an assigned pair before it returns to the pool."
     )
     sqlite_busy_timeout_ms: int = Field(default=15000, ge=0, description="SQLite busy timeout.")
+    sqlite_synchronous: Literal["NORMAL", "FULL"] = Field(
+        default="NORMAL",
+        description="SQLite's durability (WAL mode). NORMAL: a crash or kill of any preflab process loses "
+        "nothing; a power cut or OS crash can lose the last commits (never corrupts). FULL: those too "
+        "survive, each commit waits for the disk.",
+    )
     max_body_bytes: int = Field(default=1_000_000, description="Largest request body the API accepts.")
 
     @model_validator(mode="after")

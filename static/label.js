@@ -12,6 +12,7 @@ import { PairPlayer } from "./player.js";
 
 const QUEUE_N = 3;          // the pair on screen and two more loading behind it
 const EMPTY_POLL_MS = 4000; // how often an empty queue asks again
+const CLOSED_POLL_MS = 15000; // how often a paused (or unknown) experiment asks again
 const KEEP_HISTORY = 20;    // answers that can be undone, newest last
 
 const CHOICE_KEYS = {
@@ -75,6 +76,7 @@ let refilling = null;
 let refillAgain = false;
 let signedOut = false;
 let lastRefillFailed = false;
+let closedDetail = null; // why the server hands out nothing (experiment paused or gone), while it does
 
 const outbox = new Outbox(api, experimentId, `preflab:outbox:v1:${labellerId}:${experimentId}`, onOutboxChange);
 // Answers left unsent by an earlier visit count as answered here too.
@@ -118,6 +120,7 @@ function refill() {
           ahead.push(makePlayer(a));
         }
         lastRefillFailed = false;
+        closedDetail = null;
         setOffline(false);
       } while (refillAgain);
     } catch (err) {
@@ -138,8 +141,10 @@ function handleFetchError(err) {
     return;
   }
   if (err instanceof ApiError && err.status === 404) {
-    showStageMessage(`This experiment is not taking labels: ${err.detail}`);
-    stats.state = "error";
+    // Paused, finished or gone: the pair on screen can still be answered (the answer is
+    // kept here while the experiment is paused); ask again now and then.
+    closedDetail = err.detail;
+    if (!current) showClosed();
     return;
   }
   lastRefillFailed = true;
@@ -156,12 +161,19 @@ function setOffline(offline, why) {
   }
 }
 
-function schedulePoll() {
+function schedulePoll(ms = EMPTY_POLL_MS) {
   clearTimeout(pollTimer);
   pollTimer = setTimeout(() => {
     pollTimer = 0;
     if (!current && !signedOut) refill();
-  }, EMPTY_POLL_MS);
+  }, ms);
+}
+
+function showClosed() {
+  showStageMessage(`This experiment is not taking labels now: ${closedDetail} Checking again every ${CLOSED_POLL_MS / 1000} s.`);
+  stats.state = "closed";
+  pendingSwitch = null;
+  schedulePoll(CLOSED_POLL_MS);
 }
 
 /** Put the next loaded pair on screen; t0 is the keypress that asked for it. */
@@ -185,6 +197,8 @@ function showNext(t0, kind = "answer") {
       pendingSwitch = t0 === null ? pendingSwitch : { t0, kind };
     } else if (signedOut || stats.state === "error") {
       pendingSwitch = null;
+    } else if (closedDetail !== null) {
+      showClosed();
     } else if (lastRefillFailed) {
       showStageMessage("Cannot reach the server — trying again every few seconds.");
       stats.state = "offline";

@@ -13,6 +13,12 @@ import { ApiError } from "./api.js";
 const BACKOFF_MS = [1000, 2000, 4000, 8000, 15000];
 const KEEP_RESULTS = 50;
 
+/** The server's code for an experiment that takes no answers now (paused or done), if that is why. */
+function closedCode(err) {
+  const code = err.body && typeof err.body === "object" ? err.body.code : null;
+  return code === "experiment_paused" || code === "experiment_done" ? code : null;
+}
+
 export class Outbox {
   /**
    * @param {import("./api.js").Api} api
@@ -201,6 +207,10 @@ export class Outbox {
         // Usually a newer sign-in (another tab) replaced this page's CSRF token.
         return { blocked: true, message: "This page's session changed (signed in again elsewhere?): reload the page." };
       }
+      if (closedCode(err) === "experiment_paused") {
+        // Nothing was stored; the answer stays here and goes once the experiment resumes.
+        return { retry: true, message: "the experiment is paused; answers wait in this browser until it resumes" };
+      }
       if (err.retryable) return { retry: true, message: err.message };
       return { refused: true, status: err.status, message: err.detail };
     }
@@ -218,7 +228,7 @@ export class Outbox {
       this.results[op.ref] = { labelId: data.id };
       return { ok: true, label: data };
     } catch (err) {
-      if (err instanceof ApiError && err.status === 409) return this._changeExisting(op);
+      if (err instanceof ApiError && err.status === 409 && !closedCode(err)) return this._changeExisting(op);
       throw err;
     }
   }

@@ -49,7 +49,7 @@ from trainer.experts import (  # noqa: F401
     train_expert,
     uses_vecnormalize,
 )
-from trainer.types import DemoFormatError, Demos
+from trainer.types import DemoFormatError, Demos, check_env_dims, check_npz_size
 
 # --------------------------------------------------------------------------- bundled files
 
@@ -110,34 +110,6 @@ def collect_demos(
 
 
 # --------------------------------------------------------------------------- importers
-
-
-def _check_env_dims(demos_obs: np.ndarray, demos_act: np.ndarray, env_id: str | None, source: str) -> None:
-    """Refuse demos whose obs/action widths do not match ``env_id`` (BC would fail later, obscurely)."""
-    if env_id is None:
-        return
-    import gymnasium as gym
-
-    try:
-        env = gym.make(env_id)
-    except Exception as exc:
-        raise DemoFormatError(f"{source}: cannot make env {env_id!r} to check the demos against it: {exc}") from exc
-    try:
-        obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
-    finally:
-        env.close()
-    if obs_shape is None or len(obs_shape) != 1 or act_shape is None or len(act_shape) != 1:
-        raise DemoFormatError(f"{source}: {env_id} has non-vector spaces {obs_shape}/{act_shape}; only Box spaces are supported")
-    if demos_obs.shape[1] != obs_shape[0]:
-        raise DemoFormatError(
-            f"{source}: observations have {demos_obs.shape[1]} dims but {env_id} observations have {obs_shape[0]}; "
-            f"these demos are for another env (pass the right --env)"
-        )
-    if demos_act.shape[1] != act_shape[0]:
-        raise DemoFormatError(
-            f"{source}: actions have {demos_act.shape[1]} dims but {env_id} actions have {act_shape[0]}; "
-            f"these demos are for another env (pass the right --env)"
-        )
 
 
 def _as_2d(name: str, arr: np.ndarray, source: str) -> np.ndarray:
@@ -250,7 +222,7 @@ def import_minari(path: str | Path, env_id: str | None = None) -> Demos:
         raise DemoFormatError(f"{h5_path}: episodes disagree on widths (obs {sorted(obs_dims)}, actions {sorted(act_dims)})")
     env_id = env_id or _env_id_from_spec(meta.get("env_spec"))
     obs_all, act_all = np.concatenate(obs_l), np.concatenate(act_l)
-    _check_env_dims(obs_all, act_all, env_id, str(src))
+    check_env_dims(obs_all, act_all, env_id, str(src))
     rewards = np.concatenate(rew_l)
     return Demos(
         obs=obs_all,
@@ -318,7 +290,7 @@ def import_imitation(path: str | Path, env_id: str | None = None) -> Demos:
     if len({o.shape[1] for o in obs_l}) > 1 or len({a.shape[1] for a in act_l}) > 1:
         raise DemoFormatError(f"{src}: trajectories disagree on observation or action widths")
     obs_all, act_all = np.concatenate(obs_l), np.concatenate(act_l)
-    _check_env_dims(obs_all, act_all, env_id, str(src))
+    check_env_dims(obs_all, act_all, env_id, str(src))
     rewards = np.concatenate(rew_l)
     return Demos(
         obs=obs_all,
@@ -341,6 +313,7 @@ _Traj = tuple[np.ndarray, np.ndarray, "np.ndarray | None", bool]
 
 
 def _imitation_npz_trajectories(src: Path) -> list[_Traj]:
+    check_npz_size(src)
     try:
         data = np.load(src, allow_pickle=False)
     except ValueError as exc:

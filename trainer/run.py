@@ -33,7 +33,7 @@ import numpy as np
 from app.contract.settings import LearningSettings
 from trainer.files import atomic_write_bytes
 from trainer.labels import CHOICES, USABLE_CHOICES, preference_target
-from trainer.types import Demos, Segment
+from trainer.types import Demos, Segment, check_env_dims
 
 METRIC_FIELDS = [
     "round",
@@ -120,6 +120,7 @@ def load_demos(config: LearningSettings) -> tuple[Demos, Demos, float | None]:
 
     path = Path(config.demos) if config.demos else bundled_demos_path(config.env_id)
     demos = Demos.load(path)
+    check_env_dims(demos.obs, demos.actions, config.env_id, str(path))
     expert = demos.meta.get("expert_return")
     if isinstance(expert, dict):  # trainer.demos.collect_demos stores {"mean", "std"}
         expert = expert.get("mean")

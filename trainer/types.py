@@ -7,6 +7,8 @@ clip renderer and the reward model agree on them.
 from __future__ import annotations
 
 import json
+import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,80 @@ SEGMENT_FORMAT_VERSION = 1
 
 class DemoFormatError(ValueError):
     """A demo file is missing, unreadable or does not hold what a demo file must."""
+
+
+# A demo file's arrays, unpacked, may not exceed this (a few MB compress to gigabytes).
+MAX_DEMO_BYTES_ENV = "PREFLAB_MAX_DEMO_BYTES"
+DEFAULT_MAX_DEMO_BYTES = 2 * 1024**3
+
+
+def max_demo_bytes() -> int:
+    raw = os.environ.get(MAX_DEMO_BYTES_ENV, "")
+    try:
+        return int(raw) if raw else DEFAULT_MAX_DEMO_BYTES
+    except ValueError:
+        raise DemoFormatError(f"{MAX_DEMO_BYTES_ENV}={raw!r} is not a whole number of bytes") from None
+
+
+def check_npz_size(path: Path, limit: int | None = None) -> None:
+    """Refuse an .npz whose arrays would unpack to more than ``limit`` bytes, from each
+    member's own header (shape × item size) before any array is read, and any member that
+    is a pickled object array or declares more data than it holds. Not a zip: nothing to
+    check here (``np.load`` then says what the file is)."""
+    limit = max_demo_bytes() if limit is None else limit
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                name = info.filename[: -len(".npy")]
+                with archive.open(info) as member:
+                    try:
+                        version = np.lib.format.read_magic(member)
+                        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                        shape, _, dtype = read(member)
+                    except (ValueError, OSError, SyntaxError) as exc:
+                        raise DemoFormatError(f"{path}: array {name!r} has a broken header ({exc})") from None
+                if dtype.hasobject:
+                    raise DemoFormatError(f"{path}: {name!r} is a pickled object array; only numeric arrays are read")
+                nbytes = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+                if nbytes > info.file_size:
+                    raise DemoFormatError(
+                        f"{path}: {name!r} declares shape {shape} ({nbytes:,} bytes) but holds {info.file_size:,}; the file is corrupt"
+                    )
+                total += nbytes
+    except zipfile.BadZipFile:
+        return
+    if total > limit:
+        raise DemoFormatError(
+            f"{path} unpacks to {total / 2**20:,.0f} MiB, more than the {limit / 2**20:,.0f} MiB limit; "
+            f"if the demos really are that large, raise {MAX_DEMO_BYTES_ENV}"
+        )
+
+
+def check_env_dims(obs: np.ndarray, actions: np.ndarray, env_id: str | None, source: str) -> None:
+    """Refuse demos whose obs/action widths do not match ``env_id`` (BC would fail later, obscurely)."""
+    if env_id is None:
+        return
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+    except Exception as exc:
+        raise DemoFormatError(f"{source}: cannot make env {env_id!r} to check the demos against it: {exc}") from exc
+    try:
+        obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    finally:
+        env.close()
+    if obs_shape is None or len(obs_shape) != 1 or act_shape is None or len(act_shape) != 1:
+        raise DemoFormatError(f"{source}: {env_id} has non-vector spaces {obs_shape}/{act_shape}; only Box spaces are supported")
+    for what, arr, want in (("observations", obs, obs_shape[0]), ("actions", actions, act_shape[0])):
+        if arr.shape[1] != want:
+            raise DemoFormatError(
+                f"{source}: {what} have {arr.shape[1]} dims but {env_id} {what} have {want}; "
+                f"these demos are for another env (pass the right --env, or other demos)"
+            )
 
 
 @dataclass
@@ -54,6 +130,22 @@ class Demos:
                 f"'episode_ends' must be strictly increasing positive indices ending at {n}, got {ends[:5]}..."
             )
         self.episode_ends = ends
+        # BC dies on a NaN with a torch error far from its cause; say where it is instead.
+        for name in ("obs", "actions", "rewards"):
+            arr = getattr(self, name)
+            if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+                raise DemoFormatError(f"'{name}' holds {arr.dtype} values; demos are numbers")
+            # Rewards may be NaN (unknown, e.g. imported without them), never infinite.
+            bad = np.isinf(arr) if name == "rewards" else ~np.isfinite(arr)
+            if bad.ndim > 1:
+                bad = bad.any(axis=1)
+            if bad.any():
+                step = int(np.argmax(bad))
+                episode = int(np.searchsorted(ends, step, side="right"))
+                raise DemoFormatError(
+                    f"'{name}' holds {'infinite' if name == 'rewards' else 'NaN or infinite'} values at {int(bad.sum())} "
+                    f"step(s) (first: step {step}, in episode {episode}); clean or re-collect the demos"
+                )
 
     @property
     def n_episodes(self) -> int:
@@ -115,17 +207,25 @@ class Demos:
     @classmethod
     def load(cls, path: str | Path) -> "Demos":
         path = Path(path)
-        if not path.exists():
+        if not path.is_file():
             raise DemoFormatError(f"demo file {path} does not exist")
+        check_npz_size(path)
         try:
             data = np.load(path, allow_pickle=False)
         except Exception as exc:  # zipfile/ValueError/OSError: all mean "not a demo npz"
             raise DemoFormatError(f"{path} is not a readable .npz demo file: {exc}") from exc
+        if not hasattr(data, "files"):
+            raise DemoFormatError(f"{path} holds a single array, not a demo .npz (obs, actions, rewards, terminals, episode_ends)")
         required = ("obs", "actions", "rewards", "terminals", "episode_ends")
         missing = [k for k in required if k not in data.files]
         if missing:
             raise DemoFormatError(f"{path} lacks the demo field(s) {missing}; it holds {sorted(data.files)}")
-        meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+        try:
+            meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+        except json.JSONDecodeError as exc:
+            raise DemoFormatError(f"{path}: 'meta' is not JSON ({exc})") from None
+        if not isinstance(meta, dict):
+            raise DemoFormatError(f"{path}: 'meta' is not a JSON object")
         return cls(
             obs=data["obs"].astype(np.float32),
             actions=data["actions"].astype(np.float32),

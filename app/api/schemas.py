@@ -286,6 +286,17 @@ class LabelsPublic(BaseModel):
     count: int
 
 
+class LabelRefused(BaseModel):
+    """A refused answer, change or undo."""
+
+    detail: str = Field(description="What was refused and what to do.")
+    code: str | None = Field(
+        default=None,
+        description="Where a client can act on it: `experiment_paused` (send it again once the "
+        "experiment is active), `experiment_done` (it will never be taken).",
+    )
+
+
 class UndoPublic(BaseModel):
     undone: int
     assignment: AssignmentPublic

@@ -50,13 +50,18 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"demo file {demos} does not exist", param_hint="--demos")
         from trainer.run import run as run_loop
         from trainer.teachers import make_teacher
-        from trainer.types import DemoFormatError
+        from trainer.types import DemoFormatError, Demos, check_env_dims
 
         params = parse_key_values(teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True)
         given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
         given.update(teacher=teacher, teacher_params=params, seed=seed, method=method)
         given.update({k: v for k, v in (("labels", labels), ("steps", steps), ("rounds", rounds)) if v is not None})
         if demos is not None:
+            try:  # before anything trains
+                loaded = Demos.load(demos)
+                check_env_dims(loaded.obs, loaded.actions, env, str(demos))
+            except DemoFormatError as exc:
+                raise typer.BadParameter(str(exc), param_hint="--demos") from None
             given["demos"] = str(demos.resolve())
         try:
             make_teacher(teacher, **params)

@@ -98,6 +98,13 @@ def up(
                 if demos is not None:
                     if not demos.exists():
                         fail(f"--demos {demos} does not exist; make one with `preflab demos collect`.")
+                    from trainer.types import DemoFormatError, Demos, check_env_dims
+
+                    try:  # before anything starts: BC would otherwise fail minutes later
+                        loaded = Demos.load(demos)
+                        check_env_dims(loaded.obs, loaded.actions, env, str(demos))
+                    except DemoFormatError as exc:
+                        fail(f"--demos: {exc}")
                     config["demos"] = str(demos.resolve())
                 else:
                     from trainer.demos import bundled_demos_path

@@ -206,4 +206,39 @@ def test_labellers_see_only_active_experiments(world):
     assert c.get(f"/api/v1/experiments/{paused.experiment_id}", headers=world["ann"]).status_code == 404
     all_names = {e["name"] for e in c.get("/api/v1/experiments", headers=world["admin"]).json()["data"]}
     assert all_names == {"hopper", "paused"}
-    assert c.get(f"/api/v1/experiments/{paused.experiment_id}/queue", headers=world["ann"]).json()["assignments"] == []
+    for route in ("queue", "next", "progress"):
+        r = c.get(f"/api/v1/experiments/{paused.experiment_id}/{route}", headers=world["ann"])
+        # The same answer as for an experiment that does not exist.
+        assert r.status_code == 404 and r.json() == {"detail": f"No experiment {paused.experiment_id}; list them with GET /api/v1/experiments."}, route
+    # An admin sees it, with nothing to hand out while it is paused.
+    assert c.get(f"/api/v1/experiments/{paused.experiment_id}/queue", headers=world["admin"]).json()["assignments"] == []
+
+
+def _status(world, status):
+    r = world["c"].patch(f"/api/v1/experiments/{world['exp']}", json={"status": status}, headers=world["admin"])
+    assert r.status_code == 200
+
+
+@pytest.mark.parametrize("closed", ["paused", "done"])
+def test_a_closed_experiment_refuses_answers_changes_and_undos_and_stores_nothing(world, closed):
+    c, exp, ann = world["c"], world["exp"], world["ann"]
+    first, second = c.get(f"/api/v1/experiments/{exp}/queue?n=2", headers=ann).json()["assignments"]
+    answered = c.post("/api/v1/labels", json={"assignment_id": first["assignment_id"], "choice": "left"}, headers=ann).json()
+    _status(world, closed)
+    before = stored_labels(world["url"])
+
+    new = c.post("/api/v1/labels", json={"assignment_id": second["assignment_id"], "choice": "right"}, headers=ann)
+    change = c.put(f"/api/v1/labels/{answered['id']}", json={"choice": "right"}, headers=ann)
+    undo = c.delete(f"/api/v1/labels/{answered['id']}", headers=ann)
+    for r in (new, change, undo):
+        assert r.status_code == 409, r.text
+        assert r.json()["code"] == f"experiment_{closed}" and f"experiment {exp} is" in r.json()["detail"]
+    assert stored_labels(world["url"]) == before == [(world["ann_id"], "left")]
+    # A retry of the answer stored before the pause is still the idempotent 200.
+    repeat = c.post("/api/v1/labels", json={"assignment_id": first["assignment_id"], "choice": "left"}, headers=ann)
+    assert repeat.status_code == 200 and repeat.json()["id"] == answered["id"]
+
+    _status(world, "active")
+    r = c.post("/api/v1/labels", json={"assignment_id": second["assignment_id"], "choice": "right"}, headers=ann)
+    assert r.status_code == 201
+    assert stored_labels(world["url"]) == [(world["ann_id"], "left"), (world["ann_id"], "right")]

@@ -273,3 +273,40 @@ def test_answers_made_offline_are_kept_and_sent_when_back(sqlite_live_server, cl
         assert labels[second["comparisonId"]].right_clip_id == second["right"]["clipId"]
     finally:
         context.close()
+
+
+def test_answers_given_while_the_experiment_is_paused_wait_in_the_browser_and_land_when_it_resumes(
+    sqlite_live_server, clip_files, page, artifacts
+):
+    server = sqlite_live_server
+    s = seed(server, clip_files, [(0, 1), (2, 3), (4, 5)], name="pause-test")
+    page.goto(f"{server.url}/t/{s.token}")
+    first = wait_new_pair(page)
+    page.wait_for_function("() => [...document.querySelectorAll('video')].every(v => v.readyState >= 4)")
+    with httpx.Client(base_url=server.url + "/api/v1", headers=s.admin, timeout=10) as api:
+        assert api.patch(f"/experiments/{s.experiment_id}", json={"status": "paused"}).status_code == 200
+
+        # The pairs already loaded can still be answered; the server refuses to store them...
+        page.keyboard.press("ArrowLeft")
+        second = wait_new_pair(page, first["comparisonId"])
+        page.wait_for_function("() => document.getElementById('save-state').textContent.includes('paused')")
+        page.keyboard.press("ArrowRight")
+        third = wait_new_pair(page, second["comparisonId"])
+        page.keyboard.press("ArrowUp")
+        # ...and with nothing left to show, the page says why instead of "no pairs waiting".
+        page.wait_for_selector("#stage-message:has-text('not taking labels now')")
+        page.screenshot(path=str(artifacts / "labelling-paused.png"))
+        assert page.evaluate("() => window.preflabStats.outbox.pending") == 3
+        assert labels_in_db(server.database_url, s.labeller_id) == {}
+
+        assert api.patch(f"/experiments/{s.experiment_id}", json={"status": "active"}).status_code == 200
+    wait_all_saved(page, timeout=40_000)
+    labels = labels_in_db(server.database_url, s.labeller_id)
+    assert {c: (l.choice, l.left_clip_id) for c, l in labels.items()} == {
+        first["comparisonId"]: ("left", first["left"]["clipId"]),
+        second["comparisonId"]: ("right", second["left"]["clipId"]),
+        third["comparisonId"]: ("equal", third["left"]["clipId"]),
+    }
+    assert "All answers saved" in page.locator("#save-state").inner_text()
+    page.wait_for_selector("#stage-message:has-text('No pairs waiting')", timeout=20_000)
+    assert page.js_errors == []

@@ -71,3 +71,30 @@ def test_up_serves_real_clips_and_a_teacher_labels_them(tmp_path, tiny_demos):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, log.read_text()[-3000:]
+
+
+def test_up_refuses_a_broken_demo_file_before_starting_anything(tmp_path, tiny_demos):
+    import numpy as np
+
+    data = np.load(tiny_demos)
+    arrays = {k: data[k].copy() for k in data.files}
+    arrays["actions"][7, 1] = np.nan
+    broken = tmp_path / "broken.npz"
+    np.savez_compressed(broken, **arrays)
+    env = dict(os.environ, PREFLAB_DATA_DIR=str(tmp_path / "data"))
+    for key in ("PREFLAB_DATABASE_URL", "PREFLAB_SECRET", "PREFLAB_DEV"):
+        env.pop(key, None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "preflab", "up", "--demos", str(broken), "--port", str(free_port()), "--experiment", "broken"],
+        env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "'actions' holds NaN or infinite values at 1 step(s) (first: step 7, in episode 0)" in proc.stderr + proc.stdout
+    assert "preflab is up" not in proc.stdout
+    # Nothing stored: no experiment was created from the broken file.
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(f"sqlite:///{tmp_path / 'data' / 'preflab.db'}")
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT count(*) FROM experiment")).scalar() == 0
+    engine.dispose()

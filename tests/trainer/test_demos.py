@@ -397,3 +397,53 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path, tiny_expert: Pat
     res = runner.invoke(app, ["expert", "eval", "--expert", str(tmp_path)])
     assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
 
+
+
+def _bundled_copy() -> dict[str, np.ndarray]:
+    data = np.load(bundled_demos_path("Hopper-v5"))
+    return {k: data[k].copy() for k in data.files}
+
+
+def test_broken_demo_files_are_refused_before_anything_trains_with_the_step_or_limit_named(tmp_path: Path) -> None:
+    arrays = _bundled_copy()
+    arrays["obs"][1500, 4] = np.nan  # episode 1 of the bundled demos (1,000 steps each)
+    np.savez_compressed(tmp_path / "nan.npz", **arrays)
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", "--demos", str(tmp_path / "nan.npz"), "--steps", "2048", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "'obs' holds NaN or infinite values at 1 step(s) (first: step 1500, in episode 1)" in flat(res.output)
+    assert not out.exists()  # nothing started
+
+    arrays = _bundled_copy()
+    arrays["actions"][3, 0] = np.inf
+    np.savez_compressed(tmp_path / "inf.npz", **arrays)
+    with pytest.raises(DemoFormatError, match=r"'actions' holds NaN or infinite values .* step 3, in episode 0"):
+        Demos.load(tmp_path / "inf.npz")
+
+    # Another env's demos: refused by `preflab run --env` before it trains.
+    res = runner.invoke(app, ["run", "--env", "Humanoid-v5", "--demos", str(bundled_demos_path("Hopper-v5")), "--out", str(out)])
+    assert res.exit_code == 2 and "observations have 11 dims but Humanoid-v5 observations have 348" in flat(res.output)
+
+
+def test_a_demo_file_that_unpacks_past_the_limit_is_refused_without_reading_it(tmp_path: Path, monkeypatch) -> None:
+    # 171 MB of zeros compresses to under 1 MB: a small file, a large allocation.
+    n = 3_000_000
+    zeros = np.zeros((n, 10), np.float32)
+    np.savez_compressed(tmp_path / "bomb.npz", obs=zeros, actions=zeros[:, :3], rewards=zeros[:, 0],
+                        terminals=np.zeros(n, bool), episode_ends=np.array([n]))
+    del zeros
+    assert (tmp_path / "bomb.npz").stat().st_size < 1_000_000
+    monkeypatch.setenv("PREFLAB_MAX_DEMO_BYTES", str(50 * 2**20))
+    with pytest.raises(DemoFormatError, match=r"unpacks to 163 MiB, more than the 50 MiB limit; .* PREFLAB_MAX_DEMO_BYTES"):
+        Demos.load(tmp_path / "bomb.npz")
+
+    # A header that claims more than the member holds (a crafted file) is corrupt, not allocated.
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "liar.npz", "w") as z:
+        header = {"descr": "<f4", "fortran_order": False, "shape": (10**12, 11)}
+        with z.open("obs.npy", "w") as f:
+            np.lib.format.write_array_header_1_0(f, header)
+            f.write(b"\0" * 64)
+    with pytest.raises(DemoFormatError, match=r"'obs' declares shape \(1000000000000, 11\) .* the file is corrupt"):
+        Demos.load(tmp_path / "liar.npz")

@@ -11,7 +11,7 @@ from sqlalchemy import Connection, bindparam, func, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
+from app.api.deps import Caller, CurrentLabeller, DatabaseDep, SettingsDep
 from app.api.routes.experiments import get_experiment
 from app.api.schemas import AssignmentPublic, ClipView, NextPublic, Progress, QueuePublic
 from app.assignment import EXPERIMENT, LABELLER, MAX_QUEUE, Lease, next_assignments, queue_remaining
@@ -72,25 +72,29 @@ def progress_of(session: Session | Connection, labeller_id: int, experiment_id: 
     return Progress(labelled_today=today, labelled_total=total, queue_remaining=max(0, remaining) if active else 0)
 
 
-def _queue(db: DatabaseDep, labeller_id: int, experiment_id: int, n: int, lease_seconds: int) -> tuple[list[AssignmentPublic], Progress]:
+def _queue(db: DatabaseDep, labeller: Caller, experiment_id: int, n: int, lease_seconds: int) -> tuple[list[AssignmentPublic], Progress]:
     # The claim runs in a short write transaction; progress is read afterwards without
     # the write lock, so on SQLite other labellers wait only for the claim itself.
-    # A paused experiment answers with an empty queue (not 404) so an open page just waits.
+    # A paused or finished experiment is a 404 to labellers (as on every route; the page
+    # polls until it is active again) and an empty queue to admins.
     with db.session() as session:
-        experiment = get_experiment(session, experiment_id)
+        experiment = get_experiment(session, experiment_id, labeller)
         active = experiment.status == "active"
-        items = next_assignments(session, labeller_id, experiment, n, lease_seconds=lease_seconds)
+        items = next_assignments(session, labeller.id, experiment, n, lease_seconds=lease_seconds)
         views = assignment_views(session, items)
     # A plain connection, not a session: one SELECT needs no ORM unit of work.
     with db.read_engine.connect() as conn:
-        progress = progress_of(conn, labeller_id, experiment_id, active=active)
+        progress = progress_of(conn, labeller.id, experiment_id, active=active)
     return views, progress
+
+
+_HIDDEN = {404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}}
 
 
 # The labelling routes are async and hand their database work to the thread pool
 # themselves: one thread hop per request (a sync route costs a second one, for
 # validating the response in the pool).
-@router.get("/{experiment_id}/queue")
+@router.get("/{experiment_id}/queue", responses=_HIDDEN)
 async def read_queue(
     experiment_id: int,
     labeller: CurrentLabeller,
@@ -99,24 +103,24 @@ async def read_queue(
     n: int = Query(2, ge=1, le=MAX_QUEUE, description="How many pairs: the first to show, the rest to prefetch."),
 ) -> QueuePublic:
     """Up to n open pairs for you (your open ones first); empty when nothing is left."""
-    views, progress = await run_in_threadpool(_queue, db, labeller.id, experiment_id, n, settings.lease_seconds)
+    views, progress = await run_in_threadpool(_queue, db, labeller, experiment_id, n, settings.lease_seconds)
     return QueuePublic(assignments=views, progress=progress)
 
 
-@router.get("/{experiment_id}/next")
+@router.get("/{experiment_id}/next", responses=_HIDDEN)
 async def read_next(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> NextPublic:
     """The pair to label now (null when nothing is left), with your progress."""
-    views, progress = await run_in_threadpool(_queue, db, labeller.id, experiment_id, 1, settings.lease_seconds)
+    views, progress = await run_in_threadpool(_queue, db, labeller, experiment_id, 1, settings.lease_seconds)
     return NextPublic(assignment=views[0] if views else None, progress=progress)
 
 
-@router.get("/{experiment_id}/progress")
+@router.get("/{experiment_id}/progress", responses=_HIDDEN)
 async def read_progress(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep) -> Progress:
     """Your answers today and in total, and how many pairs are left for you."""
 
     def work() -> Progress:
         with db.read_session() as session:
-            experiment = get_experiment(session, experiment_id)
+            experiment = get_experiment(session, experiment_id, labeller)
             return progress_of(session, labeller.id, experiment_id, active=experiment.status == "active")
 
     return await run_in_threadpool(work)
