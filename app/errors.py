@@ -6,6 +6,11 @@ traceback in the log, which tells neither side what to do. With them:
 - a number too large for an id column (``/experiments/99999999999999999999``) is a
   **422** naming the problem (SQLite's driver raises ``OverflowError`` while binding it,
   PostgreSQL ``NumericValueOutOfRange`` past 32 bits);
+- a validation error whose input cannot be written as JSON (a lone surrogate, NaN) is
+  still the **422** FastAPI would send, with that input shown escaped;
+- a JSON body holding NaN, an infinity, an overlong number, a lone surrogate, NUL or
+  deep nesting, or a query string holding NUL, is a **422** before any route sees it
+  (``app.input_guard``);
 - a database that cannot be reached or dropped the connection (PostgreSQL restarting,
   a connection killed by an operator, SQLite's lock held past the busy timeout) is a
   **503** with ``Retry-After``: the request changed nothing (its transaction rolled
@@ -16,8 +21,11 @@ traceback in the log, which tells neither side what to do. With them:
 from __future__ import annotations
 
 import logging
+import math
+from typing import Any
 
 from fastapi import FastAPI, Request, status
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as PoolTimeoutError
@@ -53,6 +61,25 @@ def unprocessable(loc: tuple[str, ...], msg: str) -> RequestValidationError:
     return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
+def _json_safe(value: Any, depth: int = 0) -> Any:
+    """``value`` with what JSON cannot carry made printable: lone surrogates escaped,
+    non-finite numbers as text, long text cut, deep structures summarised."""
+    if isinstance(value, str):
+        text = value.encode("utf-8", "backslashreplace").decode("utf-8")
+        return text if len(text) <= 200 else text[:200] + "…"
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if value is None or isinstance(value, (bool, int)):
+        return value
+    if depth >= 8:
+        return "…"
+    if isinstance(value, dict):
+        return {str(_json_safe(k, depth + 1)): _json_safe(v, depth + 1) for k, v in list(value.items())[:50]}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v, depth + 1) for v in list(value)[:50]]
+    return _json_safe(str(value), depth + 1)
+
+
 def _is_connection_problem(exc: DBAPIError) -> bool:
     if exc.connection_invalidated or isinstance(exc, OperationalError):
         return True
@@ -64,6 +91,22 @@ def _is_connection_problem(exc: DBAPIError) -> bool:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers on ``app`` (called by ``create_app``)."""
+
+    from app.input_guard import InputGuardMiddleware
+
+    # Added last, so it runs first: a JSON body is checked before anything reads it
+    # (bodies over the size limit pass through to the 413 of BodySizeLimitMiddleware).
+    app.add_middleware(InputGuardMiddleware, max_body_bytes=app.state.settings.max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own 422, but its default handler fails (a 500) when the rejected input
+        # holds what JSON cannot encode.
+        try:
+            errors = jsonable_encoder(exc.errors())
+        except Exception:  # an input jsonable_encoder cannot take apart
+            errors = [{k: str(v) for k, v in e.items()} for e in exc.errors()]
+        return JSONResponse({"detail": _json_safe(errors)}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
     @app.exception_handler(LabelError)
     async def _label(_request: Request, exc: LabelError) -> JSONResponse:
