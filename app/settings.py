@@ -32,6 +32,18 @@ class Settings(BaseSettings):
     )
     host: str = Field(default="127.0.0.1", description="Address the server listens on.")
     port: int = Field(default=8000, description="Port the server listens on.")
+    header_timeout_s: float = Field(
+        default=10.0, gt=0, allow_inf_nan=False,
+        description="A request's line and headers must arrive within this many seconds (slow clients are closed).",
+    )
+    body_timeout_s: float = Field(
+        default=20.0, gt=0, allow_inf_nan=False, description="A request body may pause at most this many seconds."
+    )
+    keep_alive_s: float = Field(
+        default=5.0, gt=0, allow_inf_nan=False,
+        description="An idle kept-alive connection closes after this many seconds; behind a reverse proxy "
+        "that reuses connections, make it longer than the proxy's own idle timeout.",
+    )
     secret: str = Field(
         default=PLACEHOLDER_SECRET,
         description="Signs session cookies. Must be set outside dev mode.",
