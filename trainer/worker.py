@@ -655,7 +655,9 @@ class ExperimentWorker(LabelSource, RunEvents):
             if n_new >= n or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
                 self.put_metrics(r - 1, {"seconds_wait": waited})
                 return top
-            self.set_phase(f"round {r}: waiting for labels ({n_new}/{n})", lambda: min(1.0, n_new / max(1, n)))
+            # Shown capped at the round's target: labels past it count towards the next round.
+            shown = min(n_new, n)
+            self.set_phase(f"round {r}: waiting for labels ({shown}/{n} usable)", lambda: min(1.0, n_new / max(1, n)))
             self.top_up()
             if preview is not None and n_new and top > previewed:
                 self._preview(r, preview, top, n_new)

@@ -1,41 +1,171 @@
-"""Small helpers shared by the operator commands (database access with clear errors,
-KEY=VALUE options)."""
+"""Small helpers shared by the operator commands: database access with clear errors, the
+API's own checks of names, env ids and settings, KEY=VALUE options."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Collection, Iterable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
 import typer
 
 
+NO_DATABASE_HINT = (
+    "run `preflab up` (everything, locally) or `preflab db upgrade` to create it, or point "
+    "PREFLAB_DATA_DIR / PREFLAB_DATABASE_URL at the one you meant"
+)
+
+
+def safe_url(url: str) -> str:
+    """``url`` without its password, for messages."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return "<invalid database URL>"
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The file of a SQLite URL (None: not SQLite, in memory, or a ``file:`` URI)."""
+    if not url.startswith("sqlite"):
+        return None
+    from sqlalchemy.engine import make_url
+
+    name = make_url(url).database
+    if not name or name == ":memory:" or name.startswith("file:"):
+        return None
+    return Path(name)
+
+
+def _sqlite_has_schema(path: Path) -> bool:
+    """Whether the SQLite file holds a migrated preflab schema; opened read-only, so
+    looking changes nothing (no journal mode set, no file created)."""
+    import sqlite3
+
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error:
+        return False
+    try:
+        found = conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'alembic_version'").fetchone()
+    except sqlite3.Error:  # not a database file at all
+        return False
+    finally:
+        conn.close()
+    return found is not None
+
+
+def require_database(url: str) -> None:
+    """Exit 1 with a message, creating nothing, unless ``url`` holds a preflab database.
+
+    A SQLite file is looked at read-only and must exist with its schema; on PostgreSQL,
+    the schema (Alembic's ``alembic_version`` table) must be there; a server that cannot
+    be reached raises SQLAlchemy's OperationalError (``database()`` turns it into words).
+    """
+    path = sqlite_path(url)
+    if path is not None:
+        if not path.is_file():
+            fail(f"No preflab database at {path}; {NO_DATABASE_HINT}.")
+        if not _sqlite_has_schema(path):
+            fail(f"{path} holds no preflab database (no schema); {NO_DATABASE_HINT}.")
+        return
+    if url.startswith("sqlite"):
+        return  # in memory: nothing to find
+    from sqlalchemy import create_engine, inspect
+
+    engine = create_engine(url)
+    try:
+        has_schema = inspect(engine).has_table("alembic_version")
+    finally:
+        engine.dispose()
+    if not has_schema:
+        fail(f"No preflab database at {safe_url(url)} (the database has no preflab schema); {NO_DATABASE_HINT}.")
+
+
 @contextmanager
 def database() -> Iterator[Any]:
-    """The configured Database; a missing schema or server becomes a message, not a traceback."""
+    """The configured Database, once ``require_database`` found it; a missing server
+    or schema becomes a message, not a traceback (and no empty database is created)."""
     from sqlalchemy.exc import OperationalError, ProgrammingError
 
     from app.db import Database
+    from app.settings import get_settings
 
+    url = get_settings().resolved_database_url
+    try:
+        require_database(url)
+    except (OperationalError, ProgrammingError) as exc:
+        _database_error(exc, url)
     db = Database()
     try:
         yield db
     except (OperationalError, ProgrammingError) as exc:
-        text = str(exc.orig) if getattr(exc, "orig", None) else str(exc)
-        typer.secho(f"Database error: {text.splitlines()[0]}", fg="red", err=True)
-        if "no such table" in text or "does not exist" in text:
-            typer.echo("The schema is missing: run `preflab db upgrade` first.", err=True)
-        else:
-            typer.echo("Check PREFLAB_DATABASE_URL and that the database server is running.", err=True)
-        raise typer.Exit(1) from exc
+        _database_error(exc, url)
     finally:
         db.dispose()
 
 
-def fail(message: str, code: int = 1) -> None:
+def _database_error(exc: Exception, url: str) -> None:
+    text = str(exc.orig) if getattr(exc, "orig", None) else str(exc)  # type: ignore[attr-defined]
+    typer.secho(f"Database error: {text.splitlines()[0]}", fg="red", err=True)
+    if "database" in text and "does not exist" in text:
+        typer.echo(f"Create the database {safe_url(url)} (e.g. createdb), then run `preflab db upgrade`.", err=True)
+    elif "no such table" in text or "does not exist" in text:
+        typer.echo("The schema is missing or old: run `preflab db upgrade` first.", err=True)
+    else:
+        typer.echo("Check PREFLAB_DATABASE_URL and that the database server is running.", err=True)
+    raise typer.Exit(1) from exc
+
+
+def fail(message: str, code: int = 1) -> NoReturn:
     typer.secho(message, fg="red", err=True)
     raise typer.Exit(code)
+
+
+def check_env(env_id: str, option: str = "--env") -> None:
+    """Exit 2 naming ``option`` unless ``env_id`` is an env preflab trains
+    (``app.contract.envs.env_problem``, the one check of an env id)."""
+    from app.contract.envs import env_problem
+
+    if problem := env_problem(env_id):
+        fail(f"{option}: {problem}", code=2)
+
+
+def api_fields(model: type, options: dict[str, str], **fields: Any) -> Any:
+    """``fields`` checked as the REST API checks a request body, else exit 2 naming the option.
+
+    First the strict-JSON check the server runs on every body (``app.input_guard``: no
+    lone surrogate, which is what undecodable bytes on a command line become, no NaN or
+    infinity, no deep nesting), then the API's own pydantic model ``model``
+    (``app.api.schemas``: lengths, no control characters, ...). ``options`` names the
+    command-line option of each field, for the message. Returns the model.
+    """
+    from pydantic import ValidationError
+
+    from app.input_guard import body_problem
+
+    for field, value in fields.items():
+        if problem := body_problem(json.dumps({field: value}).encode()):
+            fail(f"{options.get(field, field)} is refused: {problem}.", code=2)
+    try:
+        return model(**fields)
+    except ValidationError as exc:
+        fail("; ".join(_field_error(err, options) for err in exc.errors(include_url=False)), code=2)
+
+
+def _field_error(err: Any, options: dict[str, str]) -> str:
+    field = ".".join(str(p) for p in err["loc"])
+    where = options.get(field, field)
+    value = err.get("input")
+    shown = value if not isinstance(value, str) or len(value) <= 60 else value[:60] + "…"
+    if err["type"] == "string_pattern_mismatch" and isinstance(value, str):
+        bad = next(((i, c) for i, c in enumerate(value) if ord(c) < 0x20), None)
+        if bad is not None:
+            return f"{where} {shown!r} is refused: it holds the control character {bad[1]!r} (at {bad[0]}), which the API does not allow here"
+    return f"{where} {shown!r} is refused: {err['msg']}"
 
 
 def exit_if_disk_full(exc: BaseException, directory: object, again: str) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from preflab.commands._common import database, fail, parse_key_values
+from preflab.commands._common import check_env, database, fail, parse_key_values
 
 config_app = typer.Typer(help="Learning settings: what a run resolves to, and the reference.", no_args_is_help=True)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
@@ -29,6 +29,8 @@ def show(
 
     if (env is None) == (experiment is None):
         fail("Give exactly one of --env ENV or --experiment NAME.", code=2)
+    if env is not None:
+        check_env(env)
     given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
     if experiment is not None:
         from preflab.commands.worker import find_experiment

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import typer
 
+from preflab.commands._common import safe_url
+
 
 def register(app: typer.Typer) -> None:
     db = typer.Typer(help="Database schema: apply and create migrations.", no_args_is_help=True)
@@ -19,10 +21,10 @@ def register(app: typer.Typer) -> None:
         try:
             do_upgrade(url, revision)
         except Exception as exc:  # connection refused, bad URL, ...: say what to check
-            typer.secho(f"Could not upgrade {_safe(url)}: {exc}", fg="red", err=True)
+            typer.secho(f"Could not upgrade {safe_url(url)}: {exc}", fg="red", err=True)
             typer.echo("Check PREFLAB_DATABASE_URL and that the database server is running.", err=True)
             raise typer.Exit(1) from exc
-        typer.echo(f"Database at {_safe(url)} is at revision {revision}.")
+        typer.echo(f"Database at {safe_url(url)} is at revision {revision}.")
 
     @db.command("revision")
     def revision(message: str = typer.Option(..., "-m", "--message", help="What changed.")) -> None:
@@ -34,12 +36,3 @@ def register(app: typer.Typer) -> None:
 
         command.revision(alembic_config(get_settings().resolved_database_url), message=message, autogenerate=True)
 
-
-def _safe(url: str) -> str:
-    """The URL without its password, for messages."""
-    from sqlalchemy.engine import make_url
-
-    try:
-        return make_url(url).render_as_string(hide_password=True)
-    except Exception:
-        return "<invalid database URL>"

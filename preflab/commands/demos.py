@@ -69,6 +69,11 @@ def collect(
 ) -> None:
     """Roll out an expert and save its demonstrations (raw obs, true rewards)."""
     _check_out(out)
+    if env is not None:
+        from app.contract.envs import env_problem
+
+        if problem := env_problem(env):
+            raise typer.BadParameter(problem, param_hint="--env")
     from trainer.demos import collect_demos
     from trainer.experts import read_expert_meta
 
@@ -99,10 +104,10 @@ def import_(
     from trainer.types import DemoFormatError
 
     if env is not None:
-        import gymnasium as gym
+        from app.contract.envs import env_problem
 
-        if env not in gym.registry:
-            raise typer.BadParameter(f"unknown gymnasium env id {env!r}", param_hint="--env")
+        if problem := env_problem(env):
+            raise typer.BadParameter(problem, param_hint="--env")
     try:
         demos = import_minari(src, env) if fmt is ImportFormat.minari else import_imitation(src, env)
     except DemoFormatError as exc:

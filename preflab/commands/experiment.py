@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from preflab.commands._common import database, fail
+from preflab.commands._common import api_fields, check_env, database, fail
 
 experiment_app = typer.Typer(help="Experiments: the task labellers judge and the trainer's settings.", no_args_is_help=True)
 
@@ -17,25 +17,50 @@ def register(app: typer.Typer) -> None:
 
 
 def parse_config(config: str | None, sets: list[str]) -> dict[str, Any]:
-    """--config JSON, then each --set key=value on top (value read as JSON when it parses: 3, true, [1,2])."""
+    """--config JSON, then each --set key=value on top, its value read as the other
+    commands read one (``app.contract.settings.text_value``: a switch from true/false/yes/
+    no, else JSON where it parses: 3, 1e-4, [1,2], else the text)."""
+    from app.contract.settings import text_value
+
     result: dict[str, Any] = {}
     if config:
         try:
             result = json.loads(config)
         except json.JSONDecodeError as exc:
-            fail(f"--config is not valid JSON ({exc.msg} at character {exc.pos}): {config!r}")
+            fail(f"--config is not valid JSON ({exc.msg} at character {exc.pos}): {config[:200]!r}")
+        except RecursionError:
+            fail("--config is nested too deeply to be a config")
         if not isinstance(result, dict):
             fail('--config must be a JSON object, e.g. \'{"segment_seconds": 1.5}\'')
     for item in sets:
         key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
+        key = key.strip().replace("-", "_")
+        if not sep or not key:
             fail(f"--set wants key=value, got {item!r}")
         try:
-            value: Any = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        result[key.strip()] = value
+            result[key] = text_value(key, raw)
+        except ValueError as exc:
+            fail(f"--set {item!r}: {exc}")
+        except RecursionError:
+            fail(f"--set {item[:60]!r}…: the value is nested too deeply")
     return result
+
+
+EXPERIMENT_OPTIONS = {"name": "--name", "env_id": "--env", "description": "--description", "config": "--config/--set"}
+
+
+def check_new_experiment(name: str, env_id: str, description: str, config: dict[str, Any], options: dict[str, str] | None = None) -> None:
+    """Exit non-zero with a message unless the API would create this experiment: its
+    body rules (``ExperimentCreate``), then the env (``app.contract.envs.env_problem``),
+    then the settings (``experiment_problem``). ``options`` names each field's option."""
+    from app.api.schemas import ExperimentCreate
+    from app.contract.settings import experiment_problem
+
+    options = {**EXPERIMENT_OPTIONS, **(options or {})}
+    api_fields(ExperimentCreate, options, name=name, env_id=env_id, description=description, config=config)
+    check_env(env_id, options["env_id"])
+    if problem := experiment_problem(env_id, config):
+        fail(f"Bad {options['config']}: {problem}")
 
 
 @experiment_app.command("create")
@@ -46,16 +71,17 @@ def create(
     config: str = typer.Option(None, "--config", help="Config as a JSON object."),
     sets: list[str] = typer.Option([], "--set", help="Config key=value (repeatable)."),
 ) -> None:
-    """Create an experiment and print its id."""
+    """Create an experiment and print its id.
+
+    Refused, with nothing stored, whatever ``POST /api/v1/experiments`` refuses: the
+    same body checks and model (``app.api.schemas.ExperimentCreate``), an env preflab
+    does not train, and settings the worker would refuse."""
     from sqlalchemy import select
 
     from app.models import Experiment
 
-    from app.contract.settings import experiment_problem
-
     cfg = parse_config(config, sets)
-    if problem := experiment_problem(env, cfg):
-        fail(f"Bad --config/--set: {problem}")
+    check_new_experiment(name, env, description, cfg)
     with database() as db, db.session() as s:
         if s.scalar(select(Experiment.id).where(Experiment.name == name)) is not None:
             fail(f"An experiment named {name!r} exists; see `preflab experiment list`.")

@@ -24,12 +24,10 @@ def register(app: typer.Typer) -> None:
 
 
 def _check_env_id(env_id: str) -> None:
-    import gymnasium as gym
+    from app.contract.envs import env_problem
 
-    if env_id not in gym.registry:
-        near = sorted(k for k in gym.registry if k.split("-")[0].lower() == env_id.split("-")[0].lower())
-        hint = f" Did you mean {', '.join(near)}?" if near else " Use a gymnasium id such as Hopper-v5."
-        raise typer.BadParameter(f"unknown gymnasium env id {env_id!r}.{hint}", param_hint="--env")
+    if problem := env_problem(env_id):
+        raise typer.BadParameter(problem, param_hint="--env")
 
 
 @expert_app.command("train")

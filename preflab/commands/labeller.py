@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from preflab.commands._common import database, fail
+from preflab.commands._common import api_fields, database, fail
 
 labeller_app = typer.Typer(help="Labellers and their sign-in tokens.", no_args_is_help=True)
 
@@ -48,12 +48,15 @@ def add(
     admin: bool = typer.Option(False, "--admin", help="May use the admin API (experiments, clips, export)."),
     base_url: str = typer.Option(None, help="Server address for the link (default http://PREFLAB_HOST:PREFLAB_PORT)."),
 ) -> None:
-    """Create a labeller and print their token and sign-in link."""
+    """Create a labeller and print their token and sign-in link (a name the API would
+    refuse, ``app.api.schemas.LabellerCreate``, is refused here too)."""
     from sqlalchemy import select
 
+    from app.api.schemas import LabellerCreate
     from app.auth import create_labeller
     from app.models import Labeller
 
+    api_fields(LabellerCreate, {"name": "NAME"}, name=name, role="admin" if admin else "labeller")
     with database() as db, db.session() as s:
         if s.scalar(select(Labeller.id).where(Labeller.name == name)) is not None:
             fail(f"A labeller named {name!r} exists; pick another name or `preflab labeller rotate {name}`.")

@@ -40,12 +40,11 @@ def register(app: typer.Typer) -> None:
         ] = "product",
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
-        import gymnasium as gym
-
+        from app.contract.envs import env_problem
         from app.contract.settings import LearningSettings, SettingsError, resolve, text_value
 
-        if env not in gym.registry:
-            raise typer.BadParameter(f"unknown gymnasium env id {env!r}; use e.g. Hopper-v5", param_hint="--env")
+        if problem := env_problem(env):
+            raise typer.BadParameter(problem, param_hint="--env")
         if demos is not None and not demos.is_file():
             raise typer.BadParameter(f"demo file {demos} does not exist", param_hint="--demos")
         from trainer.run import run as run_loop

@@ -27,6 +27,15 @@ def register(app: typer.Typer) -> None:
         except InsecureSettingsError as exc:
             typer.secho(str(exc), fg="red", err=True)
             raise typer.Exit(2) from exc
+        if not upgrade:  # the server would otherwise create an empty database file and fail on it
+            from sqlalchemy.exc import SQLAlchemyError
+
+            from preflab.commands._common import fail, require_database
+
+            try:
+                require_database(settings.resolved_database_url)
+            except SQLAlchemyError as exc:
+                fail(f"Could not open the database: {exc}\nCheck PREFLAB_DATABASE_URL and that the database server is running.")
         if upgrade:
             from app.db import upgrade as do_upgrade
 

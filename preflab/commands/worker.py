@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import typer
@@ -166,8 +167,12 @@ def teach(
     max_labels: int = typer.Option(None, help="Stop after this many labels."),
     seed: int = typer.Option(0),
     think_seconds: float = typer.Option(0.0, help="Pause before each answer (to watch it at a human pace)."),
+    ready_file: Path = typer.Option(None, hidden=True, help="Created once both tokens signed in (`preflab up` waits for it)."),
 ) -> None:
-    """Label through the REST API with a synthetic B-Pref teacher (no person needed)."""
+    """Label through the REST API with a synthetic B-Pref teacher (no person needed).
+
+    Signs in with both tokens first: a server that does not answer, a token it refuses
+    or an experiment the admin cannot see ends the command with a message and exit 1."""
     from app.settings import get_settings
     from trainer.teacher_client import TeacherClient
     from trainer.teachers import PRESETS
@@ -177,8 +182,12 @@ def teach(
     settings = get_settings()
     with database() as db, db.read_session() as s:
         exp_id = find_experiment(s, experiment).id
+    base = url or f"http://{settings.host}:{settings.port}"
+    _sign_in(base.rstrip("/"), exp_id, token, admin_token)
+    if ready_file is not None:
+        ready_file.touch()
     client = TeacherClient(
-        url or f"http://{settings.host}:{settings.port}",
+        base,
         exp_id,
         labeller_token=token,
         admin_token=admin_token,
@@ -194,3 +203,23 @@ def teach(
     except KeyboardInterrupt:
         n = len(client.submitted)
     typer.echo(f"{teacher} teacher submitted {n} labels")
+
+
+def _sign_in(base: str, experiment_id: int, token: str, admin_token: str) -> None:
+    """Exit 1 with a message unless the server answers, takes the labeller token, and
+    shows the experiment to the admin token (the teacher reads true rewards with it)."""
+    import httpx
+
+    checks = (
+        ("/api/v1/me", token, "the teacher's token (PREFLAB_TEACHER_TOKEN)"),
+        (f"/api/v1/experiments/{experiment_id}", admin_token, "the admin token (PREFLAB_ADMIN_TOKEN)"),
+    )
+    for path, bearer, what in checks:
+        try:
+            resp = httpx.get(base + path, headers={"Authorization": f"Bearer {bearer}"}, timeout=10)
+        except httpx.HTTPError as exc:
+            fail(f"The server at {base} does not answer ({exc}); start it (`preflab serve`) or pass --url.")
+        if resp.status_code in (401, 403):
+            fail(f"The server at {base} refuses {what} ({resp.status_code}); issue one with `preflab labeller add` or `rotate`.")
+        if resp.status_code != 200:
+            fail(f"GET {base}{path} with {what} answered {resp.status_code}: {resp.text[:200]}")

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -122,6 +123,155 @@ def test_commands_explain_a_missing_schema(tmp_path, monkeypatch):
     finally:
         get_settings.cache_clear()
     assert r.exit_code == 1 and "preflab db upgrade" in r.output
+    assert not (tmp_path / "empty.db").exists()  # said so; created nothing
+
+
+# Every command that opens the database (those whose job is to create it aside).
+DATABASE_COMMANDS = [
+    ["status"],
+    ["status", "--experiment", "hop"],
+    ["worker", "--experiment", "hop", "--max-seconds", "1"],
+    ["worker", "--all", "--max-seconds", "1"],
+    ["teach", "--experiment", "hop", "--token", "t", "--admin-token", "a"],
+    ["experiment", "list"],
+    ["experiment", "create", "--name", "hop", "--env", "Hopper-v5"],
+    ["labeller", "add", "ann"],
+    ["labeller", "list"],
+    ["labeller", "rotate", "ann"],
+    ["labeller", "deactivate", "ann"],
+    ["labeller", "activate", "ann"],
+    ["export", "--format", "csv"],
+    ["config", "show", "--experiment", "hop"],
+    ["policy", "export", "--experiment", "hop", "--out", "OUT"],
+    ["serve", "--no-upgrade"],
+]
+
+
+def test_commands_on_a_data_dir_without_a_database_say_so_and_create_nothing(tmp_path, monkeypatch):
+    wrong = tmp_path / "not-the-data-dir"
+    monkeypatch.delenv("PREFLAB_DATABASE_URL", raising=False)
+    monkeypatch.setenv("PREFLAB_DATA_DIR", str(wrong))
+    monkeypatch.setenv("PREFLAB_DEV", "1")  # so that serve gets as far as the database
+    get_settings.cache_clear()
+    try:
+        for command in DATABASE_COMMANDS:
+            command = [str(tmp_path / "out") if a == "OUT" else a for a in command]
+            r = preflab(*command)
+            assert r.exit_code == 1, (command, r.output)
+            assert f"No preflab database at {wrong.resolve() / 'preflab.db'}" in r.output, (command, r.output)
+            assert "preflab up" in r.output and "preflab db upgrade" in r.output
+            assert r.exception is None or isinstance(r.exception, SystemExit), (command, r.exception)
+            assert not wrong.exists(), f"{command} created {sorted(wrong.rglob('*'))}"
+    finally:
+        get_settings.cache_clear()
+
+
+@pytest.mark.postgres
+def test_commands_on_an_empty_postgresql_database_say_so_and_create_no_table(pg_url, tmp_path, monkeypatch):
+    from sqlalchemy import create_engine, inspect
+
+    monkeypatch.setenv("PREFLAB_DATABASE_URL", pg_url)
+    monkeypatch.setenv("PREFLAB_DATA_DIR", str(tmp_path / "data"))
+    get_settings.cache_clear()
+    try:
+        for command in (["status"], ["labeller", "add", "ann"], ["experiment", "create", "--name", "hop", "--env", "Hopper-v5"]):
+            r = preflab(*command)
+            assert r.exit_code == 1 and "No preflab database at postgresql" in r.output, (command, r.output)
+            assert "no preflab schema" in r.output and "preflab db upgrade" in r.output
+    finally:
+        get_settings.cache_clear()
+    engine = create_engine(pg_url)
+    assert inspect(engine).get_table_names() == []
+    engine.dispose()
+
+
+def _refused(r, *says: str) -> None:  # type: ignore[no-untyped-def]
+    assert r.exit_code == 2, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exception  # a message, not a traceback
+    for text in says:
+        assert text in r.output, r.output
+
+
+def test_the_cli_refuses_the_names_and_settings_the_api_refuses(cli_env, tmp_path):
+    from tests.conftest import make_admin, start_server
+
+    bad_experiments = [  # (CLI arguments, the same body to the API, what the CLI says)
+        (["--name", ""], {"name": ""}, "--name '' is refused"),
+        (["--name", "a\tb"], {"name": "a\tb"}, "control character '\\t'"),
+        (["--name", "x" * 101], {"name": "x" * 101}, "at most 100 characters"),
+        (["--description", "x" * 10_001], {"description": "x" * 10_001}, "--description"),
+    ]
+    for args, _, says in bad_experiments:
+        _refused(preflab("experiment", "create", "--env", "Hopper-v5", *(["--name", "ok"] if "--name" not in args else []), *args), says)
+    for name, says in (("", "NAME '' is refused"), ("bo\nb", "control character '\\n'"), ("y" * 101, "at most 100")):
+        _refused(preflab("labeller", "add", name), says)
+    nan = preflab("experiment", "create", "--name", "ok", "--env", "Hopper-v5", "--set", "labels=NaN")
+    assert nan.exit_code != 0 and "NaN" in nan.output
+    # Nothing stored.
+    with opened(cli_env) as db, db.read_session() as s:
+        assert s.scalars(select(Experiment)).all() == []
+    assert "No labellers yet" in preflab("labeller", "list").output
+
+    # The API refuses the same bodies (one set of rules: app.api.schemas, app.input_guard).
+    server = start_server(cli_env, tmp_path / "api-data", tmp_path / "uvicorn.log")
+    try:
+        admin = {"Authorization": f"Bearer {make_admin(cli_env)}"}
+        for _, body, _ in bad_experiments:
+            r = httpx.post(f"{server.url}/api/v1/experiments", json={"name": "ok", "env_id": "Hopper-v5", **body}, headers=admin)
+            assert r.status_code == 422, (body, r.text)
+        for name in ("", "bo\nb", "y" * 101):
+            assert httpx.post(f"{server.url}/api/v1/labellers", json={"name": name}, headers=admin).status_code == 422
+        raw = b'{"name": "ok", "env_id": "Hopper-v5", "config": {"labels": NaN}}'
+        r = httpx.post(f"{server.url}/api/v1/experiments", content=raw, headers={**admin, "Content-Type": "application/json"})
+        assert r.status_code == 422
+    finally:
+        server.stop()
+
+
+def test_unknown_env_ids_are_refused_up_front_with_the_nearest_known_one(cli_env):
+    for command in (
+        ["experiment", "create", "--name", "hop", "--env", "Hoper-v5"],
+        ["config", "show", "--env", "Hoper-v5"],
+        ["run", "--env", "Hoper-v5", "--out", "never-written"],
+        ["demos", "import", "--format", "imitation", "missing.npz", "--out", "o.npz", "--env", "Hoper-v5"],
+        ["expert", "train", "--env", "Hoper-v5", "--out", "never-written"],
+    ):
+        r = preflab(*command)
+        assert r.exit_code == 2, (command, r.output)
+        flat = " ".join(r.output.replace("│", " ").split())
+        assert "unknown gymnasium env id 'Hoper-v5' (did you mean 'Hopper-v5'?)" in flat, (command, r.output)
+    not_mujoco = preflab("experiment", "create", "--name", "pole", "--env", "CartPole-v1")
+    assert not_mujoco.exit_code == 2 and "'CartPole-v1' is not a MuJoCo env" in not_mujoco.output
+    with opened(cli_env) as db, db.read_session() as s:
+        assert s.scalars(select(Experiment)).all() == []
+    assert not Path("never-written").exists()
+
+
+def test_undecodable_bytes_on_the_command_line_are_a_message_not_a_traceback(tmp_path):
+    env = server_env(f"sqlite:///{tmp_path / 'p.db'}", tmp_path / "data")
+    assert subprocess.run([sys.executable, "-m", "preflab", "db", "upgrade"], env=env, capture_output=True).returncode == 0
+    for argv in (["labeller", "add", b"caf\xe9"], ["experiment", "create", "--name", b"caf\xe9", "--env", "Hopper-v5"]):
+        r = subprocess.run([sys.executable, "-m", "preflab", *argv], env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert "lone UTF-16 surrogate" in r.stderr and "Traceback" not in r.stderr
+    listed = subprocess.run([sys.executable, "-m", "preflab", "labeller", "list"], env=env, capture_output=True, text=True)
+    assert "No labellers yet" in listed.stdout
+
+
+def test_teach_says_when_the_server_refuses_its_token(cli_env, tmp_path):
+    from tests.conftest import make_admin, start_server
+
+    assert preflab("experiment", "create", "--name", "hop", "--env", "Hopper-v5").exit_code == 0
+    server = start_server(cli_env, tmp_path / "api-data", tmp_path / "uvicorn.log")
+    try:
+        admin = make_admin(cli_env)
+        r = preflab("teach", "--experiment", "hop", "--url", server.url, "--token", "not-a-token", "--admin-token", admin)
+        assert r.exit_code == 1 and "refuses the teacher's token" in r.output, r.output
+        closed = free_port()
+        r = preflab("teach", "--experiment", "hop", "--url", f"http://127.0.0.1:{closed}", "--token", "t", "--admin-token", admin)
+        assert r.exit_code == 1 and "does not answer" in r.output, r.output
+    finally:
+        server.stop()
 
 
 def test_serve_refuses_the_placeholder_secret(tmp_path):

@@ -64,6 +64,8 @@ def test_up_serves_real_clips_and_a_teacher_labels_them(tmp_path, tiny_demos):
             assert video.content[4:8] == b"ftyp"
         out = log.read_text()
         assert f"{base}/t/{tokens['labeller']}" in out  # the URL to open is printed
+        # ... once the server, the worker and the teacher all ran.
+        assert "Trainer:        running" in out and "Teacher:        oracle, labelling" in out
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -91,10 +93,5 @@ def test_up_refuses_a_broken_demo_file_before_starting_anything(tmp_path, tiny_d
     assert proc.returncode != 0
     assert "'actions' holds NaN or infinite values at 1 step(s) (first: step 7, in episode 0)" in proc.stderr + proc.stdout
     assert "preflab is up" not in proc.stdout
-    # Nothing stored: no experiment was created from the broken file.
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(f"sqlite:///{tmp_path / 'data' / 'preflab.db'}")
-    with engine.connect() as conn:
-        assert conn.execute(text("SELECT count(*) FROM experiment")).scalar() == 0
-    engine.dispose()
+    # Nothing stored: the checks run before the data dir, the database or an experiment is made.
+    assert not (tmp_path / "data").exists()
