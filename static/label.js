@@ -356,6 +356,11 @@ function showProgress(p) {
   if (!p) return;
   el.today.textContent = String(p.labelled_today);
   el.remaining.textContent = String(p.queue_remaining);
+  // A reload after answering: nothing sent from this tab yet, but the server holds answers.
+  if (el.saveState.dataset.state === "idle" && p.labelled_total > 0) {
+    el.saveState.dataset.state = "saved";
+    el.saveState.textContent = "All answers saved";
+  }
 }
 
 function showStageMessage(text, link = null, overlay = false) {

@@ -181,6 +181,10 @@ def test_label_with_keyboard_undo_and_the_database_holds_what_was_shown(
     )
     print(f"\nanswer -> next pair playing (ms): {switch_ms}; first frames: {stats['firstFrameMs']}; "
           f"undo: {stats['undoMs']}; first pair after page start: {stats['initialMs']} ms")
+    # A reload says the answers are saved, not "No answers yet".
+    page.reload()
+    page.wait_for_function("() => document.getElementById('labelled-today').textContent === '4'")
+    assert page.locator("#save-state").inner_text() == "All answers saved"
 
 
 def test_empty_queue_says_so_then_picks_up_new_pairs(sqlite_live_server, clip_files, page, artifacts):
