@@ -1,6 +1,6 @@
 """A real uvicorn serving preflab in a subprocess, for the tests and the benchmarks.
 
-``start_uvicorn`` starts ``python -m uvicorn --factory app.main:app_factory`` on a free
+``start_uvicorn`` starts ``python -m app.server`` (uvicorn with its client deadlines) on a free
 port of 127.0.0.1 and returns once ``GET /healthz`` answers 200, so that what is tested
 and measured is the server as deployed: its own processes (``--workers``), real HTTP,
 settings read from the environment. tests/conftest.py (``start_server``) and
@@ -34,6 +34,7 @@ def start_uvicorn(
     *,
     workers: int = 1,
     access_log: bool = True,
+    log_level: str = "warning",
     cwd: Path | None = None,
     timeout_s: float = 30.0,
 ) -> tuple[subprocess.Popen, str]:
@@ -43,11 +44,12 @@ def start_uvicorn(
     ``PREFLAB_DATA_DIR``, ...); the database must already be migrated. The server's
     stdout and stderr are appended to ``log_path``. Returns (process, base URL such as
     ``http://127.0.0.1:PORT``). Raises RuntimeError with the log's tail if uvicorn exits,
-    or does not answer within ``timeout_s`` (it is then killed).
+    or does not answer within ``timeout_s`` (it is then killed). uvicorn's access log
+    lines are INFO: they are written only with ``log_level="info"`` (or lower).
     """
     port = free_port()
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "app.main:app_factory",
-           "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning", "--workers", str(workers)]
+    cmd = [sys.executable, "-m", "app.server",
+           "--host", "127.0.0.1", "--port", str(port), "--log-level", log_level, "--workers", str(workers)]
     if not access_log:
         cmd.append("--no-access-log")
     with open(log_path, "ab") as log:  # the child keeps its own descriptor

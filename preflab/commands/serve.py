@@ -13,9 +13,9 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, min=1, help="Server processes. One is plenty on SQLite."),
         upgrade: bool = typer.Option(True, help="Apply database migrations first (safe to repeat)."),
         log_level: str = typer.Option("info", help="uvicorn log level."),
-        keep_alive: int = typer.Option(
-            5, min=1, help="Seconds an idle HTTP connection stays open. Behind a reverse proxy that reuses "
-            "connections, make it longer than the proxy's own idle timeout.",
+        keep_alive: float = typer.Option(
+            None, min=0.1, help="Seconds an idle HTTP connection stays open (default PREFLAB_KEEP_ALIVE_S, 5). "
+            "Behind a reverse proxy that reuses connections, make it longer than the proxy's own idle timeout.",
         ),
     ) -> None:
         """Serve the labelling pages and the REST API (/docs) from the configured database."""
@@ -45,13 +45,11 @@ def register(app: typer.Typer) -> None:
                 typer.secho(f"Could not prepare the database: {exc}", fg="red", err=True)
                 typer.echo("Check PREFLAB_DATABASE_URL and that the database server is running.", err=True)
                 raise typer.Exit(1) from exc
-        import uvicorn
+        from app.server import run
 
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         host = host or settings.host
         port = port or settings.port
         typer.echo(f"preflab on http://{host}:{port}  (API docs at /docs, data in {settings.data_dir})")
-        uvicorn.run(
-            "app.main:app_factory", factory=True, host=host, port=port, workers=workers, log_level=log_level,
-            timeout_keep_alive=keep_alive,
-        )
+        # uvicorn, with deadlines for clients that never finish a request (app/server.py).
+        run(host, port, workers=workers, log_level=log_level, keep_alive_s=keep_alive)
