@@ -61,12 +61,12 @@ def unprocessable(loc: tuple[str, ...], msg: str) -> RequestValidationError:
     return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
-def _json_safe(value: Any, depth: int = 0) -> Any:
+def _json_safe(value: Any, depth: int = 0, cut: int = 2000) -> Any:
     """``value`` with what JSON cannot carry made printable: lone surrogates escaped,
-    non-finite numbers as text, long text cut, deep structures summarised."""
+    non-finite numbers as text, text past ``cut`` characters cut, deep structures summarised."""
     if isinstance(value, str):
         text = value.encode("utf-8", "backslashreplace").decode("utf-8")
-        return text if len(text) <= 200 else text[:200] + "…"
+        return text if len(text) <= cut else text[:cut] + "…"
     if isinstance(value, float):
         return value if math.isfinite(value) else str(value)
     if value is None or isinstance(value, (bool, int)):
@@ -74,10 +74,10 @@ def _json_safe(value: Any, depth: int = 0) -> Any:
     if depth >= 8:
         return "…"
     if isinstance(value, dict):
-        return {str(_json_safe(k, depth + 1)): _json_safe(v, depth + 1) for k, v in list(value.items())[:50]}
+        return {str(_json_safe(k, depth + 1, cut)): _json_safe(v, depth + 1, cut) for k, v in list(value.items())[:50]}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v, depth + 1) for v in list(value)[:50]]
-    return _json_safe(str(value), depth + 1)
+        return [_json_safe(v, depth + 1, cut) for v in list(value)[:50]]
+    return _json_safe(str(value), depth + 1, cut)
 
 
 def _is_connection_problem(exc: DBAPIError) -> bool:
@@ -106,7 +106,9 @@ def install_error_handlers(app: FastAPI) -> None:
             errors = jsonable_encoder(exc.errors())
         except Exception:  # an input jsonable_encoder cannot take apart
             errors = [{k: str(v) for k, v in e.items()} for e in exc.errors()]
-        return JSONResponse({"detail": _json_safe(errors)}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+        # The rejected input is echoed back, cut short; the messages whole.
+        errors = [{k: _json_safe(v, cut=200 if k == "input" else 2000) for k, v in e.items()} for e in errors]
+        return JSONResponse({"detail": errors}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
     @app.exception_handler(LabelError)
     async def _label(_request: Request, exc: LabelError) -> JSONResponse:

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from app.contract.envs import env_problem
 from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES
 
 Choice = Literal["left", "right", "equal", "cant_tell", "skip"]
@@ -79,6 +80,13 @@ class ExperimentCreate(BaseModel):
     env_id: str = Field(min_length=1, max_length=100, pattern=_NO_CONTROL, examples=["Hopper-v5"])
     description: str = Field(default="", max_length=10_000, pattern=_NO_NUL, description="The task, as labellers read it.")
     config: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("env_id")
+    @classmethod
+    def _known_env(cls, env_id: str) -> str:
+        if problem := env_problem(env_id):
+            raise ValueError(problem)
+        return env_id
 
 
 class ExperimentUpdate(BaseModel):

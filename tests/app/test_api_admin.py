@@ -45,6 +45,12 @@ def test_experiment_create_read_update(admin):
         assert c.post("/api/v1/experiments", json=body, headers=h).status_code == 422
     assert c.patch(f"/api/v1/experiments/{exp}", json={"description": "a\x00b"}, headers=h).status_code == 422
     assert "nul" not in [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]]
+    # An env the worker cannot train is refused when sent, naming the nearest known one.
+    for env_id, said in (("Hoper-v5", "(did you mean 'Hopper-v5'?)"), ("CartPole-v1", "'CartPole-v1' is not a MuJoCo env")):
+        r = c.post("/api/v1/experiments", json={"name": "odd-env", "env_id": env_id}, headers=h)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "env_id"], r.text
+        assert said in r.json()["detail"][0]["msg"] and "Walker2d-v5" in r.json()["detail"][0]["msg"]
+    assert "odd-env" not in [e["name"] for e in c.get("/api/v1/experiments", headers=h).json()["data"]]
 
 
 def test_a_config_the_worker_would_refuse_is_refused_when_sent(admin):
