@@ -141,7 +141,16 @@ def _not_found() -> Response:
 
 # HEAD shares the handler; only GET is listed in the OpenAPI schema (one operation id).
 @router.head("/media/{path:path}", include_in_schema=False)
-@router.get("/media/{path:path}")
+@router.get(
+    "/media/{path:path}",
+    responses={
+        206: {"description": "The bytes a `Range` header asked for."},
+        304: {"description": "Unchanged since the `If-None-Match` / `If-Modified-Since` the browser sent."},
+        401: {"description": "Not signed in."},
+        404: {"description": "No such clip, or a path that may not be served (the same answer)."},
+        416: {"description": "A `Range` past the end of the file, or malformed."},
+    },
+)
 def media(path: str, request: Request, _labeller: CurrentLabeller, settings: SettingsDep) -> Response:
     """A clip (or poster image) from the data dir; supports Range, If-Range, ETag and HEAD."""
     target = resolve_media_path(settings.data_dir, path)

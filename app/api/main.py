@@ -10,17 +10,19 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, queue
 from app.api.routes import status as status_routes
+from app.api.schemas import ADMIN_ONLY, EVERY_ROUTE, Problem
 
-api_router = APIRouter(prefix="/api/v1")
+_ADMIN_404 = {**ADMIN_ONLY, 404: {"model": Problem, "description": "No such experiment (or labeller)."}}
+api_router = APIRouter(prefix="/api/v1", responses=EVERY_ROUTE)
 api_router.include_router(me.router)
-api_router.include_router(experiments.router)
+api_router.include_router(experiments.router)  # its create and change routes say ADMIN_ONLY
 api_router.include_router(queue.router)
-api_router.include_router(clips.router)
-api_router.include_router(comparisons.router)
-api_router.include_router(export.router)  # before labels: /labels/export is not a label id
+api_router.include_router(clips.router, responses=_ADMIN_404)
+api_router.include_router(comparisons.router, responses=_ADMIN_404)
+api_router.include_router(export.router, responses=ADMIN_ONLY)  # before labels: /labels/export is not a label id
 api_router.include_router(labels.router)
-api_router.include_router(labellers.router)
-api_router.include_router(status_routes.router)
+api_router.include_router(labellers.router, responses=_ADMIN_404)
+api_router.include_router(status_routes.router, responses=_ADMIN_404)
 
 
 class BodySizeLimitMiddleware:

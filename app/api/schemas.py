@@ -294,6 +294,21 @@ class LabelsPublic(BaseModel):
     count: int
 
 
+class Problem(BaseModel):
+    """A refusal: what is wrong and what to do."""
+
+    detail: str
+
+
+# Answers documented in the OpenAPI schema of the routes they apply to (a route adds its
+# own: 404, 409, 410...; 422 is FastAPI's own, listed on every route with input).
+EVERY_ROUTE: dict[int | str, dict[str, Any]] = {
+    401: {"model": Problem, "description": "No credentials, or a token or session that is unknown, revoked or expired."},
+    503: {"model": Problem, "description": "The database is unavailable; nothing was changed. Retry after `Retry-After` seconds."},
+}
+ADMIN_ONLY: dict[int | str, dict[str, Any]] = {403: {"model": Problem, "description": "The caller is a labeller; admins only."}}
+
+
 class LabelRefused(BaseModel):
     """A refused answer, change or undo."""
 

@@ -7,7 +7,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.api.deps import AdminUser, Caller, CurrentLabeller, ReadSessionDep, SessionDep
-from app.api.schemas import ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
+from app.api.schemas import ADMIN_ONLY, ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
 from app.contract.settings import experiment_problem
 from app.errors import unprocessable
 from app.models import Experiment
@@ -42,7 +42,7 @@ def list_experiments(labeller: CurrentLabeller, session: ReadSessionDep) -> Expe
     return ExperimentsPublic(data=[ExperimentPublic.model_validate(e) for e in rows], count=len(rows))
 
 
-@router.post("", status_code=status.HTTP_201_CREATED)
+@router.post("", status_code=status.HTTP_201_CREATED, responses={**ADMIN_ONLY, 409: {"description": "The name is taken."}})
 def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: SessionDep) -> ExperimentDetail:
     """Create an experiment (name must be new)."""
     if session.scalar(select(func.count()).where(Experiment.name == body.name)):
@@ -54,7 +54,7 @@ def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: Sessio
     return ExperimentDetail.model_validate(experiment)
 
 
-@router.get("/{experiment_id}")
+@router.get("/{experiment_id}", responses={404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}})
 def read_experiment(experiment_id: int, labeller: CurrentLabeller, session: ReadSessionDep) -> ExperimentDetail | ExperimentPublic:
     """One experiment (admins also see its config)."""
     experiment = get_experiment(session, experiment_id, labeller)
@@ -63,7 +63,7 @@ def read_experiment(experiment_id: int, labeller: CurrentLabeller, session: Read
     return ExperimentPublic.model_validate(experiment)
 
 
-@router.patch("/{experiment_id}")
+@router.patch("/{experiment_id}", responses={**ADMIN_ONLY, 404: {"description": "No such experiment."}})
 def update_experiment(experiment_id: int, body: ExperimentUpdate, _admin: AdminUser, session: SessionDep) -> ExperimentDetail:
     """Change description, status (active/paused/done) or config (replaced whole)."""
     experiment = get_experiment(session, experiment_id)
