@@ -7,7 +7,6 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
-from starlette.middleware.sessions import SessionMiddleware
 
 from app.db import Database
 from app.settings import Settings, get_settings
@@ -20,6 +19,9 @@ TEMPLATES_DIR = ROOT / "templates"
 def create_app(settings: Settings | None = None, database: Database | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.check_secret()
+    from app.logredact import install_log_redaction
+
+    install_log_redaction()  # no token in any log line of this process (app/logredact.py)
     database = database or Database(settings)
 
     from app.api.main import api_router
@@ -42,14 +44,9 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     )
     application.state.settings = settings
     application.state.database = database
-    application.add_middleware(
-        SessionMiddleware,
-        secret_key=settings.secret,
-        session_cookie="preflab_session",
-        same_site="lax",
-        https_only=False,
-        max_age=14 * 24 * 3600,
-    )
+    from app.websession import WebSessionMiddleware
+
+    application.add_middleware(WebSessionMiddleware)  # server-side browser sessions (app/websession.py)
     from app.api.main import BodySizeLimitMiddleware
 
     application.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)

@@ -23,8 +23,11 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    delete,
+    event,
+    inspect,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 # The choices a labeller can make. trainer/labels.py holds what each means for training;
 # this tuple is the storage rule and must list the same names.
@@ -95,8 +98,49 @@ class Labeller(Base):
     role: Mapped[str] = mapped_column(String(20), default="labeller")
     # sha256 of the token; tokens are random and long, so no slow hash is needed.
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    # When the current token was issued; it expires PREFLAB_TOKEN_TTL_DAYS later (app.auth).
+    token_issued_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class BrowserSession(Base):
+    """A signed-in browser (app/websession.py). The cookie holds a random id; this row holds
+    only a keyed hash of it, so the database never contains a working cookie."""
+
+    __tablename__ = "browser_session"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    id_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    labeller_id: Mapped[int] = mapped_column(ForeignKey("labeller.id", ondelete="CASCADE"), index=True)
+    # What the session's forms post back and its API calls send as X-CSRF-Token.
+    csrf: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # Updated at most once a minute (app/websession.py); idle expiry counts from it.
+    last_seen_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # The absolute end, fixed at sign-in.
+    expires_at: Mapped[dt.datetime] = mapped_column()
+
+
+@event.listens_for(Session, "before_flush")
+def _end_browser_sessions_of_changed_credentials(session: Session, _context: Any, _instances: Any) -> None:
+    """A labeller whose token is replaced or who is deactivated is signed out of every browser.
+
+    Enforced here, at the ORM, so that every path (API, CLI, scripts) that rotates a token
+    or sets ``active = False`` ends the sessions in the same transaction.
+    """
+    ended = [
+        labeller.id
+        for labeller in session.dirty
+        if isinstance(labeller, Labeller)
+        and labeller.id is not None
+        and (
+            inspect(labeller).attrs.token_hash.history.has_changes()
+            or (inspect(labeller).attrs.active.history.has_changes() and not labeller.active)
+        )
+    ]
+    if ended:
+        session.execute(delete(BrowserSession).where(BrowserSession.labeller_id.in_(ended)))
 
 
 class Round(Base):

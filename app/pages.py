@@ -1,17 +1,15 @@
 """HTML pages (Jinja2): sign-in, the experiments list and the labelling page.
 
-Pages keep the labeller's token in the signed, HttpOnly session cookie
-(``session["token"]``) so the page's JavaScript never sees it, plus a random
-``session["csrf"]`` that every form posts back and the page's API calls send as
-``X-CSRF-Token``. The labelling itself happens in ``static/label.js`` against the
-REST API; these routes only render the shell.
+Signing in (``/t/<token>`` or the ``/login`` form) starts a server-side browser session
+(``app.websession``): the HttpOnly cookie holds only a random id, the session row holds
+who is signed in and a CSRF token that every form posts back and the page's API calls
+send as ``X-CSRF-Token``. Logout deletes the row. The labelling itself happens in
+``static/label.js`` against the REST API; these routes only render the shell.
 """
 
 from __future__ import annotations
 
 import hashlib
-import hmac
-import secrets
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import quote
@@ -22,8 +20,9 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 from sqlalchemy import select
 
+from app import websession
 from app.api.deps import DatabaseDep
-from app.auth import find_labeller_by_token
+from app.auth import TokenCheck, check_token
 from app.db import Database
 from app.models import Experiment, Labeller
 
@@ -70,24 +69,13 @@ templates = Jinja2Templates(env=_environment())
 
 
 def ensure_csrf(request: Request) -> str:
-    """The session's CSRF token, created on first use."""
-    token = request.session.get("csrf")
-    if not isinstance(token, str) or len(token) < 20:
-        token = secrets.token_urlsafe(32)
-        request.session["csrf"] = token
-    return token
+    """The CSRF token this browser's forms must post back (the session's, or before
+    sign-in the login form's, created on first use)."""
+    return websession.csrf_token(request)
 
 
 def csrf_ok(request: Request, submitted: str | None) -> bool:
-    expected = request.session.get("csrf")
-    return bool(submitted and isinstance(expected, str) and hmac.compare_digest(submitted, expected))
-
-
-def sign_in(request: Request, token: str) -> None:
-    """Start a fresh session for this token (a new CSRF token too)."""
-    request.session.clear()
-    request.session["token"] = token
-    request.session["csrf"] = secrets.token_urlsafe(32)
+    return websession.csrf_matches(request, submitted)
 
 
 def safe_next(target: str | None) -> str:
@@ -97,22 +85,25 @@ def safe_next(target: str | None) -> str:
     return "/"
 
 
-def labeller_for(database: Database, token: str | None) -> Labeller | None:
-    """The active labeller holding ``token``, detached so its fields outlive the session."""
+def check_sign_in(database: Database, token: str | None) -> TokenCheck:
+    """Whether ``token`` may sign in; the labeller is detached so its fields outlive the session."""
     with database.read_session() as session:
-        labeller = find_labeller_by_token(session, token)
+        check = check_token(session, token, database.settings)
         # The read session's closing rollback would expire the loaded attributes.
         session.expunge_all()
-    return labeller
+    return check
 
 
 def current_labeller(request: Request, database: Database) -> Labeller | None:
-    token = request.session.get("token")
-    if not token:
+    """The labeller of this browser's honoured session (revoked, expired: None)."""
+    signed_in = websession.current(request)
+    if signed_in is None:
+        if websession.SESSION_COOKIE in request.cookies:
+            websession.sign_out(request)  # clears a cookie that no longer opens anything
         return None
-    labeller = labeller_for(database, token)
-    if labeller is None:  # revoked or rotated since sign-in
-        request.session.clear()
+    with database.read_session() as session:
+        labeller = session.get(Labeller, signed_in.labeller_id)
+        session.expunge_all()
     return labeller
 
 
@@ -147,38 +138,35 @@ def login_submit(
 ) -> Response:
     context: dict[str, Any] = {"name": name, "next": safe_next(next), "labeller": None}
     if not csrf_ok(request, csrf):
-        # Usually a login page left open across a server restart with a new secret.
+        # Usually a login page left open after its browser dropped the form's cookie.
         context["error"] = "This form expired. Please enter your name and token again."
         return render(request, "login.html", context, status_code=400)
-    token = token.strip()
-    labeller = labeller_for(database, token)
-    if labeller is None or labeller.name.casefold() != name.strip().casefold():
+    check = check_sign_in(database, token.strip())
+    named = check.labeller is not None and check.labeller.name.casefold() == name.strip().casefold()
+    if check.ok and named:
+        websession.sign_in(request, check.labeller)  # type: ignore[arg-type]
+        return RedirectResponse(safe_next(next), status_code=303)
+    if check.problem == "expired" and named:
+        context["error"] = "That token has expired. Ask the operator for a new sign-in link."
+    else:
         context["error"] = "That name and token do not match an active labeller. Check both, or ask the operator for a new link."
-        return render(request, "login.html", context, status_code=401)
-    sign_in(request, token)
-    return RedirectResponse(safe_next(next), status_code=303)
+    return render(request, "login.html", context, status_code=401)
 
 
 @router.get("/t/{token}")
 def token_link(request: Request, token: str, database: DatabaseDep, next: str = "/") -> Response:
     """The link an operator sends a labeller: signs in, then redirects so the token leaves the address bar."""
-    labeller = labeller_for(database, token)
-    if labeller is None:
-        request.session.pop("token", None)
-        response = render(
-            request,
-            "login.html",
-            {
-                "error": "This sign-in link is not valid (it may have been replaced). Ask the operator for a new one, or sign in with your name and token.",
-                "name": "",
-                "next": "/",
-                "labeller": None,
-            },
-            status_code=401,
-        )
+    check = check_sign_in(database, token)
+    if check.ok:
+        websession.sign_in(request, check.labeller)  # type: ignore[arg-type]
+        response: Response = RedirectResponse(safe_next(next), status_code=303)
     else:
-        sign_in(request, token)
-        response = RedirectResponse(safe_next(next), status_code=303)
+        websession.sign_out(request)  # a dead link signs nobody in, not even who was before
+        if check.problem == "expired":
+            error = "This sign-in link has expired. Ask the operator for a new one."
+        else:
+            error = "This sign-in link is not valid (it may have been replaced). Ask the operator for a new one, or sign in with your name and token."
+        response = render(request, "login.html", {"error": error, "name": "", "next": "/", "labeller": None}, status_code=401)
     # The token is in this URL: do not leak it to anything the next page loads.
     response.headers["Referrer-Policy"] = "no-referrer"
     return response
@@ -186,9 +174,10 @@ def token_link(request: Request, token: str, database: DatabaseDep, next: str = 
 
 @router.post("/logout")
 def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") -> Response:
+    """Ends the session: its row is deleted, so a copy of the cookie opens nothing either."""
     if not csrf_ok(request, csrf):
         return RedirectResponse("/", status_code=303)
-    request.session.clear()
+    websession.sign_out(request)
     return RedirectResponse("/login", status_code=303)
 
 

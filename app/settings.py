@@ -46,7 +46,8 @@ class Settings(BaseSettings):
     )
     secret: str = Field(
         default=PLACEHOLDER_SECRET,
-        description="Signs session cookies. Must be set outside dev mode.",
+        description="Keys the hash under which browser session ids are stored (changing it signs every "
+        "browser out). Must be set outside dev mode.",
     )
     dev: bool = Field(default=False, description="Development mode: allows the placeholder secret.")
     lease_seconds: int = Field(
@@ -60,6 +61,22 @@ class Settings(BaseSettings):
         "survive, each commit waits for the disk.",
     )
     max_body_bytes: int = Field(default=1_000_000, description="Largest request body the API accepts.")
+    session_idle_seconds: int = Field(
+        default=12 * 3600, ge=1, description="A browser session unused for this long is signed out."
+    )
+    session_max_seconds: int = Field(
+        default=7 * 24 * 3600, ge=1, description="A browser session ends this long after sign-in, however used."
+    )
+    token_ttl_days: float = Field(
+        default=30, ge=0, allow_inf_nan=False,
+        description="A token (and so its /t/<token> sign-in link) stops working this many days after it "
+        "was issued; rotating issues a new one. 0: tokens never expire.",
+    )
+    cookie_secure: bool | None = Field(
+        default=None,
+        description="Mark cookies Secure (sent over HTTPS only). Default: on, except with PREFLAB_DEV=1. "
+        "Plain-HTTP requests to a loopback address (localhost, 127.0.0.1) get no Secure flag either way.",
+    )
 
     @model_validator(mode="after")
     def _resolve(self) -> "Settings":
@@ -71,6 +88,11 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / 'preflab.db').resolve()}"
+
+    @property
+    def secure_cookies(self) -> bool:
+        """``cookie_secure`` resolved: on unless set off, or left unset in dev mode."""
+        return (not self.dev) if self.cookie_secure is None else self.cookie_secure
 
     @property
     def is_sqlite(self) -> bool:

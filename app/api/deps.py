@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import hmac
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -13,7 +14,8 @@ from starlette.concurrency import run_in_threadpool
 from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.orm import Session
 
-from app.auth import hash_token
+from app import websession
+from app.auth import hash_token, token_expires_at
 from app.db import Database
 from app.models import Labeller
 from app.settings import Settings
@@ -54,27 +56,23 @@ ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
 
-def _token_from_request(request: Request) -> tuple[str | None, bool]:
-    """The token and whether it came from the session cookie (not a bearer header)."""
+def _bearer(request: Request) -> str | None:
+    """The token of an ``Authorization: Bearer`` header, if there is one."""
     header = request.headers.get("authorization", "")
     if header.lower().startswith("bearer "):
-        return header[7:].strip(), False
-    # Pages sign in once and keep the token in the signed, HttpOnly session cookie.
-    if "session" in request.scope:
-        return request.session.get("token"), True
-    return None, False
+        return header[7:].strip()
+    return None
 
 
-def _check_csrf(request: Request) -> None:
+def _check_csrf(request: Request, signed_in: websession.SignedIn) -> None:
     """Cookie-authenticated writes must echo the session's CSRF token in X-CSRF-Token.
 
     A cross-site form can make the browser send the cookie but cannot read the token
     from our page, so it cannot forge the header. Bearer calls carry no ambient
     credential and need no such check.
     """
-    expected = request.session.get("csrf")
     sent = request.headers.get("x-csrf-token", "")
-    if not expected or not hmac.compare_digest(str(expected), sent):
+    if not hmac.compare_digest(signed_in.csrf.encode(), sent.encode()):
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
             "Missing or wrong X-CSRF-Token header: cookie-signed-in writes must send the page's "
@@ -82,9 +80,9 @@ def _check_csrf(request: Request) -> None:
         )
 
 
-_BY_HASH = select(Labeller.id, Labeller.name, Labeller.role, Labeller.active, Labeller.token_hash).where(
-    Labeller.token_hash == bindparam("digest")
-)
+_BY_HASH = select(
+    Labeller.id, Labeller.name, Labeller.role, Labeller.active, Labeller.token_hash, Labeller.token_issued_at
+).where(Labeller.token_hash == bindparam("digest"))
 
 
 @lru_cache
@@ -126,14 +124,37 @@ def _lookup(db: Database, token: str) -> Caller | None:
         raw.close()  # back to the pool (which rolls back anything left open)
     if row is None:
         return None
-    id_, name, role, active, token_hash = row
+    id_, name, role, active, token_hash, issued_at = row
     if not active or not hmac.compare_digest(token_hash, digest):
+        return None
+    end = token_expires_at(_as_utc(issued_at), db.settings)
+    if end is not None and dt.datetime.now(dt.timezone.utc) >= end:
         return None
     return Caller(id=id_, name=name, role=role)
 
 
+def _as_utc(value: dt.datetime | str) -> dt.datetime:
+    """A timestamp as the DBAPI returns it (SQLite: ISO text; PostgreSQL: aware), in UTC."""
+    if isinstance(value, str):
+        value = dt.datetime.fromisoformat(value)
+    return value.replace(tzinfo=dt.timezone.utc) if value.tzinfo is None else value.astimezone(dt.timezone.utc)
+
+
 async def get_current_labeller(request: Request, db: DatabaseDep) -> Caller:
-    token, via_cookie = _token_from_request(request)
+    """The caller of a bearer token, or else of the browser session cookie (whose writes
+    must also carry the session's CSRF token)."""
+    token = _bearer(request)
+    if token is None and websession.SESSION_COOKIE in request.cookies:
+        signed_in = await websession.current_async(request)
+        if signed_in is None:
+            raise HTTPException(
+                status.HTTP_401_UNAUTHORIZED,
+                "Your session has ended (signed out, expired or revoked): sign in again at /login.",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        if request.method in UNSAFE_METHODS:
+            _check_csrf(request, signed_in)
+        return Caller(id=signed_in.labeller_id, name=signed_in.name, role=signed_in.role)
     if not token:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -149,11 +170,9 @@ async def get_current_labeller(request: Request, db: DatabaseDep) -> Caller:
     if labeller is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
-            "Unknown or revoked token.",
+            "Unknown, revoked or expired token.",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    if via_cookie and request.method in UNSAFE_METHODS:
-        _check_csrf(request)
     return labeller
 
 

@@ -66,7 +66,7 @@ def _tokens(db: Any, data_dir: Path, names: list[tuple[str, str]]) -> dict[str, 
     """Tokens of the local operator/labellers, kept in data_dir/tokens.json (mode 600)."""
     from sqlalchemy import select
 
-    from app.auth import create_labeller, rotate_token
+    from app.auth import create_labeller, rotate_token, token_expired
     from app.models import Labeller
 
     path = data_dir / "tokens.json"
@@ -76,8 +76,8 @@ def _tokens(db: Any, data_dir: Path, names: list[tuple[str, str]]) -> dict[str, 
             row = s.scalar(select(Labeller).where(Labeller.name == name))
             if row is None:
                 _, tokens[name] = create_labeller(s, name, role=role)
-            elif name not in tokens:
-                tokens[name] = rotate_token(s, row)  # the token file was lost: issue a new one
+            elif name not in tokens or token_expired(row):
+                tokens[name] = rotate_token(s, row)  # the token file was lost, or the token expired
     path.write_text(json.dumps(tokens, indent=2))
     path.chmod(0o600)
     return tokens

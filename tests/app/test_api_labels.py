@@ -6,12 +6,10 @@ behaviour over a real uvicorn is in test_api_http.py.
 
 from __future__ import annotations
 
-import base64
 import datetime as dt
-import json
+import re
 
 import pytest
-from itsdangerous import TimestampSigner
 from sqlalchemy import select, update
 
 from app.models import Assignment, Label, Labeller
@@ -174,22 +172,17 @@ def test_auth_missing_wrong_revoked_and_admin_only(world):
     assert c.get("/api/v1/me", headers=world["ann"]).status_code == 401
 
 
-def _session_cookie(secret: str, data: dict) -> str:
-    """A session cookie as Starlette's SessionMiddleware signs it (what /login sets)."""
-    payload = base64.b64encode(json.dumps(data).encode())
-    return TimestampSigner(secret).sign(payload).decode()
-
-
 def test_cookie_writes_need_the_csrf_header(world):
     c, exp = world["c"], world["exp"]
-    c.cookies.set("preflab_session", _session_cookie("test-secret", {"token": world["ann_token"], "csrf": "k1"}))
+    assert c.get(f"/t/{world['ann_token']}", follow_redirects=False).status_code == 303  # the page's session
+    csrf = re.search(r'<meta name="csrf-token" content="([^"]+)">', c.get(f"/label/{exp}").text).group(1)
     a = c.get(f"/api/v1/experiments/{exp}/next").json()["assignment"]  # reads need no CSRF token
     body = {"assignment_id": a["assignment_id"], "choice": "left"}
     r = c.post("/api/v1/labels", json=body)
     assert r.status_code == 403 and "X-CSRF-Token" in r.json()["detail"]
     assert c.post("/api/v1/labels", json=body, headers={"X-CSRF-Token": "wrong"}).status_code == 403
     assert stored_labels(world["url"]) == []
-    assert c.post("/api/v1/labels", json=body, headers={"X-CSRF-Token": "k1"}).status_code == 201
+    assert c.post("/api/v1/labels", json=body, headers={"X-CSRF-Token": csrf}).status_code == 201
 
 
 def test_body_over_the_limit_is_413(world):

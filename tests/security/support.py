@@ -13,13 +13,19 @@ from app.models import Base
 from app.settings import Settings
 
 
+# Who is signed in, not data a request could corrupt: the tests' own sign-ins add rows.
+NOT_SNAPSHOTTED = frozenset({"browser_session"})
+
+
 def snapshot(url: str) -> dict[str, list[tuple]]:
-    """Every row of every table, sorted: equal snapshots mean nothing changed."""
+    """Every row of every table (but NOT_SNAPSHOTTED), sorted: equal snapshots mean nothing changed."""
     db = Database(Settings(), url=url)
     try:
         with db.read_session() as s:
             out = {}
             for table in Base.metadata.sorted_tables:
+                if table.name in NOT_SNAPSHOTTED:
+                    continue
                 rows = s.execute(select(table)).all()
                 out[table.name] = sorted((tuple(map(repr, r)) for r in rows))
             return out

@@ -270,20 +270,21 @@ def _session_cookie(server, token: str) -> str:
 def test_tampered_and_forged_session_cookies_sign_nobody_in(world):
     server = world["server"]
     good = _session_cookie(server, world["admin"])
-    payload, _, sig = good.partition(".")
-    data = json.loads(base64.b64decode(payload + "=="))
-    assert data["token"] == world["admin"]
-    lab_payload = base64.b64encode(json.dumps({"token": world["lab"], "csrf": "c" * 32}).encode()).decode()
-    wrong_secret = TimestampSigner("guessed-secret").sign(payload.encode()).decode()
-    placeholder = TimestampSigner("change-me-preflab-dev-secret").sign(payload.encode()).decode()
+    assert world["admin"] not in good  # the cookie is a random id, not the token
+    # A cookie in the old format (the token in a payload signed with the server's secret).
+    old_format = TimestampSigner("test-secret-not-for-production").sign(
+        base64.b64encode(json.dumps({"token": world["admin"], "csrf": "c" * 32}).encode())).decode()
     forged = [
-        good[:-2] + ("AA" if not good.endswith("AA") else "BB"),  # signature flipped
-        lab_payload + "." + sig,  # another payload under the admin cookie's signature
-        lab_payload,  # no signature at all
-        wrong_secret,
-        placeholder,
+        good[:-2] + ("AA" if not good.endswith("AA") else "BB"),  # one character changed
+        good[:-1],
+        good + "A",
+        good.upper(),
+        world["admin"],  # the token itself as the cookie
+        world["lab"],
+        old_format,
         "",
         "x" * 5000,
+        "A" * 43,
     ]
     before = snapshot(world["url"])
     for cookie in forged:
