@@ -474,6 +474,7 @@ class Run:
             return bundle, reward_model, Demos.load(demos_path) if demos_path.exists() else None, state
 
         bc_demos: Demos | None = None
+        seconds: dict[str, float] = {}
         expert, rand = reference_returns(cfg)
         if cfg.method == "pref_only":
             bundle = new_bundle(cfg.env_id, seed=cfg.seed, config=self._ppo_config())
@@ -481,6 +482,7 @@ class Run:
         else:
             _, bc_demos, _ = load_demos(cfg)
             self.log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
+            t_bc = time.perf_counter()
             extra = None
             if cfg.norm_random_steps > 0:
                 from trainer.rollout import random_action_states
@@ -497,7 +499,10 @@ class Run:
             )
             bc_demos.save(self.out / "bc_demos.npz")
             self.log(f"BC done: train loss {report.train_loss:.4g} in {report.seconds:.1f}s")
+            seconds["bc"] = time.perf_counter() - t_bc
+        t_eval = time.perf_counter()
         mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
+        seconds["evaluate"] = time.perf_counter() - t_eval
         row = {
             "round": 0,
             "method": cfg.method,
@@ -508,6 +513,7 @@ class Run:
             "true_return_std": std,
             "normalized_return": normalized_return(mean, expert, rand),
             "wall_time_s": time.perf_counter() - self._clock,
+            **{f"seconds_{k}": v for k, v in seconds.items()},
         }
         self._append_metrics(row)
         self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
@@ -530,6 +536,7 @@ class Run:
 
         cfg = self.config
         n_pairs = round_quota(cfg.round_labels(), r, data.n_usable)
+        t0 = time.perf_counter()
         round_segs = make_round_segments(
             bundle,
             cfg.env_id,
@@ -540,6 +547,7 @@ class Run:
             skip_fallen=cfg.skip_fallen_windows,
             seconds=cfg.segment_seconds,
         )
+        seconds = {"rollout": time.perf_counter() - t0}
 
         def preview(answers: Sequence[Answer]) -> Any:
             return self._preview_fit(r, answers, reward_model, data, rng, self.labels.round_segments(r, round_segs))
@@ -560,6 +568,7 @@ class Run:
                 f"round {r}: no usable label yet ({counts}); the teacher skipped everything — check its thresholds"
             )
         val = data.val_mask if any(data.val_mask) and not all(data.val_mask) else None
+        t0 = time.perf_counter()
         reward_model, fit = fit_reward(
             reward_model,
             data.segments,
@@ -573,12 +582,14 @@ class Run:
             round_index=r,
             seed=cfg.seed,
         )
+        seconds["fit"] = time.perf_counter() - t0
         row = {
             "reward_val_acc": fit.val_acc,
             "reward_val_loss": fit.val_loss,
             "train_loss": fit.train_loss,
             "return_corr": return_correlation(reward_model, round_segs),
             "segment_true_return_mean": float(np.mean([s.true_return for s in round_segs])),
+            **{f"seconds_{k}": v for k, v in seconds.items()},
         }
         self.log(
             f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, corr {row['return_corr']:.2f}"
@@ -652,6 +663,7 @@ class Run:
             anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
         bc_term = cfg.method == "bc_pref" or (cfg.method == "true_reward" and cfg.true_reward_bc_term)
         self.log(f"round {r}: PPO for {cfg.round_steps()} steps")
+        t0 = time.perf_counter()
         bundle = ppo_round(
             bundle,
             reward_model if uses_prefs else None,
@@ -665,10 +677,13 @@ class Run:
             bc_floor=cfg.bc_floor,
             out_dir=ckpt,
         )
+        row["seconds_ppo"] = time.perf_counter() - t0
         self._append_ppo_stats(r, bundle)
         if reward_model is not None:
             reward_model.save(ckpt / "reward_model")
+        t0 = time.perf_counter()
         mean, std = evaluate_bundle(bundle, cfg.env_id, cfg.eval_episodes, seed=EVAL_SEED)
+        row["seconds_evaluate"] = time.perf_counter() - t0
         expert = state.get("expert_return")
         row.update(
             env_steps=int(bundle.model.num_timesteps),

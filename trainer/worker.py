@@ -734,6 +734,9 @@ class ExperimentWorker(LabelSource, RunEvents):
             self.put_metrics(r - 1, {k: _number(v) for k, v in fit.items()})
             self.round_row(r - 1, status="done")
         self.round_row(r, checkpoint=self.policy_dir(r))
+        # Where the round's time went (trainer.run: bc, rollout, fit, ppo, evaluate), beside
+        # the worker's own stages (render, database, query_selection, reward_preview, wait).
+        self.put_metrics(r, {k: float(v) for k, v in row.items() if k.startswith("seconds_")})
         self.put_metrics(
             r,
             {

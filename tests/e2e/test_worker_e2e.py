@@ -168,6 +168,10 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         for p in (0, 1):
             assert per_round[(p, "label_to_model_mean_s")] < per_round[(p, "seconds_wait")] / 2, per_round
         assert sorted(rounds_with_return) == [0, 1, 2]
+        # Where each round's time went, for the dashboard and benchmarks/bench_worker.py.
+        assert per_round[(0, "seconds_bc")] > 0 and per_round[(0, "seconds_evaluate")] > 0
+        for r in (1, 2):
+            assert all(per_round[(r, f"seconds_{stage}")] > 0 for stage in ("rollout", "fit", "ppo", "evaluate")), per_round
         assert ws.worker_id is None and ws.phase.startswith("finished")
         # The experiment's reward after a fall is saved with every round's policy (PPO uses it).
         policies = sorted((data_dir / "experiments" / str(exp_id) / "checkpoints").glob("round_*"))
