@@ -19,8 +19,14 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 def private_sqlite_file(url: str) -> Path | None:
     """The SQLite file of ``url``, created readable by its owner only if it does not exist
     (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode."""
-    path = url.split(":///", 1)[-1]
-    if not path or path == ":memory:" or path.startswith("file:"):
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        path = make_url(url).database
+    except ArgumentError:  # not a URL: create_engine says so
+        return None
+    if not path or path == ":memory:" or path.startswith("file:"):  # in memory, or a URI SQLite opens itself
         return None
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)
