@@ -18,7 +18,8 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 def private_sqlite_file(url: str) -> Path | None:
     """The SQLite file of ``url``, created readable by its owner only if it does not exist
-    (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode."""
+    (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode.
+    ``upgrade`` calls it: every preflab database is made by a migration."""
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError
 
@@ -42,7 +43,9 @@ def make_engine(settings: Settings | None = None, url: str | None = None, *, imm
     settings = settings or get_settings()
     url = url or settings.resolved_database_url
     if url.startswith("sqlite"):
-        private_sqlite_file(url)
+        path = url.split(":///", 1)[-1]
+        if path and path != ":memory:":
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},
