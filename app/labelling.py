@@ -142,8 +142,10 @@ def submit_label(
     response_ms: int | None = None,
     *,
     now: dt.datetime | None = None,
+    answered_at: dt.datetime | None = None,
 ) -> tuple[Label, bool]:
-    """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat."""
+    """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat.
+    ``answered_at`` is when the labeller answered by their client's clock, kept as given."""
     _check_choice(choice)
     now = now or utcnow()
     # One query finds the assignment and locks its comparison row. This is the hot path
@@ -178,6 +180,7 @@ def submit_label(
         response_ms=response_ms,
         created_at=now,
         updated_at=now,
+        answered_at=answered_at,
     )
     label_id = session.execute(_INSERT_LABEL, values).scalar_one()
     session.execute(_END_LEASE, {"assignment_id": assignment_id, "now": now, "expires_at": min(row.expires_at, now)})

@@ -265,8 +265,11 @@ class Label(Base):
     right_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
     choice: Mapped[str] = mapped_column(String(20))
     response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
-    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)  # when the server stored it
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # When the labeller answered, by their browser's clock (null if the client did not say):
+    # later than created_at only by clock skew; earlier by the time an answer waited offline.
+    answered_at: Mapped[dt.datetime | None] = mapped_column(default=None)
 
     @property
     def chosen_clip_id(self) -> int | None:

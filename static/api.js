@@ -83,8 +83,10 @@ export class Api {
     return this.request("GET", `/experiments/${experimentId}/queue?n=${n}`);
   }
 
-  postLabel(assignmentId, choice, responseMs) {
-    return this.request("POST", "/labels", { assignment_id: assignmentId, choice, response_ms: responseMs });
+  postLabel(assignmentId, choice, responseMs, answeredAt = null) {
+    const body = { assignment_id: assignmentId, choice, response_ms: responseMs };
+    if (answeredAt) body.answered_at = answeredAt;
+    return this.request("POST", "/labels", body);
   }
 
   putLabel(labelId, choice, responseMs) {

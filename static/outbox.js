@@ -2,7 +2,7 @@
 // has them: a dropped connection or a closed tab never loses a label.
 //
 // The log holds two kinds of operation, sent one at a time in the order made:
-//   {kind: "post", ref, assignmentId, comparisonId, choice, responseMs, restoreOf?}
+//   {kind: "post", ref, assignmentId, comparisonId, choice, responseMs, answeredAt, restoreOf?}
 //   {kind: "undo", ref}            (delete the label the post with this ref created)
 // Sending twice is safe: the server answers an identical repeated POST with the label
 // it already holds. An answer given after an undo belongs to the assignment the
@@ -117,7 +117,10 @@ export class Outbox {
 
   post({ assignmentId, comparisonId, choice, responseMs, restoreOf = null }) {
     const ref = this.newRef();
-    this.ops.push({ kind: "post", ref, assignmentId, comparisonId, choice, responseMs, restoreOf, tries: 0 });
+    // answeredAt: this browser's clock when the answer was given; the server keeps it
+    // beside the time it stored the label (they differ when the answer waited here).
+    const answeredAt = new Date().toISOString();
+    this.ops.push({ kind: "post", ref, assignmentId, comparisonId, choice, responseMs, answeredAt, restoreOf, tries: 0 });
     this._changed();
     return ref;
   }
@@ -224,7 +227,7 @@ export class Outbox {
       assignmentId = this.results[op.restoreOf].reassignedId;
     }
     try {
-      const { data } = await this.api.postLabel(assignmentId, op.choice, op.responseMs);
+      const { data } = await this.api.postLabel(assignmentId, op.choice, op.responseMs, op.answeredAt);
       this.results[op.ref] = { labelId: data.id };
       return { ok: true, label: data };
     } catch (err) {

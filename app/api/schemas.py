@@ -11,7 +11,7 @@ import re
 from pathlib import PurePosixPath
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.contract.envs import env_problem
 from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES
@@ -269,6 +269,11 @@ class LabelCreate(BaseModel):
     assignment_id: int
     choice: Choice
     response_ms: int | None = Field(default=None, ge=0, le=86_400_000)
+    answered_at: AwareDatetime | None = Field(
+        default=None,
+        description="When the labeller answered, by the client's clock, with a time zone; stored beside the "
+        "server's created_at (they differ for an answer sent after the client was offline).",
+    )
 
 
 class LabelUpdate(BaseModel):
@@ -287,6 +292,7 @@ class LabelPublic(_Out):
     response_ms: int | None
     created_at: dt.datetime
     updated_at: dt.datetime
+    answered_at: dt.datetime | None = None
 
 
 class LabelsPublic(BaseModel):

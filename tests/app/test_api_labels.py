@@ -7,6 +7,7 @@ behaviour over a real uvicorn is in test_api_http.py.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import re
 
 import pytest
@@ -235,3 +236,24 @@ def test_a_closed_experiment_refuses_answers_changes_and_undos_and_stores_nothin
     r = c.post("/api/v1/labels", json={"assignment_id": second["assignment_id"], "choice": "right"}, headers=ann)
     assert r.status_code == 201
     assert stored_labels(world["url"]) == [(world["ann_id"], "left"), (world["ann_id"], "right")]
+
+
+def test_the_time_an_answer_was_given_is_kept_beside_the_time_it_was_stored(world):
+    c, exp, ann = world["c"], world["exp"], world["ann"]
+    first, second, third = c.get(f"/api/v1/experiments/{exp}/queue?n=3", headers=ann).json()["assignments"]
+    given = dt.datetime.now(dt.timezone.utc) - dt.timedelta(minutes=7)  # answered offline 7 minutes ago
+    r = c.post("/api/v1/labels", json={"assignment_id": first["assignment_id"], "choice": "left",
+                                       "answered_at": given.isoformat()}, headers=ann)  # fmt: skip
+    assert r.status_code == 201
+    stored = dt.datetime.fromisoformat(r.json()["created_at"].replace("Z", "+00:00"))
+    assert dt.datetime.fromisoformat(r.json()["answered_at"].replace("Z", "+00:00")) == given
+    assert stored - given >= dt.timedelta(minutes=7)
+    # Without a time zone the time means nothing: refused, nothing stored.
+    naive = c.post("/api/v1/labels", json={"assignment_id": second["assignment_id"], "choice": "left",
+                                           "answered_at": "2026-12-19T10:00:00"}, headers=ann)  # fmt: skip
+    assert naive.status_code == 422 and naive.json()["detail"][0]["loc"] == ["body", "answered_at"]
+    assert c.post("/api/v1/labels", json={"assignment_id": third["assignment_id"], "choice": "right"},
+                  headers=ann).json()["answered_at"] is None  # fmt: skip
+    export = [json.loads(line) for line in c.get(f"/api/v1/labels/export?experiment_id={exp}", headers=world["admin"]).text.splitlines()]
+    assert [(row["choice"], row["answered_at"] is not None) for row in export] == [("left", True), ("right", False)]
+    assert dt.datetime.fromisoformat(export[0]["answered_at"].replace("Z", "+00:00")) == given

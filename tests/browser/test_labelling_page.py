@@ -8,6 +8,7 @@ a broken clip and a dropped connection. Screenshots land in test-artifacts/.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import shutil
 import time
@@ -251,6 +252,7 @@ def test_answers_made_offline_are_kept_and_sent_when_back(sqlite_live_server, cl
         assert "Not sent yet" in page.locator("#save-state").inner_text()
         page.screenshot(path=str(artifacts / "labelling-offline.png"))
         assert labels_in_db(server.database_url, s.labeller_id) == {}
+        page.wait_for_timeout(2000)  # the answer waits in the browser
 
         context.set_offline(False)
         wait_all_saved(page, timeout=20_000)
@@ -258,6 +260,9 @@ def test_answers_made_offline_are_kept_and_sent_when_back(sqlite_live_server, cl
         assert [(c, l.choice, l.left_clip_id) for c, l in labels.items()] == [
             (first["comparisonId"], "left", first["left"]["clipId"])
         ]
+        # Stamped with when it was given, beside when the server got it (same machine's clock).
+        label = labels[first["comparisonId"]]
+        assert label.created_at - label.answered_at >= dt.timedelta(seconds=2)
 
         # Offline again, answer, and close the tab: the answer waits in localStorage...
         context.set_offline(True)

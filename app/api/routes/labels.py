@@ -35,7 +35,9 @@ async def create_label(body: LabelCreate, labeller: CurrentLabeller, db: Databas
 
     def work() -> tuple[LabelPublic, bool]:
         with db.session() as session:
-            label, created = submit_label(session, labeller.id, body.assignment_id, body.choice, body.response_ms)
+            label, created = submit_label(
+                session, labeller.id, body.assignment_id, body.choice, body.response_ms, answered_at=body.answered_at
+            )
             return LabelPublic.model_validate(label), created
 
     # Async route, database work in the pool: one thread hop (see routes/queue.py).
