@@ -3,7 +3,7 @@
 ``GET /experiments`` lists experiments for admins; ``GET /experiments/{id}/dashboard``
 shows the trainer worker's phase and heartbeat, the plots of what it measured (the
 ``metric`` table), labelling volume and labeller agreement (the ``label`` table), and the
-newest policy's clip. Plots are server-side SVG (app/plots.py); the page reloads itself
+newest policy's clip. Plots are server-side SVG (app/contract/charts.py); the page reloads itself
 every ``refresh`` seconds (15 by default) with a meta refresh, so it needs no script.
 
 Only admins see it: the page is signed in with the same session cookie as the labelling
@@ -28,7 +28,7 @@ from app.api.deps import DatabaseDep
 from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
-from app.plots import RefLine, Series, bar_chart, format_number, line_chart
+from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
 
 router = APIRouter(include_in_schema=False)
 

@@ -971,7 +971,7 @@ def _curve(rows: list[dict[str, Any]], x_key: str) -> tuple[list[tuple[float, fl
 
 def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
     """SVG figures (the paper's Figures 4, 3a, 3b and a label sweep); name → file name."""
-    from app.plots import RefLine, Series, line_chart
+    from app.contract.charts import RefLine, Series, line_chart
 
     spec = data.spec
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -25,7 +25,7 @@ import pytest
 from app.auth import create_labeller
 from app.db import Database
 from app.models import Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
-from app.plots import RefLine, Series, bar_chart, line_chart, nice_ticks
+from app.contract.charts import RefLine, Series, bar_chart, line_chart, nice_ticks
 from app.settings import Settings
 from tests.conftest import LiveServer
 

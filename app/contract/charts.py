@@ -1,4 +1,5 @@
-"""Small server-side SVG charts for the operator's dashboard: line charts and bar charts.
+"""Small server-side SVG charts: line charts and bar charts, for the operator's dashboard
+and the benchmark reports' figures (a contract both sides import; no numpy, no torch).
 
 Why not a JavaScript plotting library: the pages load nothing from a CDN, their Content
 Security Policy forbids inline scripts and styles, and an operator on a slow link should
