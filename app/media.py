@@ -4,7 +4,8 @@ Only signed-in labellers may fetch clips, and only media files that resolve insi
 ``settings.data_dir``: the data dir also holds the database and the trainer's
 checkpoints, so anything that is not a video/image by suffix, a dot-file, or a path
 that escapes the directory (``..``, an absolute path, a symlink pointing outside) is a
-404, the same answer as a missing file, so that probing learns nothing.
+404, the same answer as a missing file, so that probing learns nothing. A clip of a
+paused or finished experiment is a 404 to labellers too (admins still get it).
 """
 
 from __future__ import annotations
@@ -19,7 +20,11 @@ from pathlib import Path
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import CurrentLabeller, SettingsDep
+from sqlalchemy import bindparam, select
+
+from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep
+from app.db import Database
+from app.models import Clip, Experiment
 
 router = APIRouter(tags=["media"])
 
@@ -135,6 +140,22 @@ def _read_chunks(path: Path, start: int, length: int) -> Iterator[bytes]:
             yield chunk
 
 
+_CLIP_STATUS = (
+    select(Experiment.status)
+    .join(Clip, Clip.experiment_id == Experiment.id)
+    .where(Clip.video_path == bindparam("path"))
+    .limit(1)
+)
+
+
+def _of_hidden_experiment(db: Database, path: str) -> bool:
+    """Whether ``path`` is a clip of an experiment labellers may not see (paused or done);
+    files that are no experiment's clip are judged by the path rules alone."""
+    with db.read_engine.connect() as conn:
+        status = conn.execute(_CLIP_STATUS, {"path": path}).scalar()
+    return status is not None and status != "active"
+
+
 def _not_found() -> Response:
     return Response("No such clip.", status_code=404, media_type="text/plain")
 
@@ -151,11 +172,13 @@ def _not_found() -> Response:
         416: {"description": "A `Range` past the end of the file, or malformed."},
     },
 )
-def media(path: str, request: Request, _labeller: CurrentLabeller, settings: SettingsDep) -> Response:
+def media(path: str, request: Request, labeller: CurrentLabeller, settings: SettingsDep, db: DatabaseDep) -> Response:
     """A clip (or poster image) from the data dir; supports Range, If-Range, ETag and HEAD."""
     target = resolve_media_path(settings.data_dir, path)
     if target is None:
         return _not_found()
+    if labeller.role != "admin" and _of_hidden_experiment(db, path):
+        return _not_found()  # a paused or finished experiment's clips, as if they did not exist
     try:
         st = target.stat()
     except OSError:

@@ -169,7 +169,7 @@ class Clip(Base):
     # Idempotency key chosen by the producer (e.g. "r3-e2-s1"): re-inserting after a crash
     # finds the existing clip instead of duplicating it.
     key: Mapped[str] = mapped_column(String(200))
-    video_path: Mapped[str] = mapped_column(String(500))  # relative to the data dir
+    video_path: Mapped[str] = mapped_column(String(500), index=True)  # relative to the data dir
     segment_path: Mapped[str | None] = mapped_column(String(500), default=None)
     n_steps: Mapped[int] = mapped_column(Integer)
     fps: Mapped[float] = mapped_column(Float)

@@ -210,3 +210,31 @@ def test_range_and_auth_on_both_databases(live_server):
         assert c.get("/media/clips/a.mp4").status_code == 401
         r = c.get("/media/clips/a.mp4", headers={"Authorization": f"Bearer {token}", "Range": "bytes=-10"})
         assert r.status_code == 206 and r.content == CLIP[-10:]
+
+
+def test_the_clips_of_a_paused_or_finished_experiment_are_hidden_from_labellers(server, client):
+    from app.models import Clip, Experiment
+    from tests.conftest import make_admin
+
+    (server.data_dir / "clips" / "held.mp4").write_bytes(CLIP[:500])
+    db = Database(Settings(), url=server.database_url)
+    try:
+        with db.session() as s:
+            exp = Experiment(name="held", env_id="Hopper-v5")
+            s.add(exp)
+            s.flush()
+            s.add(Clip(experiment_id=exp.id, key="held-0", video_path="clips/held.mp4", n_steps=10, fps=30.0))
+            exp_id = exp.id
+        admin = {"Authorization": f"Bearer {make_admin(server.database_url, name='media-admin')}"}
+        assert client.get("/media/clips/held.mp4").status_code == 200  # active: served
+        for status in ("paused", "done"):
+            with db.session() as s:
+                s.get(Experiment, exp_id).status = status
+            hidden = client.get("/media/clips/held.mp4")
+            assert hidden.status_code == 404 and hidden.text == client.get("/media/clips/nothing.mp4").text, status
+            assert client.head("/media/clips/held.mp4").status_code == 404
+            assert httpx.get(server.url + "/media/clips/held.mp4", headers=admin).content == CLIP[:500]  # admins see it
+        # A file that is no experiment's clip is judged by the path rules alone.
+        assert client.get("/media/clips/a.mp4").status_code == 200
+    finally:
+        db.dispose()
