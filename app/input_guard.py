@@ -103,6 +103,16 @@ def _is_json(scope: Scope) -> bool:
     return False
 
 
+def _declared_length(scope: Scope) -> int | None:
+    for name, value in scope.get("headers", ()):
+        if name == b"content-length":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
+
+
 def _refuse(loc: str, problem: str) -> JSONResponse:
     error = {"loc": [loc], "msg": problem, "type": "json_invalid" if loc == "body" else "value_error"}
     return JSONResponse({"detail": [error]}, status_code=422)
@@ -124,6 +134,10 @@ class InputGuardMiddleware:
             return
         if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH") or not _is_json(scope):
             await self.app(scope, receive, send)
+            return
+        declared = _declared_length(scope)
+        if declared is not None and declared > self.max_body_bytes:
+            await self.app(scope, receive, send)  # the size limit inside answers 413 unread
             return
         messages: list[Message] = []
         size, complete = 0, False
