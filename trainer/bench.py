@@ -571,12 +571,10 @@ def _wait_with_cpu(proc: subprocess.Popen[bytes]) -> tuple[int, float]:
 
 TIMING_FILE = "timing.json"
 
-# What `speed_probe` takes on the reference machine: the python-svc machine the first six
-# sessions' cells ran on (a 1M-step Hopper cell in about 17-18 CPU-min). Measured on
-# 2026-12-18 on one of the same speed (a loop of 10M additions in 0.7-0.8 s; its cells
-# took 16.2-17.0 CPU-min) by the grid itself: 0.147-0.157 s at the start of three cells,
-# each with a cell running on the other core. Session 7's machine was about 3.9× slower
-# per core (that loop took 3.1 s).
+# What `speed_probe` takes on the reference machine, a python-svc machine on which a
+# 1M-step Hopper cell takes about 16-18 CPU-min (a loop of 10M additions in 0.7-0.8 s):
+# 0.147-0.157 s measured by the grid at the start of three cells, each with a cell
+# running on the other core. CPU times "at reference speed" are scaled by it.
 REFERENCE_PROBE_S = 0.150
 
 
@@ -1254,7 +1252,7 @@ SUMMARY_TEXT = (
     "model scores best on deterministic roll-outs (the true reward plays no part in the choice); picked by "
     "PPO's reward = the same choice scored with the reward PPO trained on, which pays the run's low fallen "
     "reward from the step the true env would have ended the episode on (only where that can differ, and "
-    "only in runs whose policies were still on disk when it was added, 2026-12-18)."
+    "only in runs whose policies were on disk when the pick was made)."
 )
 
 
@@ -1466,7 +1464,7 @@ def ppo_update_table(data: GridData) -> list[str]:
             stats = {int(r["round"]): r for r in _read_csv(directory / PPO_STATS_FILE)}
             groups[(cell.method, cell.regime, cell.teacher, cell.labels)].append(stats)
     if not groups:
-        return ["No finished cell recorded PPO statistics (`ppo_stats.csv`, recorded since 2026-12-13)."]
+        return ["No finished cell recorded PPO statistics (`ppo_stats.csv`; cells older than it have none)."]
     order = {m: i for i, m in enumerate(data.spec.methods)}
     rows = []
     for key in sorted(groups, key=lambda k: (order.get(k[0], 99), str(k))):

@@ -58,7 +58,7 @@ class PPOConfig:
     needed (937 vs 321 true return)."""
     n_epochs: int = 10
     learning_rate: float = 3e-4
-    """SB3's default; target_kl and the value warm-up keep early updates near BC."""
+    """SB3's default; the product presets use 1e-4 (docs/decisions/0003-ppo-lr-1e-4.md)."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2

@@ -1038,7 +1038,7 @@ def select_by_learned_reward(
     evaluated on the true env like the rounds were. Writes ``selection.json``.
 
     Two scores: the model's raw return over each episode's first training-horizon steps
-    (``scores``, ``round``: the pick recorded since 2026-12-14) and, where they can differ
+    (``scores``, ``round``) and, where they can differ
     (``ppo_pick_differs``), the return under the reward PPO trained on over the true
     env's whole time limit (``ppo_reward_pick``): after a fall that reward is
     ``fallen_learned_reward``, where the raw model guesses at states no label was about
