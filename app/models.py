@@ -103,6 +103,13 @@ class Labeller(Base):
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
+    @property
+    def token_expires_at(self) -> dt.datetime | None:
+        """When the current token (and its sign-in link) stops working; None: never."""
+        from app.auth import token_expires_at
+
+        return token_expires_at(self.token_issued_at)
+
 
 class BrowserSession(Base):
     """A signed-in browser (app/websession.py). The cookie holds a random id; this row holds

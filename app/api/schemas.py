@@ -61,6 +61,9 @@ class LabellerPublic(_Out):
     role: str
     active: bool
     created_at: dt.datetime
+    token_expires_at: dt.datetime | None = Field(
+        default=None, description="When the token and its sign-in link stop working (PREFLAB_TOKEN_TTL_DAYS); null: never."
+    )
 
 
 class LabellerWithToken(LabellerPublic):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
+
 import typer
 
 from preflab.commands._common import api_fields, database, fail
@@ -36,10 +38,15 @@ def _find(session, who: str):  # type: ignore[no-untyped-def]
     return labeller
 
 
-def _show_token(name: str, token: str, base_url: str | None) -> None:
+def _show_token(name: str, token: str, base_url: str | None, expires: dt.datetime | None) -> None:
     typer.echo(f"token for {name}: {token}")
     typer.echo(f"sign-in link:  {_base_url(base_url)}/t/{token}")
-    typer.echo("The token is shown only now (only its hash is stored).")
+    typer.echo(f"It works until {_when(expires)}; it is shown only now (only its hash is stored).")
+
+
+def _when(moment: dt.datetime | None) -> str:
+    """A token's end as the operator reads it (never: PREFLAB_TOKEN_TTL_DAYS=0)."""
+    return "it is rotated (tokens never expire)" if moment is None else f"{moment:%Y-%m-%d %H:%M} UTC"
 
 
 @labeller_app.command("add")
@@ -60,8 +67,9 @@ def add(
     with database() as db, db.session() as s:
         if s.scalar(select(Labeller.id).where(Labeller.name == name)) is not None:
             fail(f"A labeller named {name!r} exists; pick another name or `preflab labeller rotate {name}`.")
-        _, token = create_labeller(s, name, role="admin" if admin else "labeller")
-    _show_token(name, token, base_url)
+        labeller, token = create_labeller(s, name, role="admin" if admin else "labeller")
+        expires = labeller.token_expires_at
+    _show_token(name, token, base_url, expires)
 
 
 @labeller_app.command("list")
@@ -74,7 +82,9 @@ def list_() -> None:
     with database() as db, db.read_session() as s:
         rows = s.scalars(select(Labeller).order_by(Labeller.id)).all()
         for l in rows:
-            typer.echo(f"{l.id:>4}  {l.name:<24} {l.role:<9} {'active' if l.active else 'inactive'}")
+            end = l.token_expires_at
+            until = "token never expires" if end is None else f"token until {end:%Y-%m-%d %H:%M} UTC"
+            typer.echo(f"{l.id:>4}  {l.name:<24} {l.role:<9} {'active' if l.active else 'inactive':<8}  {until}")
         if not rows:
             typer.echo("No labellers yet: `preflab labeller add NAME`.")
 
@@ -90,8 +100,8 @@ def rotate(
     with database() as db, db.session() as s:
         labeller = _find(s, who)
         token = rotate_token(s, labeller)
-        name = labeller.name
-    _show_token(name, token, base_url)
+        name, expires = labeller.name, labeller.token_expires_at
+    _show_token(name, token, base_url, expires)
 
 
 @labeller_app.command("deactivate")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
+
 import pytest
 from sqlalchemy import func, select
 
@@ -86,6 +88,10 @@ def test_labeller_tokens_are_shown_once_rotate_and_revoke(admin):
     assert r.status_code == 201
     ann = r.json()
     assert ann["role"] == "labeller" and len(ann["token"]) >= 24
+    # The admin is told when the token and its link stop working (30 days by default).
+    created = dt.datetime.fromisoformat(ann["created_at"].replace("Z", "+00:00"))
+    expires = dt.datetime.fromisoformat(ann["token_expires_at"].replace("Z", "+00:00"))
+    assert dt.timedelta(days=29, hours=23) < expires - created <= dt.timedelta(days=30, minutes=1)
     with opened(url) as db, db.read_session() as s:
         stored = s.scalar(select(Labeller.token_hash).where(Labeller.name == "ann"))
     assert ann["token"] not in stored and len(stored) == 64  # a hash, not the token

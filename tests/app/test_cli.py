@@ -15,7 +15,7 @@ from sqlalchemy import select
 from typer.testing import CliRunner
 
 from app.auth import find_labeller_by_token
-from app.models import Experiment
+from app.models import Experiment, Labeller
 from app.settings import get_settings
 from tests.app.api_support import opened
 from tests.conftest import free_port, server_env
@@ -44,6 +44,13 @@ def token_from(output: str) -> str:
     return line.rsplit(" ", 1)[-1]
 
 
+def find_issued(url: str, name: str):
+    from sqlalchemy import select
+
+    with opened(url) as db, db.read_session() as s:
+        return s.scalar(select(Labeller.token_issued_at).where(Labeller.name == name))
+
+
 def test_labeller_add_list_rotate_deactivate(cli_env):
     r = preflab("labeller", "add", "alice", "--admin")
     assert r.exit_code == 0, r.output
@@ -52,9 +59,15 @@ def test_labeller_add_list_rotate_deactivate(cli_env):
     with opened(cli_env) as db, db.read_session() as s:
         alice = find_labeller_by_token(s, token)
         assert alice is not None and alice.role == "admin"
+    # The operator is told when the link stops working (PREFLAB_TOKEN_TTL_DAYS, 30 by default).
+    with opened(cli_env) as db, db.read_session() as s:
+        end = find_labeller_by_token(s, token).token_expires_at
+    assert end is not None and 29 < (end - find_issued(cli_env, "alice")).total_seconds() / 86400 <= 30
+    assert f"It works until {end:%Y-%m-%d %H:%M} UTC" in r.output
     again = preflab("labeller", "add", "alice")
     assert again.exit_code == 1 and "exists" in again.output
-    assert "alice" in preflab("labeller", "list").output
+    listed = preflab("labeller", "list").output
+    assert "alice" in listed and f"token until {end:%Y-%m-%d %H:%M} UTC" in listed
 
     rotated = preflab("labeller", "rotate", "alice")
     new = token_from(rotated.output)
