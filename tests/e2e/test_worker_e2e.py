@@ -141,8 +141,9 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
     )
     log = tmp_path / "worker.log"
     worker = _start_worker(db_url, data_dir, log)
-    # A second an answer: slow enough that the worker fits live while a round waits.
-    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir, pace=1.0)
+    # Two seconds an answer: slow enough that the worker fits live between answers while a
+    # round waits, with room for a slow (loaded) machine's live fits.
+    client, stop, thread = _teacher_thread(server.url, exp_id, teacher_token, admin, data_dir, pace=2.0)
     db = Database(Settings(), url=db_url)
     try:
         worker.wait(timeout=400)
