@@ -162,7 +162,7 @@ class ExperimentWorker(LabelSource, RunEvents):
         self._progress: Callable[[], float | None] = lambda: None
         self._hb_thread: threading.Thread | None = None
         self._renderer: Any = None
-        self._pairs_lock = threading.Lock()
+        self._pairs_lock = threading.RLock()  # publishing pairs, and deciding how many (top_up)
         self._cursor = 0
         self._fits: list[tuple[int, datetime]] = []  # (newest label id, when) of this round's live fits
         self._waiting: tuple[int, int, list[int], list[Segment], int] | None = None
@@ -325,18 +325,30 @@ class ExperimentWorker(LabelSource, RunEvents):
         """Pairs still wanting labels that nobody has skipped: the queue the backlog bounds
         and the top-up refills. A skipped pair stays open for other labellers but is not
         counted, or a lone labeller who skips would be left with nothing new to label."""
-        return int(
-            s.scalar(
-                select(func.count())
-                .select_from(Comparison)
-                .where(
-                    Comparison.experiment_id == self.experiment_id,
-                    Comparison.labels_done < Comparison.labels_wanted,
-                    ~exists().where(Label.comparison_id == Comparison.id, Label.choice == SKIP),
-                )
+        return int(s.scalar(self._open_pairs_query()) or 0)
+
+    def _open_pairs_query(self) -> Any:
+        return (
+            select(func.count())
+            .select_from(Comparison)
+            .where(
+                Comparison.experiment_id == self.experiment_id,
+                Comparison.labels_done < Comparison.labels_wanted,
+                ~exists().where(Label.comparison_id == Comparison.id, Label.choice == SKIP),
             )
-            or 0
         )
+
+    def _usable_and_open(self, cursor: int) -> tuple[int, int]:
+        """(usable labels with id > cursor, open pairs), read in one statement, so in one
+        snapshot: a label and its pair's ``labels_done`` are written in one transaction."""
+        usable = (
+            select(func.count())
+            .select_from(Label)
+            .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.choice.in_(USABLE))
+        )
+        with self.db.read_session() as s:
+            n, open_now = s.execute(select(usable.scalar_subquery(), self._open_pairs_query().scalar_subquery())).one()
+        return int(n or 0), int(open_now or 0)
 
     def usable_labels_after(self, cursor: int) -> tuple[int, int]:
         """(count of usable labels with cursor < id ≤ top, top): top is the newest label id
@@ -681,16 +693,19 @@ class ExperimentWorker(LabelSource, RunEvents):
         if waiting is None:
             return 0
         p, round_id, clip_ids, segments, n = waiting
-        n_new, _ = self.usable_labels_after(self._cursor)
-        with self.db.read_session() as s:
-            missing = self._pairs_for(n - n_new) - self.open_pairs(s)
-        if missing <= 0:
-            return 0
-        from trainer.reward_model import RewardModel
+        # The main loop and the heartbeat thread both top up: one decides at a time, and it
+        # reads the labels in and the pairs open in one statement (one snapshot): read apart,
+        # a label landing between them was counted as neither, and one pair too many opened.
+        with self._pairs_lock:
+            n_new, open_now = self._usable_and_open(self._cursor)
+            missing = self._pairs_for(n - n_new) - open_now
+            if missing <= 0:
+                return 0
+            from trainer.reward_model import RewardModel
 
-        model_dir = self.policy_dir(p) / "reward_model"
-        model = RewardModel.load(model_dir) if (model_dir / "reward_model.json").exists() else None
-        added = self.publish_pairs(p, round_id, clip_ids, segments, missing, model)
+            model_dir = self.policy_dir(p) / "reward_model"
+            model = RewardModel.load(model_dir) if (model_dir / "reward_model.json").exists() else None
+            added = self.publish_pairs(p, round_id, clip_ids, segments, missing, model)
         if added:
             log.info("[%s] topped the queue up with %d pairs", self.name, added)
         return added

@@ -181,8 +181,10 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         stop.set()
         thread.join(10)
         acknowledged = {label["id"] for label in client.submitted}
-        # The label budget holds: the worker asked for 8 usable labels in all, no more.
-        assert len(acknowledged) == TINY["labels"]
+        # The label budget holds: the worker asked for 8 usable labels in all, no more (a
+        # "can't tell", for a clip whose reward the teacher had not fetched yet, asks for one more).
+        usable = {label["id"] for label in client.submitted if label["choice"] in ("left", "right", "equal")}
+        assert len(usable) == TINY["labels"], [(label["id"], label["choice"]) for label in client.submitted]
         assert acknowledged <= set(_export_ids(server.url, admin, exp_id))
         _assert_no_duplicates(db, exp_id)
     finally:
