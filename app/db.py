@@ -16,10 +16,8 @@ from app.settings import Settings, get_settings
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 
-def private_sqlite_file(url: str) -> Path | None:
-    """The SQLite file of ``url``, created readable by its owner only if it does not exist
-    (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode.
-    ``upgrade`` calls it: every preflab database is made by a migration."""
+def sqlite_file(url: str) -> Path | None:
+    """The file a SQLite URL names (None: in memory, a URI SQLite opens itself, not a URL)."""
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError
 
@@ -27,9 +25,18 @@ def private_sqlite_file(url: str) -> Path | None:
         path = make_url(url).database
     except ArgumentError:  # not a URL: create_engine says so
         return None
-    if not path or path == ":memory:" or path.startswith("file:"):  # in memory, or a URI SQLite opens itself
+    if not path or path == ":memory:" or path.startswith("file:"):
         return None
-    file = Path(path)
+    return Path(path)
+
+
+def private_sqlite_file(url: str) -> Path | None:
+    """The SQLite file of ``url``, created readable by its owner only if it does not exist
+    (labels and token hashes are in it); SQLite gives its -wal and -shm files the same mode.
+    ``upgrade`` calls it: every preflab database is made by a migration."""
+    file = sqlite_file(url)
+    if file is None:
+        return None
     file.parent.mkdir(parents=True, exist_ok=True)
     try:
         os.close(os.open(file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
@@ -43,9 +50,8 @@ def make_engine(settings: Settings | None = None, url: str | None = None, *, imm
     settings = settings or get_settings()
     url = url or settings.resolved_database_url
     if url.startswith("sqlite"):
-        path = url.split(":///", 1)[-1]
-        if path and path != ":memory:":
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if (file := sqlite_file(url)) is not None:
+            file.parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},

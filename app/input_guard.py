@@ -103,7 +103,8 @@ def _is_json(scope: Scope) -> bool:
     return False
 
 
-def _declared_length(scope: Scope) -> int | None:
+def declared_length(scope: Scope) -> int | None:
+    """The request's Content-Length, or None (absent or not a number)."""
     for name, value in scope.get("headers", ()):
         if name == b"content-length":
             try:
@@ -135,7 +136,7 @@ class InputGuardMiddleware:
         if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH") or not _is_json(scope):
             await self.app(scope, receive, send)
             return
-        declared = _declared_length(scope)
+        declared = declared_length(scope)
         if declared is not None and declared > self.max_body_bytes:
             await self.app(scope, receive, send)  # the size limit inside answers 413 unread
             return

@@ -338,16 +338,20 @@ class ExperimentWorker(LabelSource, RunEvents):
             )
         )
 
-    def _usable_and_open(self, cursor: int) -> tuple[int, int]:
-        """(usable labels with id > cursor, open pairs), read in one statement, so in one
-        snapshot: a label and its pair's ``labels_done`` are written in one transaction."""
-        usable = (
+    def _usable_query(self, cursor: int) -> Any:
+        """Count of this experiment's usable labels with id > cursor."""
+        return (
             select(func.count())
             .select_from(Label)
             .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.choice.in_(USABLE))
         )
+
+    def _usable_and_open(self, cursor: int) -> tuple[int, int]:
+        """(usable labels with id > cursor, open pairs), read in one statement, so in one
+        snapshot: a label and its pair's ``labels_done`` are written in one transaction."""
         with self.db.read_session() as s:
-            n, open_now = s.execute(select(usable.scalar_subquery(), self._open_pairs_query().scalar_subquery())).one()
+            query = select(self._usable_query(cursor).scalar_subquery(), self._open_pairs_query().scalar_subquery())
+            n, open_now = s.execute(query).one()
         return int(n or 0), int(open_now or 0)
 
     def usable_labels_after(self, cursor: int) -> tuple[int, int]:
@@ -356,16 +360,7 @@ class ExperimentWorker(LabelSource, RunEvents):
         is neither counted nor used before the next look."""
         with self.db.read_session() as s:
             top = int(s.scalar(select(func.max(Label.id)).where(Label.experiment_id == self.experiment_id)) or 0)
-            n = s.scalar(
-                select(func.count())
-                .select_from(Label)
-                .where(
-                    Label.experiment_id == self.experiment_id,
-                    Label.id > cursor,
-                    Label.id <= top,
-                    Label.choice.in_(USABLE),
-                )
-            )
+            n = s.scalar(self._usable_query(cursor).where(Label.id <= top))
         return int(n or 0), top
 
     def insert_comparisons(self, round_id: int, pairs: list[tuple[int, int, float]]) -> int:

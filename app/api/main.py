@@ -11,6 +11,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, queue
 from app.api.routes import status as status_routes
 from app.api.schemas import ADMIN_ONLY, EVERY_ROUTE, Problem
+from app.input_guard import declared_length
 
 _ADMIN_404 = {**ADMIN_ONLY, 404: {"model": Problem, "description": "No such experiment (or labeller)."}}
 api_router = APIRouter(prefix="/api/v1", responses=EVERY_ROUTE)
@@ -42,15 +43,10 @@ class BodySizeLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.max_body_bytes
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length":
-                try:
-                    too_big = int(value) > limit
-                except ValueError:
-                    too_big = False
-                if too_big:
-                    await self._reject(send)
-                    return
+        declared = declared_length(scope)
+        if declared is not None and declared > limit:
+            await self._reject(send)
+            return
         seen = 0
         started = False
 

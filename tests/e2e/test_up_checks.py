@@ -102,20 +102,28 @@ def test_up_refuses_to_start_a_second_worker_on_an_experiment_being_trained(tmp_
         probe.bind(("127.0.0.1", port))
 
 
+def _start_up(data: Path, port: int, log: Path) -> subprocess.Popen:
+    """`preflab up --no-worker` in its own process group, once it has printed its banner."""
+    up = subprocess.Popen(
+        [sys.executable, "-m", "preflab", "up", "--no-worker", "--port", str(port)],
+        env=up_env(data), stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while "preflab is up." not in log.read_text():
+        if up.poll() is not None or time.monotonic() >= deadline:
+            if up.poll() is None:
+                os.killpg(up.pid, signal.SIGKILL)
+            raise AssertionError(log.read_text())
+        time.sleep(0.3)
+    return up
+
+
 def test_a_second_up_on_a_data_dir_in_use_says_where_the_first_runs_and_changes_nothing(tmp_path):
     data = tmp_path / "data"
     port = free_port()
     log = tmp_path / "first.log"
-    first = subprocess.Popen(
-        [sys.executable, "-m", "preflab", "up", "--no-worker", "--port", str(port)],
-        env=up_env(data), stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
-    )  # fmt: skip
+    first = _start_up(data, port, log)
     try:
-        deadline = time.monotonic() + 120
-        while "preflab is up." not in log.read_text():
-            assert first.poll() is None, log.read_text()
-            assert time.monotonic() < deadline, log.read_text()
-            time.sleep(0.3)
         tokens = (data / "tokens.json").read_bytes()
         files = sorted(p.name for p in data.iterdir())
 
@@ -145,16 +153,8 @@ def test_up_stops_everything_and_exits_1_naming_the_part_that_stopped(tmp_path):
     data = tmp_path / "data"
     port = free_port()
     log = tmp_path / "up.log"
-    up = subprocess.Popen(
-        [sys.executable, "-m", "preflab", "up", "--no-worker", "--port", str(port)],
-        env=up_env(data), stdout=open(log, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
-    )  # fmt: skip
+    up = _start_up(data, port, log)
     try:
-        deadline = time.monotonic() + 120
-        while "preflab is up." not in log.read_text():
-            assert up.poll() is None, log.read_text()
-            assert time.monotonic() < deadline, log.read_text()
-            time.sleep(0.3)
         children = Path(f"/proc/{up.pid}/task/{up.pid}/children").read_text().split()
         assert len(children) == 1  # the server
         os.kill(int(children[0]), signal.SIGKILL)
