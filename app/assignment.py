@@ -47,6 +47,7 @@ from sqlalchemy.orm import Session, aliased
 
 from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
 
+
 @dataclass(frozen=True, slots=True)
 class Lease:
     """An open assignment as the queue hands it out (a row of ``assignment``, not an ORM object)."""
@@ -115,7 +116,14 @@ def _free_slot_stmt():  # type: ignore[no-untyped-def]
 
 
 _T = Assignment.__table__
-_LEASE_COLUMNS = (_T.c.id, _T.c.comparison_id, _T.c.experiment_id, _T.c.left_clip_id, _T.c.right_clip_id, _T.c.expires_at)
+_LEASE_COLUMNS = (
+    _T.c.id,
+    _T.c.comparison_id,
+    _T.c.experiment_id,
+    _T.c.left_clip_id,
+    _T.c.right_clip_id,
+    _T.c.expires_at,
+)
 
 
 @cache
@@ -242,15 +250,15 @@ def _claim(
             claimed.append(Lease(*row))
             continue
         left, right = (c.clip_a_id, c.clip_b_id) if rng.random() < 0.5 else (c.clip_b_id, c.clip_a_id)
-        values = dict(
-            experiment_id=experiment_id,
-            comparison_id=c.id,
-            labeller_id=labeller_id,
-            left_clip_id=left,
-            right_clip_id=right,
-            created_at=now,
-            expires_at=expires,
-        )
+        values = {
+            "experiment_id": experiment_id,
+            "comparison_id": c.id,
+            "labeller_id": labeller_id,
+            "left_clip_id": left,
+            "right_clip_id": right,
+            "created_at": now,
+            "expires_at": expires,
+        }
         lease_id = session.execute(_INSERT_LEASE, values).scalar_one()
         claimed.append(Lease(lease_id, c.id, experiment_id, left, right, expires))
     return claimed, len(candidates) < want and len(fresh) == len(candidates)

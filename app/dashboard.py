@@ -25,10 +25,10 @@ from sqlalchemy.orm import Session
 
 from app import stats
 from app.api.deps import DatabaseDep
+from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
 from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
-from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
 
 router = APIRouter(include_in_schema=False)
 
@@ -85,8 +85,13 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
         Chart(
             "return",
             line_chart(
-                [Series("policy, mean over eval episodes", returns,
-                        spread=[s or 0.0 for s in spread] if any(s is not None for s in spread) else None)],
+                [
+                    Series(
+                        "policy, mean over eval episodes",
+                        returns,
+                        spread=[s or 0.0 for s in spread] if any(s is not None for s in spread) else None,
+                    )
+                ],
                 title="True return of the policy per round",
                 x_label="round",
                 y_label="episode return (env reward)",
@@ -115,8 +120,10 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
         Chart(
             "reward_loss",
             line_chart(
-                [Series("training loss", _per_round(m[TRAIN_LOSS])),
-                 Series("validation loss", _per_round(m[VAL_LOSS]))],
+                [
+                    Series("training loss", _per_round(m[TRAIN_LOSS])),
+                    Series("validation loss", _per_round(m[VAL_LOSS])),
+                ],
                 title="Reward model: loss",
                 x_label="round",
                 y_label="cross-entropy (nats per label)",
@@ -238,13 +245,15 @@ def experiments_index(request: Request, database: DatabaseDep) -> Response:
         for experiment in experiments:
             worker = stats.worker_status(session, experiment.id)
             latest = stats.current_round(session, experiment.id)
-            rows.append({
-                "experiment": experiment,
-                "worker": worker,
-                "heartbeat": heartbeat_text(worker.heartbeat_age_s),
-                "round": None if latest is None else latest.index,
-                "counts": stats.counts(session, experiment.id),
-            })
+            rows.append(
+                {
+                    "experiment": experiment,
+                    "worker": worker,
+                    "heartbeat": heartbeat_text(worker.heartbeat_age_s),
+                    "round": None if latest is None else latest.index,
+                    "counts": stats.counts(session, experiment.id),
+                }
+            )
         session.expunge_all()
     return render(request, "dashboard_experiments.html", {"labeller": labeller, "rows": rows})
 
@@ -275,7 +284,7 @@ def dashboard(
                 },
                 status_code=404,
             )
-        now = dt.datetime.now(dt.timezone.utc)
+        now = dt.datetime.now(dt.UTC)
         worker = stats.worker_status(session, experiment_id, now=now)
         latest_round = stats.current_round(session, experiment_id)
         clip, clip_round = stats.newest_clip(session, experiment_id)

@@ -28,7 +28,8 @@ from fastapi import FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import DBAPIError, OperationalError, TimeoutError as PoolTimeoutError
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 from app.labelling import LabelError
 
@@ -104,7 +105,7 @@ def install_error_handlers(app: FastAPI) -> None:
         # holds what JSON cannot encode.
         try:
             errors = jsonable_encoder(exc.errors())
-        except Exception:  # an input jsonable_encoder cannot take apart
+        except Exception:  # noqa: BLE001 - an input jsonable_encoder cannot take apart
             errors = [{k: str(v) for k, v in e.items()} for e in exc.errors()]
         # The rejected input is echoed back, cut short; the messages whole.
         errors = [{k: _json_safe(v, cut=200 if k == "input" else 2000) for k, v in e.items()} for e in errors]

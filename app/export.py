@@ -75,7 +75,7 @@ class ExportFilter:
 
 
 def _iso(value: dt.datetime) -> str:
-    return value.astimezone(dt.timezone.utc).isoformat().replace("+00:00", "Z")
+    return value.astimezone(dt.UTC).isoformat().replace("+00:00", "Z")
 
 
 def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> Iterator[dict[str, Any]]:
@@ -120,10 +120,7 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
     while remaining is None or remaining > 0:
         size = batch_size if remaining is None else min(batch_size, remaining)
         stmt = base.limit(size)
-        if first:
-            stmt = stmt.offset(filt.offset)
-        else:
-            stmt = stmt.where(Label.id > last_id)
+        stmt = stmt.offset(filt.offset) if first else stmt.where(Label.id > last_id)
         first = False
         rows = session.execute(stmt).all()
         for r in rows:

@@ -56,7 +56,7 @@ def _check_text(text: str) -> None:
         text.encode("utf-8")
     except UnicodeEncodeError:
         shown = text.encode("utf-8", "backslashreplace").decode("ascii", "backslashreplace")[:60]
-        raise BodyProblem(f"the text \"{shown}\" holds a lone UTF-16 surrogate, which is not Unicode") from None
+        raise BodyProblem(f'the text "{shown}" holds a lone UTF-16 surrogate, which is not Unicode') from None
 
 
 def _walk(value: Any, depth: int = 0) -> None:
@@ -79,7 +79,7 @@ def body_problem(body: bytes) -> str | None:
     try:
         text = body.decode("utf-8")
     except UnicodeDecodeError as exc:
-        return f"the body is not UTF-8 (byte {exc.start} is {body[exc.start:exc.start + 1]!r})"
+        return f"the body is not UTF-8 (byte {exc.start} is {body[exc.start : exc.start + 1]!r})"
     try:
         value = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float, parse_int=_short_int)
     except BodyProblem as exc:
@@ -131,7 +131,9 @@ class InputGuardMiddleware:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         query = scope.get("query_string", b"") if scope["type"] == "http" else b""
         if b"%00" in query or b"\x00" in query:
-            await _refuse("query", "A query parameter holds a NUL character (%00), which no parameter takes.")(scope, receive, send)
+            await _refuse("query", "A query parameter holds a NUL character (%00), which no parameter takes.")(
+                scope, receive, send
+            )
             return
         if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH") or not _is_json(scope):
             await self.app(scope, receive, send)

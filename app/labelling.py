@@ -40,9 +40,14 @@ COUNTED_CHOICES: frozenset[str] = frozenset(c for c in CHOICES if c != "skip")
 _A, _C, _L, _E = Assignment.__table__, Comparison.__table__, Label.__table__, Experiment.__table__
 _ASSIGNMENT_AND_LOCK = (
     select(
-        _A.c.comparison_id, _A.c.left_clip_id, _A.c.right_clip_id, _A.c.expires_at, _A.c.completed_at,
-        _C.c.experiment_id, _E.c.status,
-    )  # fmt: skip
+        _A.c.comparison_id,
+        _A.c.left_clip_id,
+        _A.c.right_clip_id,
+        _A.c.expires_at,
+        _A.c.completed_at,
+        _C.c.experiment_id,
+        _E.c.status,
+    )
     .join(_C, _C.c.id == _A.c.comparison_id)
     .join(_E, _E.c.id == _C.c.experiment_id)
     .where(_A.c.id == bindparam("assignment_id"), _A.c.labeller_id == bindparam("labeller_id"))
@@ -63,7 +68,9 @@ _COUNT = (
         needs_labels=(_C.c.labels_done + bindparam("delta")) < _C.c.labels_wanted,
     )
 )
-_OWN_LABEL = select(Label).where(Label.comparison_id == bindparam("comparison_id"), Label.labeller_id == bindparam("labeller_id"))
+_OWN_LABEL = select(Label).where(
+    Label.comparison_id == bindparam("comparison_id"), Label.labeller_id == bindparam("labeller_id")
+)
 
 
 class LabelError(Exception):
@@ -151,7 +158,9 @@ def submit_label(
     # One query finds the assignment and locks its comparison row. This is the hot path
     # (every answer), so it reads columns and writes with prebuilt Core statements
     # instead of loading objects into the unit of work.
-    row = session.execute(_ASSIGNMENT_AND_LOCK, {"assignment_id": assignment_id, "labeller_id": labeller_id}).one_or_none()
+    row = session.execute(
+        _ASSIGNMENT_AND_LOCK, {"assignment_id": assignment_id, "labeller_id": labeller_id}
+    ).one_or_none()
     if row is None:  # unknown, or someone else's: the same answer, so ids say nothing
         raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
     existing = session.scalar(_OWN_LABEL, {"comparison_id": row.comparison_id, "labeller_id": labeller_id})
@@ -170,18 +179,18 @@ def submit_label(
             f"assignment {assignment_id} expired at {row.expires_at.isoformat()} and the pair "
             "went to other labellers meanwhile; ask /next for a new pair"
         )
-    values = dict(
-        experiment_id=row.experiment_id,
-        comparison_id=row.comparison_id,
-        labeller_id=labeller_id,
-        left_clip_id=row.left_clip_id,
-        right_clip_id=row.right_clip_id,
-        choice=choice,
-        response_ms=response_ms,
-        created_at=now,
-        updated_at=now,
-        answered_at=answered_at,
-    )
+    values = {
+        "experiment_id": row.experiment_id,
+        "comparison_id": row.comparison_id,
+        "labeller_id": labeller_id,
+        "left_clip_id": row.left_clip_id,
+        "right_clip_id": row.right_clip_id,
+        "choice": choice,
+        "response_ms": response_ms,
+        "created_at": now,
+        "updated_at": now,
+        "answered_at": answered_at,
+    }
     label_id = session.execute(_INSERT_LABEL, values).scalar_one()
     session.execute(_END_LEASE, {"assignment_id": assignment_id, "now": now, "expires_at": min(row.expires_at, now)})
     if choice in COUNTED_CHOICES:
@@ -208,8 +217,7 @@ def change_label(
     was, will = label.choice in COUNTED_CHOICES, choice in COUNTED_CHOICES
     if will and not was and not has_free_slot(session, comparison.id, labeller_id, now):
         raise Conflict(
-            f"label {label_id} is a skip and the pair has since got all the answers it wants; "
-            "your skip stays"
+            f"label {label_id} is a skip and the pair has since got all the answers it wants; your skip stays"
         )
     if label.choice == choice and response_ms is None:
         return label
@@ -243,8 +251,7 @@ def undo_label(
     counted = label.choice in COUNTED_CHOICES
     if not counted and not has_free_slot(session, comparison.id, labeller_id, now):
         raise Conflict(
-            f"label {label_id} is a skip and the pair has since got all the answers it wants; "
-            "your skip stays"
+            f"label {label_id} is a skip and the pair has since got all the answers it wants; your skip stays"
         )
     assignment = session.scalar(
         select(Assignment).where(Assignment.comparison_id == comparison.id, Assignment.labeller_id == labeller_id)

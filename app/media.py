@@ -19,7 +19,6 @@ from pathlib import Path
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import StreamingResponse
-
 from sqlalchemy import bindparam, select
 
 from app.api.deps import CurrentLabeller, DatabaseDep, SettingsDep

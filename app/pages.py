@@ -149,7 +149,9 @@ def login_submit(
     if check.problem == "expired" and named:
         context["error"] = "That token has expired. Ask the operator for a new sign-in link."
     else:
-        context["error"] = "That name and token do not match an active labeller. Check both, or ask the operator for a new link."
+        context["error"] = (
+            "That name and token do not match an active labeller. Check both, or ask the operator for a new link."
+        )
     return render(request, "login.html", context, status_code=401)
 
 
@@ -166,7 +168,9 @@ def token_link(request: Request, token: str, database: DatabaseDep, next: str = 
             error = "This sign-in link has expired. Ask the operator for a new one."
         else:
             error = "This sign-in link is not valid (it may have been replaced). Ask the operator for a new one, or sign in with your name and token."
-        response = render(request, "login.html", {"error": error, "name": "", "next": "/", "labeller": None}, status_code=401)
+        response = render(
+            request, "login.html", {"error": error, "name": "", "next": "/", "labeller": None}, status_code=401
+        )
     # The token is in this URL: do not leak it to anything the next page loads.
     response.headers["Referrer-Policy"] = "no-referrer"
     return response

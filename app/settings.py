@@ -33,14 +33,18 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="Address the server listens on.")
     port: int = Field(default=8000, description="Port the server listens on.")
     header_timeout_s: float = Field(
-        default=10.0, gt=0, allow_inf_nan=False,
+        default=10.0,
+        gt=0,
+        allow_inf_nan=False,
         description="A request's line and headers must arrive within this many seconds (slow clients are closed).",
     )
     body_timeout_s: float = Field(
         default=20.0, gt=0, allow_inf_nan=False, description="A request body may pause at most this many seconds."
     )
     keep_alive_s: float = Field(
-        default=5.0, gt=0, allow_inf_nan=False,
+        default=5.0,
+        gt=0,
+        allow_inf_nan=False,
         description="An idle kept-alive connection closes after this many seconds; behind a reverse proxy "
         "that reuses connections, make it longer than the proxy's own idle timeout.",
     )
@@ -68,7 +72,9 @@ class Settings(BaseSettings):
         default=7 * 24 * 3600, ge=1, description="A browser session ends this long after sign-in, however used."
     )
     token_ttl_days: float = Field(
-        default=30, ge=0, allow_inf_nan=False,
+        default=30,
+        ge=0,
+        allow_inf_nan=False,
         description="A token (and so its /t/<token> sign-in link) stops working this many days after it "
         "was issued; rotating issues a new one. 0: tokens never expire.",
     )
@@ -79,7 +85,7 @@ class Settings(BaseSettings):
     )
 
     @model_validator(mode="after")
-    def _resolve(self) -> "Settings":
+    def _resolve(self) -> Settings:
         self.data_dir = Path(self.data_dir).expanduser()
         return self
 

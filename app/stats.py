@@ -162,10 +162,7 @@ def latest_by_round(session: Session, experiment_id: int, names: tuple[str, ...]
 def latest_values(session: Session, experiment_id: int) -> list[tuple[str, int | None, float, dt.datetime]]:
     """The newest row of every metric name: (name, round_index, value, created_at), by name."""
     newest = (
-        select(func.max(Metric.id))
-        .where(Metric.experiment_id == experiment_id)
-        .group_by(Metric.name)
-        .scalar_subquery()
+        select(func.max(Metric.id)).where(Metric.experiment_id == experiment_id).group_by(Metric.name).scalar_subquery()
     )
     rows = session.execute(
         select(Metric.name, Metric.round_index, Metric.value, Metric.created_at)

@@ -97,19 +97,17 @@ def _plausible(value: str | None) -> bool:
 
 # --- the database side ------------------------------------------------------------------
 
-_BY_DIGEST = (
-    select(
-        BrowserSession.id,
-        BrowserSession.csrf,
-        BrowserSession.last_seen_at,
-        BrowserSession.expires_at,
-        Labeller.id,
-        Labeller.name,
-        Labeller.role,
-        Labeller.active,
-        Labeller.token_issued_at,
-    ).join(Labeller, Labeller.id == BrowserSession.labeller_id)
-)
+_BY_DIGEST = select(
+    BrowserSession.id,
+    BrowserSession.csrf,
+    BrowserSession.last_seen_at,
+    BrowserSession.expires_at,
+    Labeller.id,
+    Labeller.name,
+    Labeller.role,
+    Labeller.active,
+    Labeller.token_issued_at,
+).join(Labeller, Labeller.id == BrowserSession.labeller_id)
 
 
 def lookup(database: Database, session_id: str | None, now: dt.datetime | None = None) -> tuple[SignedIn | None, bool]:
@@ -139,10 +137,14 @@ def lookup(database: Database, session_id: str | None, now: dt.datetime | None =
 def touch(database: Database, session_row_id: int, now: dt.datetime | None = None) -> None:
     """Record that the session was used now (what idle expiry counts from)."""
     with database.session() as s:
-        s.execute(update(BrowserSession).where(BrowserSession.id == session_row_id).values(last_seen_at=now or utcnow()))
+        s.execute(
+            update(BrowserSession).where(BrowserSession.id == session_row_id).values(last_seen_at=now or utcnow())
+        )
 
 
-def create(session: Session, settings: Settings, labeller: Labeller, now: dt.datetime | None = None) -> tuple[str, BrowserSession]:
+def create(
+    session: Session, settings: Settings, labeller: Labeller, now: dt.datetime | None = None
+) -> tuple[str, BrowserSession]:
     """A new session row for ``labeller``; returns (the cookie value, the row).
 
     Also deletes every expired session (sign-ins are rare; this keeps the table small)."""

@@ -48,8 +48,19 @@ def start_uvicorn(
     lines are INFO: they are written only with ``log_level="info"`` (or lower).
     """
     port = free_port()
-    cmd = [sys.executable, "-m", "app.server",
-           "--host", "127.0.0.1", "--port", str(port), "--log-level", log_level, "--workers", str(workers)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "app.server",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        log_level,
+        "--workers",
+        str(workers),
+    ]
     if not access_log:
         cmd.append("--no-access-log")
     with open(log_path, "ab") as log:  # the child keeps its own descriptor

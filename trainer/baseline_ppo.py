@@ -15,9 +15,10 @@ from __future__ import annotations
 import csv
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -63,7 +64,9 @@ def _make(config: BaselineConfig) -> tuple[Any, Any]:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    venv = VecNormalize(make_vec_env(config.env_id, n_envs=SETTINGS["n_envs"], seed=config.seed), gamma=SETTINGS["gamma"])
+    venv = VecNormalize(
+        make_vec_env(config.env_id, n_envs=SETTINGS["n_envs"], seed=config.seed), gamma=SETTINGS["gamma"]
+    )
     arch = SETTINGS["net_arch"]
     model = PPO(
         "MlpPolicy",
@@ -95,7 +98,11 @@ def clone_into(model: Any, venv: Any, obs: np.ndarray, actions: np.ndarray, *, s
     x = torch.as_tensor(venv.normalize_obs(obs), dtype=torch.float32)
     y = torch.as_tensor(actions, dtype=torch.float32)
     policy = model.policy
-    params = [p for name, p in policy.named_parameters() if name != "log_std" and not name.startswith(("value_net", "mlp_extractor.value"))]
+    params = [
+        p
+        for name, p in policy.named_parameters()
+        if name != "log_std" and not name.startswith(("value_net", "mlp_extractor.value"))
+    ]
     opt = torch.optim.Adam(params, lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
     loss = torch.tensor(0.0)
@@ -129,8 +136,8 @@ class BaselineRun:
         from stable_baselines3 import PPO
         from stable_baselines3.common.vec_env import VecNormalize
 
-        from trainer.run import EVAL_SEED, evaluate_bundle, normalized_return, reference_returns
         from app.contract.settings import LearningSettings
+        from trainer.run import EVAL_SEED, evaluate_bundle, normalized_return, reference_returns
 
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
@@ -211,8 +218,8 @@ def _as_dict(config: BaselineConfig) -> dict[str, Any]:
 
 
 def _demos(config: BaselineConfig) -> Any:
-    from trainer.run import load_demos
     from app.contract.settings import LearningSettings
+    from trainer.run import load_demos
 
     _, demos, _ = load_demos(
         LearningSettings(

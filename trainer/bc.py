@@ -122,7 +122,7 @@ def train_bc(
     if len(obs_t) != len(act_t) or len(obs_t) == 0:
         raise ValueError(f"BC needs as many observations as actions (got {len(obs_t)} and {len(act_t)})")
     perm = rng.permutation(len(obs_t))
-    n_val = int(round(config.val_fraction * len(obs_t))) if config.val_fraction > 0 else 0
+    n_val = round(config.val_fraction * len(obs_t)) if config.val_fraction > 0 else 0
     val_idx, train_idx = perm[:n_val], perm[n_val:]
     if len(train_idx) == 0:
         raise ValueError("val_fraction leaves no transitions to train on")
@@ -154,7 +154,9 @@ def train_bc(
         report.rows.append({"epoch": epoch, "updates": updates, "train_loss": total / count, "val_loss": val_loss})
     policy.set_training_mode(False)
     with torch.no_grad():
-        policy.log_std.copy_(torch.as_tensor(exploration_log_std(policy.action_space, config), dtype=policy.log_std.dtype))
+        policy.log_std.copy_(
+            torch.as_tensor(exploration_log_std(policy.action_space, config), dtype=policy.log_std.dtype)
+        )
     policy.optimizer.zero_grad(set_to_none=True)
     report.seconds = time.perf_counter() - start_time
     if log_path is not None:
@@ -209,7 +211,7 @@ def clone(
         info = {
             "env_id": env_id,
             "seed": seed,
-            "n_transitions": int(len(demos.obs)),
+            "n_transitions": len(demos.obs),
             "n_episodes": int(demos.n_episodes),
             "config": asdict(config),
             "train_loss": report.train_loss,

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import fcntl
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -40,17 +41,17 @@ import threading
 import time
 import tomllib
 from collections import defaultdict
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
-
-from app.contract.budget import first_round_share_for
 from pydantic import ValidationError
 
+from app.contract.budget import first_round_share_for
 from app.contract.settings import LearningSettings, describe, preset_values
 from trainer.files import atomic_write_bytes
 from trainer.run import (
@@ -350,7 +351,11 @@ def needs_selection(directory: Path, method: str, rounds: int) -> bool:
 
 def peer_available() -> bool:
     """The imitation peer's venv is built (``benchmarks/imitation_peer/setup.sh`` finished)."""
-    return PEER_PYTHON.exists() and PEER_SCRIPT.exists() and (PEER_PYTHON.parent.parent / ".preflab-peer-installed").exists()
+    return (
+        PEER_PYTHON.exists()
+        and PEER_SCRIPT.exists()
+        and (PEER_PYTHON.parent.parent / ".preflab-peer-installed").exists()
+    )
 
 
 def setup_peer(log: Log = print) -> None:
@@ -447,11 +452,18 @@ def run_grid(
     results: list[CellResult] = []
     for cell in spec.cells():
         directory = cell_dir(root, spec, cell)
-        if is_complete(directory, spec.rounds, cell.method) and not needs_selection(directory, cell.method, spec.rounds):
+        if is_complete(directory, spec.rounds, cell.method) and not needs_selection(
+            directory, cell.method, spec.rounds
+        ):
             results.append(CellResult(cell, directory, "done"))
         elif cell.method == "imitation" and not peer_available():
             results.append(
-                CellResult(cell, directory, "skipped", message="imitation peer not set up: bash benchmarks/imitation_peer/setup.sh")
+                CellResult(
+                    cell,
+                    directory,
+                    "skipped",
+                    message="imitation peer not set up: bash benchmarks/imitation_peer/setup.sh",
+                )
             )
         else:
             todo.append((cell, directory))
@@ -518,8 +530,10 @@ def run_grid(
                 procs.pop(proc.pid, None)
         seconds = time.perf_counter() - start
         _add_timing(directory, wall=seconds, cpu=cpu, probe=_cell_speed(directory, probe), partial=untimed)
-        if code == 0 and is_complete(directory, spec.rounds, cell.method) and not needs_selection(
-            directory, cell.method, spec.rounds
+        if (
+            code == 0
+            and is_complete(directory, spec.rounds, cell.method)
+            and not needs_selection(directory, cell.method, spec.rounds)
         ):
             log(f"done  {_describe(cell)} in {seconds:.0f}s")
             return CellResult(cell, directory, "ran", seconds)
@@ -738,7 +752,7 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def machine_description() -> str:
@@ -861,7 +875,8 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
         per_seed = [_seed_stats(sorted(rs, key=lambda r: int(r["round"]))) for rs in finished.values()]
         cpu = [_cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)]) for s in finished]
         ref_cpu = [
-            _cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], at_reference_speed=True) for s in finished
+            _cpu_seconds(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], at_reference_speed=True)
+            for s in finished
         ]
         chosen = [_selection(cells[Cell(key[0], key[1], key[2], key[3], key[4], s)], expert, rand) for s in finished]
         by_ppo = [
@@ -869,7 +884,9 @@ def aggregate(spec: GridSpec, root: Path) -> GridData:
             for s in finished
         ]
         # Labels to 0.8 means nothing for a method without labels (it would read "0").
-        reached = [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None] if uses_labels(key[1]) else []
+        reached = (
+            [p["labels_to_0.8"] for p in per_seed if p["labels_to_0.8"] is not None] if uses_labels(key[1]) else []
+        )
         summary.append(
             {
                 "env_id": key[0], "method": key[1], "regime": key[2], "teacher": key[3], "label_budget": key[4],
@@ -1013,7 +1030,11 @@ def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
     for regime in spec.regimes:
         curves: dict[int, list[float]] = defaultdict(list)
         for cell, directory in data.cells.items():
-            if cell.regime != regime or METHODS[cell.method][0] not in ("bc_only", "bc_pref") or not data.complete[cell]:
+            if (
+                cell.regime != regime
+                or METHODS[cell.method][0] not in ("bc_only", "bc_pref")
+                or not data.complete[cell]
+            ):
                 continue
             for r in _read_csv(directory / "checkpoints" / "round_000" / "bc_loss.csv"):
                 curves[int(r["updates"])].append(float(r["train_loss"]))
@@ -1062,14 +1083,27 @@ def write_plots(data: GridData, out_dir: Path) -> dict[str, str]:
                 continue
             pts, spread = [], []
             for s in data.summary:
-                if s["method"] == method and s["teacher"] == spec.teachers[0] and s["regime"] in (spec.regimes[0], "none"):
-                    if s["label_budget"] in budgets and s["final_norm_mean"] is not None:
-                        pts.append((s["label_budget"], s["final_norm_mean"]))
-                        spread.append(s["final_norm_std"] or 0.0)
+                if (
+                    (
+                        s["method"] == method
+                        and s["teacher"] == spec.teachers[0]
+                        and s["regime"] in (spec.regimes[0], "none")
+                    )
+                    and s["label_budget"] in budgets
+                    and s["final_norm_mean"] is not None
+                ):
+                    pts.append((s["label_budget"], s["final_norm_mean"]))
+                    spread.append(s["final_norm_std"] or 0.0)
             if pts:
                 order = np.argsort([p[0] for p in pts])
-                series.append(Series(METHOD_LABELS.get(method, method), [pts[i] for i in order],
-                                     [spread[i] for i in order], METHOD_COLORS.get(method)))
+                series.append(
+                    Series(
+                        METHOD_LABELS.get(method, method),
+                        [pts[i] for i in order],
+                        [spread[i] for i in order],
+                        METHOD_COLORS.get(method),
+                    )
+                )
         write(
             "labels_sweep",
             line_chart(series, title="Final normalised return against the number of labels", x_label="labels",
@@ -1113,16 +1147,31 @@ def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 def _find(summary: list[dict[str, Any]], method: str, regime: str, teacher: str, labels: int) -> dict[str, Any] | None:
     for s in summary:
-        if (s["method"], s["label_budget"]) == (method, labels) and s["regime"] in (regime, "none"):
-            if s["teacher"] in (teacher, "none"):
-                return s
+        if (
+            (s["method"], s["label_budget"]) == (method, labels)
+            and s["regime"] in (regime, "none")
+            and s["teacher"] in (teacher, "none")
+        ):
+            return s
     return None
 
 
 # Student's t, two-sided 95 %, by degrees of freedom (n seeds − 1); beyond 10, 30 and 60
 # the next row down is used, which only widens the interval.
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-        30: 2.042, 60: 2.000}
+_T95 = {
+    1: 12.706,
+    2: 4.303,
+    3: 3.182,
+    4: 2.776,
+    5: 2.571,
+    6: 2.447,
+    7: 2.365,
+    8: 2.306,
+    9: 2.262,
+    10: 2.228,
+    30: 2.042,
+    60: 2.000,
+}
 
 
 def mean_interval(mean: float | None, pop_std: float | None, n: int) -> tuple[float, float] | None:
@@ -1194,16 +1243,28 @@ def target_checks(data: GridData, method: str = "bc_pref") -> list[tuple[str, st
         base = peer["final_norm_mean"]
         if base > 0:
             ratio = final / base
-            checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} ({_fmt(ratio)}×)", _verdict(ratio >= 1.3)))
+            checks.append(
+                (f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} ({_fmt(ratio)}×)", _verdict(ratio >= 1.3))
+            )
         else:  # a ratio to a return at or below a random policy's means nothing
-            checks.append((f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} (at or below random)", _verdict(final > 0.1)))
+            checks.append(
+                (f"≥ 1.3× {label}", f"{_fmt(final)} vs {_fmt(base)} (at or below random)", _verdict(final > 0.1))
+            )
     bc = _find(data.summary, "bc_only", regime, "none", 0)
     if bc is not None:
-        checks.append(("above BC only", f"{_fmt(final)} vs {_fmt(bc['final_norm_mean'])}", _verdict(final > bc["final_norm_mean"])))
+        checks.append(
+            (
+                "above BC only",
+                f"{_fmt(final)} vs {_fmt(bc['final_norm_mean'])}",
+                _verdict(final > bc["final_norm_mean"]),
+            )
+        )
     pref_method = peers[0][0]  # preferences only, the same variant where the grid has it
     pref = _find(data.summary, pref_method, regime, teacher, spec.labels)
     ours_l, pref_l = ours["labels_to_0.8"], (pref or {}).get("labels_to_0.8")
-    measured = f"{_fmt(ours_l, 0)} ({ours['reached_0.8']} seeds) vs {_fmt(pref_l, 0)} ({(pref or {}).get('reached_0.8', '–')})"
+    measured = (
+        f"{_fmt(ours_l, 0)} ({ours['reached_0.8']} seeds) vs {_fmt(pref_l, 0)} ({(pref or {}).get('reached_0.8', '–')})"
+    )
     if ours_l is None:
         verdict = "missed (0.8 never reached)"
     elif pref_l is None:
@@ -1311,8 +1372,8 @@ def _settings_lines(spec: GridSpec, data: GridData, commands: list[dict[str, Any
         f"- Normalised return = (R − R_random) / (R_expert − R_random) with R_expert = "
         f"{_fmt(data.ref['expert_return'], 1)} (bundled demos) and R_random = {_fmt(data.ref['random_return'], 1)} "
         "(uniform random actions, same episodes)",
-        f"- Demo regimes: " + "; ".join(f"`{k}` = {_regime_text(k)}" for k in spec.regimes),
-        f"- Teachers: " + "; ".join(f"`{t}` = {_teacher_text(t)}" for t in spec.teachers),
+        "- Demo regimes: " + "; ".join(f"`{k}` = {_regime_text(k)}" for k in spec.regimes),
+        "- Teachers: " + "; ".join(f"`{t}` = {_teacher_text(t)}" for t in spec.teachers),
     ]
     if spec.overrides:
         lines.append(f"- Settings every cell of this grid overrides (`--set`): `{json.dumps(spec.overrides)}`")
@@ -1412,7 +1473,7 @@ def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
             by_cell[(r["method"], r["regime"], r["teacher"], r["label_budget"], r["seed"])].append(r)
     for key, rows in sorted(by_cell.items(), key=lambda kv: (str(kv[0][0]), str(kv[0]))):
         rows.sort(key=lambda r: int(r["round"]))
-        for prev, cur in zip(rows, rows[1:]):
+        for prev, cur in itertools.pairwise(rows):
             a, b = _f(prev["normalized_return"]), _f(cur["normalized_return"])
             if a is not None and b is not None and a - b > drop:
                 kl = _ppo_stats(data, cur).get(int(cur["round"]), {}).get("approx_kl")
@@ -1428,7 +1489,9 @@ def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:
         "fall; val acc: the reward model's held-out accuracy after the round's fit; KL: the approximate KL "
         "divergence of the round's last PPO update, where recorded).",
         "",
-        _table(["method", "demos", "teacher", "labels", "seed", "round", "before", "after", "corr", "val acc", "KL"], falls),
+        _table(
+            ["method", "demos", "teacher", "labels", "seed", "round", "before", "after", "corr", "val acc", "KL"], falls
+        ),
         "",
     ]
     if corr:
@@ -1470,7 +1533,9 @@ def ppo_update_table(data: GridData) -> list[str]:
     for key in sorted(groups, key=lambda k: (order.get(k[0], 99), str(k))):
         runs = groups[key]
 
-        def per_run(name: str, how: Callable[[list[float]], float]) -> float | None:
+        def per_run(
+            name: str, how: Callable[[list[float]], float], runs: list[dict[int, dict[str, str]]] = runs
+        ) -> float | None:
             values = []
             for stats in runs:
                 xs = [v for v in (_f(r.get(name)) for r in stats.values()) if v is not None]
@@ -1490,8 +1555,9 @@ def ppo_update_table(data: GridData) -> list[str]:
         "the share of samples whose probability ratio was clipped, and the action noise (std) after the last round. "
         "Healthy PPO runs keep the KL near 0.01-0.02 and clip 10-20 % of samples.",
         "",
-        _table(["method", "demos", "teacher", "labels", "seeds", "median KL", "max KL", "clip fraction", "final std"],
-               rows),  # fmt: skip
+        _table(
+            ["method", "demos", "teacher", "labels", "seeds", "median KL", "max KL", "clip fraction", "final std"], rows
+        ),
     ]
 
 
@@ -1530,7 +1596,9 @@ def _regime_text(regime: str) -> str:
 
 def _teacher_text(teacher: str) -> str:
     name, params = TEACHERS[teacher]
-    return name + (f" ({', '.join(f'{k}={v}' for k, v in params.items())})" if params else " (prefers the higher true return)")
+    return name + (
+        f" ({', '.join(f'{k}={v}' for k, v in params.items())})" if params else " (prefers the higher true return)"
+    )
 
 
 def _display_path(path: Path) -> str:
@@ -1560,9 +1628,15 @@ def _run_baseline_cell_main(directory: Path) -> int:
     return 0
 
 
-_CELL_MAINS = {"run-cell": _run_cell_main, "run-product-cell": _run_product_cell_main, "run-baseline-cell": _run_baseline_cell_main}
+_CELL_MAINS = {
+    "run-cell": _run_cell_main,
+    "run-product-cell": _run_product_cell_main,
+    "run-baseline-cell": _run_baseline_cell_main,
+}
 
-if __name__ == "__main__":  # python -m trainer.bench run-cell|run-product-cell|run-baseline-cell DIR (the grid's subprocesses)
+if (
+    __name__ == "__main__"
+):  # python -m trainer.bench run-cell|run-product-cell|run-baseline-cell DIR (the grid's subprocesses)
     if len(sys.argv) == 3 and sys.argv[1] in _CELL_MAINS:
         sys.exit(_CELL_MAINS[sys.argv[1]](Path(sys.argv[2])))
     print(f"usage: python -m trainer.bench {'|'.join(_CELL_MAINS)} DIR", file=sys.stderr)

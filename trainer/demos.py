@@ -12,17 +12,16 @@ from __future__ import annotations
 import json
 import shlex
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from trainer.experts import ASSETS_DIR, _asset_name, _bundled_envs, _run_episodes, load_expert, read_expert_meta
-
 # Expert training, checkpoints and loading live in trainer.experts now; re-exported so old imports keep working.
 from trainer.experts import (  # noqa: F401
     ALGOS,
+    ASSETS_DIR,
     BEST_META_FILE,
     DEFAULT_ALGO,
     EXPERT_META_FILE,
@@ -37,6 +36,9 @@ from trainer.experts import (  # noqa: F401
     ExpertResult,
     IdentityObsNormalizer,
     Log,
+    _asset_name,
+    _bundled_envs,
+    _run_episodes,
     bundled_expert_dir,
     check_algo,
     check_settings,
@@ -46,6 +48,8 @@ from trainer.experts import (  # noqa: F401
     evaluate_policy,
     expert_normalizes_obs,
     latest_checkpoint,
+    load_expert,
+    read_expert_meta,
     train_expert,
     uses_vecnormalize,
 )
@@ -103,7 +107,7 @@ def collect_demos(
             "seed": seed,
             "deterministic": deterministic,
             "command": command if command is not None else shlex.join(sys.argv),
-            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         },
     )
     return demos
@@ -114,8 +118,10 @@ def collect_demos(
 
 def _as_2d(name: str, arr: np.ndarray, source: str) -> np.ndarray:
     arr = np.asarray(arr)
-    if arr.dtype == object or not np.issubdtype(arr.dtype, np.number) and arr.dtype != bool:
-        raise DemoFormatError(f"{source}: '{name}' holds {arr.dtype} values, not numbers (dict/tuple spaces are not supported)")
+    if arr.dtype == object or (not np.issubdtype(arr.dtype, np.number) and arr.dtype != bool):
+        raise DemoFormatError(
+            f"{source}: '{name}' holds {arr.dtype} values, not numbers (dict/tuple spaces are not supported)"
+        )
     if arr.ndim == 1:
         arr = arr[:, None]
     if arr.ndim != 2:
@@ -179,13 +185,15 @@ def import_minari(path: str | Path, env_id: str | None = None) -> Demos:
         with h5py.File(h5_path, "r") as f:
             if not meta:  # datasets written before Minari moved metadata to metadata.json
                 meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-            names = [k for k in f.keys() if k.startswith("episode_")]
+            names = [k for k in f if k.startswith("episode_")]
             if not names:
                 raise DemoFormatError(f"{h5_path} holds no 'episode_<i>' groups; it holds {sorted(f.keys())[:10]}")
             names.sort(key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else -1)
             for name in names:
                 g = f[name]
-                missing = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in g]
+                missing = [
+                    k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in g
+                ]
                 if missing:
                     raise DemoFormatError(f"{h5_path}: {name} lacks {missing}; it holds {sorted(g.keys())}")
                 if isinstance(g["observations"], h5py.Group) or isinstance(g["actions"], h5py.Group):
@@ -219,7 +227,9 @@ def import_minari(path: str | Path, env_id: str | None = None) -> Demos:
     obs_dims = {o.shape[1] for o in obs_l}
     act_dims = {a.shape[1] for a in act_l}
     if len(obs_dims) > 1 or len(act_dims) > 1:
-        raise DemoFormatError(f"{h5_path}: episodes disagree on widths (obs {sorted(obs_dims)}, actions {sorted(act_dims)})")
+        raise DemoFormatError(
+            f"{h5_path}: episodes disagree on widths (obs {sorted(obs_dims)}, actions {sorted(act_dims)})"
+        )
     env_id = env_id or _env_id_from_spec(meta.get("env_spec"))
     obs_all, act_all = np.concatenate(obs_l), np.concatenate(act_l)
     check_env_dims(obs_all, act_all, env_id, str(src))
@@ -237,7 +247,7 @@ def import_minari(path: str | Path, env_id: str | None = None) -> Demos:
             "dataset_id": meta.get("dataset_id"),
             "expert_return": _return_stats(rewards, lengths),
             "command": shlex.join(sys.argv),
-            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         },
     )
 
@@ -262,10 +272,7 @@ def import_imitation(path: str | Path, env_id: str | None = None) -> Demos:
     src = Path(path)
     if not src.exists():
         raise DemoFormatError(f"imitation trajectories {src} do not exist")
-    if src.is_dir():
-        trajs = _imitation_hf_trajectories(src)
-    else:
-        trajs = _imitation_npz_trajectories(src)
+    trajs = _imitation_hf_trajectories(src) if src.is_dir() else _imitation_npz_trajectories(src)
     if not trajs:
         raise DemoFormatError(f"{src} holds no trajectories")
     obs_l, act_l, rew_l, term_l, lengths = [], [], [], [], []
@@ -304,7 +311,7 @@ def import_imitation(path: str | Path, env_id: str | None = None) -> Demos:
             "source_path": str(src),
             "expert_return": _return_stats(rewards, lengths),
             "command": shlex.join(sys.argv),
-            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         },
     )
 
@@ -327,7 +334,9 @@ def _imitation_npz_trajectories(src: Path) -> list[_Traj]:
         raise DemoFormatError(f"{src} holds a single array, not imitation's npz (obs, acts, terminal, indices)")
     missing = [k for k in ("obs", "acts", "terminal", "indices") if k not in data.files]
     if missing:
-        raise DemoFormatError(f"{src} is not imitation's trajectory npz: it lacks {missing}; it holds {sorted(data.files)}")
+        raise DemoFormatError(
+            f"{src} is not imitation's trajectory npz: it lacks {missing}; it holds {sorted(data.files)}"
+        )
     try:
         obs, acts, terminal = data["obs"], data["acts"], np.asarray(data["terminal"]).reshape(-1)
         indices = np.asarray(data["indices"]).astype(np.int64).reshape(-1)
@@ -336,7 +345,9 @@ def _imitation_npz_trajectories(src: Path) -> list[_Traj]:
         raise DemoFormatError(f"{src}: a field is a pickled object array; only numeric arrays are read") from exc
     n_traj = len(indices) + 1
     if len(terminal) != n_traj:
-        raise DemoFormatError(f"{src}: 'terminal' has {len(terminal)} entries but 'indices' splits {n_traj} trajectories")
+        raise DemoFormatError(
+            f"{src}: 'terminal' has {len(terminal)} entries but 'indices' splits {n_traj} trajectories"
+        )
     if np.any(np.diff(indices) <= 0) or (len(indices) and (indices[0] <= 0 or indices[-1] >= len(acts))):
         raise DemoFormatError(f"{src}: 'indices' must be increasing split points inside 'acts' (0 < i < {len(acts)})")
     if len(obs) != len(acts) + n_traj:
@@ -354,7 +365,9 @@ def _imitation_npz_trajectories(src: Path) -> list[_Traj]:
 
 def _imitation_hf_trajectories(src: Path) -> list[_Traj]:
     if not (src / "dataset_info.json").is_file() and not (src / "state.json").is_file():
-        raise DemoFormatError(f"{src} is a directory but not a saved HuggingFace dataset (no dataset_info.json/state.json)")
+        raise DemoFormatError(
+            f"{src} is a directory but not a saved HuggingFace dataset (no dataset_info.json/state.json)"
+        )
     try:
         import datasets  # type: ignore[import-not-found]
     except ImportError as exc:

@@ -18,7 +18,7 @@ is exactly what PPO learned. The episode return is then the true env's return.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from typing import Any
 
 import gymnasium as gym
@@ -110,7 +110,7 @@ def evaluation_env(env_id: str, *, seed: int | None = None, **kw: Any) -> gym.En
     return make_env(env_id, terminate_when_unhealthy=True, seed=seed, **kw)
 
 
-@lru_cache(maxsize=None)
+@cache
 def env_dt(env_id: str) -> float:
     """Simulated seconds per env step (MuJoCo timestep × frame skip)."""
     env = gym.make(env_id)
@@ -124,7 +124,7 @@ def segment_steps(env_id: str, seconds: float = SEGMENT_SECONDS) -> int:
     """Steps in a clip of ``seconds``: 188 on Hopper-v5 (dt 0.008), 100 on Humanoid-v5 (dt 0.015)."""
     if seconds <= 0:
         raise ValueError(f"segment length must be positive seconds, got {seconds}")
-    return max(1, int(round(seconds / env_dt(env_id))))
+    return max(1, round(seconds / env_dt(env_id)))
 
 
 def get_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -232,7 +232,7 @@ class _StopFlag:
     requested: str | None = None  # the signal's name
 
 
-def _algo_class(algo: str) -> type["BaseAlgorithm"]:
+def _algo_class(algo: str) -> type[BaseAlgorithm]:
     from stable_baselines3 import PPO, SAC, TD3
 
     return {"ppo": PPO, "sac": SAC, "td3": TD3}[check_algo(algo)]
@@ -279,10 +279,12 @@ def check_settings(algo: str, params: dict[str, Any]) -> None:
     known = (set(inspect.signature(cls.__init__).parameters) - fixed) | _PREFLAB_KEYS[algo]
     unknown = sorted(set(params) - known)
     if unknown:
-        raise ValueError(f"{algo.upper()} has no setting {', '.join(map(repr, unknown))}; its settings: {', '.join(sorted(known))}")
+        raise ValueError(
+            f"{algo.upper()} has no setting {', '.join(map(repr, unknown))}; its settings: {', '.join(sorted(known))}"
+        )
 
 
-def _build_model(algo: str, params: dict[str, Any], venv: Any, seed: int) -> "BaseAlgorithm":
+def _build_model(algo: str, params: dict[str, Any], venv: Any, seed: int) -> BaseAlgorithm:
     check_settings(algo, params)
     kwargs = {k: v for k, v in params.items() if k not in _PREFLAB_KEYS[algo]}
     kwargs["policy_kwargs"] = _resolve_policy_kwargs(kwargs.get("policy_kwargs") or {})
@@ -339,7 +341,7 @@ def _atomic(path: Path, write: Callable[[Path], Any]) -> None:
 
 
 def _save_checkpoint(
-    model: "BaseAlgorithm", ckpt_dir: Path, state: dict[str, Any], keep: int, replay_buffer: bool = True
+    model: BaseAlgorithm, ckpt_dir: Path, state: dict[str, Any], keep: int, replay_buffer: bool = True
 ) -> None:
     steps = int(model.num_timesteps)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -382,7 +384,7 @@ def _read_best(ckpt_dir: Path) -> dict[str, Any] | None:
     return best if (ckpt_dir / f"best_{int(best['timesteps'])}_steps.zip").is_file() else None
 
 
-def _save_best(model: "BaseAlgorithm", ckpt_dir: Path, best: dict[str, Any]) -> None:
+def _save_best(model: BaseAlgorithm, ckpt_dir: Path, best: dict[str, Any]) -> None:
     steps = int(best["timesteps"])
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     _atomic(ckpt_dir / f"best_{steps}_steps.zip", lambda p: model.save(str(p)))
@@ -404,7 +406,15 @@ def _clear_best(ckpt_dir: Path, keep: int | None = None) -> None:
         (ckpt_dir / BEST_META_FILE).unlink(missing_ok=True)
 
 
-_LOG_COLUMNS = ["steps", "wall_s", "eval_return_mean", "eval_return_std", "eval_length_mean", "train_return_mean", "steps_per_s"]
+_LOG_COLUMNS = [
+    "steps",
+    "wall_s",
+    "eval_return_mean",
+    "eval_return_std",
+    "eval_length_mean",
+    "train_return_mean",
+    "steps_per_s",
+]
 
 
 def _start_train_log(path: Path, resumed_steps: int | None) -> None:
@@ -439,7 +449,7 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def _load_policy(algo: str, model_path: Path, vecnorm_path: Path | None, env_id: str) -> tuple["BaseAlgorithm", Any]:
+def _load_policy(algo: str, model_path: Path, vecnorm_path: Path | None, env_id: str) -> tuple[BaseAlgorithm, Any]:
     """A saved model for acting (not training) and its frozen observation normaliser."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -551,7 +561,9 @@ def train_expert(
                 refill = min(max(int(params.get("learning_starts", 100)), int(params.get("batch_size", 256))),
                              int(params.get("buffer_size", 1_000_000)))  # fmt: skip
                 note = f", no replay buffer: collecting {refill:,d} steps with the current policy before updates resume"
-        log(f"resuming {env_id} from {latest.model.name} ({algo.upper()}, {done_steps} steps, {prior_wall:.0f} s so far{note})")
+        log(
+            f"resuming {env_id} from {latest.model.name} ({algo.upper()}, {done_steps} steps, {prior_wall:.0f} s so far{note})"
+        )
     else:
         algo = algo or default_algo(env_id)
         params = default_hyperparams(env_id, algo)
@@ -607,9 +619,16 @@ def train_expert(
         })  # fmt: skip
         is_best = best is None or mean > float(best["eval_return_mean"])
         if is_best:
-            best = {"timesteps": steps, "eval_return_mean": mean, "eval_return_std": std, "episodes": eval_every_episodes}
+            best = {
+                "timesteps": steps,
+                "eval_return_mean": mean,
+                "eval_return_std": std,
+                "episodes": eval_every_episodes,
+            }
             _save_best(model, ckpt_dir, best)
-        log(f"eval at {steps:,d} steps: return {mean:.1f} ± {std:.1f} over {eval_every_episodes} episodes{'  (best so far)' if is_best else ''}")
+        log(
+            f"eval at {steps:,d} steps: return {mean:.1f} ± {std:.1f} over {eval_every_episodes} episodes{'  (best so far)' if is_best else ''}"
+        )
 
     class _Schedule(BaseCallback):
         """Progress lines, periodic evaluations, checkpoints, and stopping on a signal.
@@ -636,7 +655,9 @@ def train_expert(
                 now = time.monotonic()
                 rate = (n - self._n_log) / max(now - self._t_log, 1e-9)
                 eps = [e["r"] for e in self.model.ep_info_buffer]
-                ret = f"mean return {np.mean(eps):8.1f} (last {len(eps)} episodes)" if eps else "no episode finished yet"
+                ret = (
+                    f"mean return {np.mean(eps):8.1f} (last {len(eps)} episodes)" if eps else "no episode finished yet"
+                )
                 eta = (total_timesteps - n) / max(rate, 1e-9)
                 log(f"{n:>9,d}/{total_timesteps:,d} steps  {rate:6.0f} steps/s  {ret}  eta {eta / 60:5.1f} min")
                 self._last_log, self._t_log, self._n_log = n, now, n
@@ -686,7 +707,9 @@ def train_expert(
         steps = int(best["timesteps"])
         _atomic(out_dir / MODEL_FILE, lambda p: shutil.copyfile(ckpt_dir / f"best_{steps}_steps.zip", p))
         if uses_vecnormalize(algo):
-            _atomic(out_dir / VECNORM_FILE, lambda p: shutil.copyfile(ckpt_dir / f"best_vecnormalize_{steps}_steps.pkl", p))
+            _atomic(
+                out_dir / VECNORM_FILE, lambda p: shutil.copyfile(ckpt_dir / f"best_vecnormalize_{steps}_steps.pkl", p)
+            )
         expert, expert_norm = _load_policy(
             algo, out_dir / MODEL_FILE, out_dir / VECNORM_FILE if uses_vecnormalize(algo) else None, env_id
         )
@@ -721,24 +744,33 @@ def train_expert(
         "selection": {
             "rule": rule if best is not None else "last",
             "timesteps": steps,
-            "periodic_eval": {"every": eval_every, "episodes": eval_every_episodes, "seed": eval_seed, "deterministic": True},
+            "periodic_eval": {
+                "every": eval_every,
+                "episodes": eval_every_episodes,
+                "seed": eval_seed,
+                "deterministic": True,
+            },
             "best": best,
         },
         "train_log": TRAIN_LOG_FILE,
         "wall_time_s": round(train_wall, 1),
         "command": command,
         "commands": state["commands"],
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "versions": _versions(),
     }
     _write_json(out_dir / EXPERT_META_FILE, meta)
-    picked = f"the best model (at {steps:,d} of {trained:,d} steps)" if use_best else f"the last model ({trained:,d} steps)"
+    picked = (
+        f"the best model (at {steps:,d} of {trained:,d} steps)" if use_best else f"the last model ({trained:,d} steps)"
+    )
     log(
         f"{algo.upper()} expert saved to {out_dir}: {picked}, eval return "
         f"{meta['eval']['mean_return']:.1f} ± {meta['eval']['std_return']:.1f} over {eval_episodes} episodes, "
         f"{train_wall / 60:.1f} min"
     )
-    return ExpertResult(out_dir, steps, meta["eval"]["mean_return"], meta["eval"]["std_return"], train_wall, algo, trained)
+    return ExpertResult(
+        out_dir, steps, meta["eval"]["mean_return"], meta["eval"]["std_return"], train_wall, algo, trained
+    )
 
 
 @contextlib.contextmanager
@@ -807,7 +839,7 @@ def read_expert_meta(expert_dir: str | Path) -> dict[str, Any]:
     return meta
 
 
-def load_expert(expert_dir: str | Path) -> tuple["BaseAlgorithm", "VecNormalize | IdentityObsNormalizer"]:
+def load_expert(expert_dir: str | Path) -> tuple[BaseAlgorithm, VecNormalize | IdentityObsNormalizer]:
     """The expert's SB3 model (PPO, SAC or TD3, per ``expert.json``'s ``algo``; PPO when
     it names none) and its frozen observation normaliser.
 
@@ -829,7 +861,7 @@ def load_expert(expert_dir: str | Path) -> tuple["BaseAlgorithm", "VecNormalize 
 
 
 def _run_episodes(
-    model: "BaseAlgorithm",
+    model: BaseAlgorithm,
     vecnorm: Any,
     env_id: str,
     n_episodes: int,
@@ -874,7 +906,7 @@ def _run_episodes(
 
 
 def evaluate_policy(
-    model: "BaseAlgorithm", vecnorm: Any, env_id: str, n_episodes: int, seed: int = 0, deterministic: bool = True
+    model: BaseAlgorithm, vecnorm: Any, env_id: str, n_episodes: int, seed: int = 0, deterministic: bool = True
 ) -> tuple[list[float], list[int]]:
     """True returns and lengths of ``n_episodes`` episodes (seeds ``seed``, ``seed+1``, …).
 

@@ -12,9 +12,10 @@ product-path rows add ``pace_s``, the teacher's seconds per answer.
 from __future__ import annotations
 
 import json
-from datetime import datetime, timezone
+from collections.abc import Iterable
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from trainer.bench import GridData, _cpu_seconds, _f, _selection, aggregate, load_spec
 from trainer.files import atomic_write_bytes
@@ -68,7 +69,7 @@ def write_headline(roots: Iterable[Path], path: Path = HEADLINE_FILE) -> Path:
     for root in roots:
         spec = load_spec(root, known_methods_only=True)
         rows += headline_rows(aggregate(spec, root), root)
-    doc = {"generated": datetime.now(timezone.utc).isoformat(timespec="seconds"), "rows": rows}
+    doc = {"generated": datetime.now(UTC).isoformat(timespec="seconds"), "rows": rows}
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode())
     return path

@@ -26,9 +26,10 @@ import io
 import json
 import pickle
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -205,7 +206,7 @@ class BCRegularizedPPO(PPO):
         bc_steps: int = 10,
         bc_batch_size: int = 1024,
         bc_seed: int = 0,
-    ) -> "BCRegularizedPPO":
+    ) -> BCRegularizedPPO:
         """Set the warm-up and the BC term. ``bc_obs`` must already be normalised.
 
         The BC weight falls linearly from ``bc_coef`` to ``bc_floor × bc_coef`` over
@@ -410,7 +411,13 @@ def new_bundle(
         vecnorm.obs_rms.var = np.asarray(obs_var, dtype=np.float64).copy()
         vecnorm.obs_rms.count = 1e6
     model = BCRegularizedPPO(
-        "MlpPolicy", vecnorm, seed=seed, verbose=0, device="cpu", policy_kwargs=config.policy_kwargs(), **config.ppo_kwargs()
+        "MlpPolicy",
+        vecnorm,
+        seed=seed,
+        verbose=0,
+        device="cpu",
+        policy_kwargs=config.policy_kwargs(),
+        **config.ppo_kwargs(),
     )
     model.configure()
     return PolicyBundle(model=model, vecnorm=vecnorm, config=config)
@@ -489,10 +496,7 @@ def finetune(
     :param out_dir: when given, the bundle is saved there afterwards.
     """
     torch.set_num_threads(1)
-    if isinstance(policy, PolicyBundle):
-        bundle = policy
-    else:
-        bundle = load_bundle(policy, env_id, seed=seed, config=config)
+    bundle = policy if isinstance(policy, PolicyBundle) else load_bundle(policy, env_id, seed=seed, config=config)
     bundle.reward_env.set_reward_fn(reward_fn_of(reward_model, bundle.config.reward_disagreement))
     norm_obs = None if bc_obs is None else bundle.vecnorm.normalize_obs(np.asarray(bc_obs, dtype=np.float32))
     bundle.model.configure(

@@ -77,7 +77,8 @@ def _start_server(directory: Path, url: str, port: int) -> subprocess.Popen[byte
     )
     cmd = [sys.executable, "-m", "preflab", "serve", "--host", "127.0.0.1", "--port", str(port), "--no-upgrade",
            "--log-level", "warning"]  # fmt: skip
-    proc = subprocess.Popen(cmd, env=env, stdout=open(directory / "server.log", "ab"), stderr=subprocess.STDOUT)
+    with open(directory / "server.log", "ab") as log:  # the child keeps its own copy of the handle
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
         try:

@@ -61,7 +61,7 @@ class CameraSpec:
     follow: bool = True  # False: a fixed camera at the initial look-at point
 
 
-def _env_model(env_id: str) -> tuple["mujoco.MjModel", float, dict[str, Any]]:
+def _env_model(env_id: str) -> tuple[mujoco.MjModel, float, dict[str, Any]]:
     """The env's MjModel, its control step (s) and gymnasium's default camera config."""
     import gymnasium as gym
 
@@ -80,7 +80,7 @@ def _env_model(env_id: str) -> tuple["mujoco.MjModel", float, dict[str, Any]]:
         env.close()
 
 
-def _free_root_body(model: "mujoco.MjModel") -> int | None:
+def _free_root_body(model: mujoco.MjModel) -> int | None:
     """First body under the world whose joints let it translate (free or slide)."""
     import mujoco
 
@@ -144,7 +144,7 @@ class Renderer:
 
     def _make_camera(
         self, camera: CameraSpec | str | int | None, cam_cfg: dict[str, Any]
-    ) -> tuple["mujoco.MjvCamera", int | None, np.ndarray]:
+    ) -> tuple[mujoco.MjvCamera, int | None, np.ndarray]:
         import mujoco
 
         model, data = self.model, self.data
@@ -190,7 +190,7 @@ class Renderer:
             raise RenderError("cannot render an empty segment (0 steps)")
         if fps <= 0:
             raise ValueError(f"fps must be positive, got {fps}")
-        n_frames = max(1, int(round(n_steps * self.dt * fps)))
+        n_frames = max(1, round(n_steps * self.dt * fps))
         idx = np.round(np.arange(n_frames) / (fps * self.dt)).astype(np.int64)
         return np.minimum(idx, n_steps - 1)
 
@@ -201,7 +201,9 @@ class Renderer:
         if segment.qpos.ndim != 2 or segment.qpos.shape[1] != nq:
             raise RenderError(f"segment qpos has shape {segment.qpos.shape}; {self.env_id} needs (T, {nq})")
         if segment.qvel.ndim != 2 or segment.qvel.shape[1] != nv or len(segment.qvel) != len(segment.qpos):
-            raise RenderError(f"segment qvel has shape {segment.qvel.shape}; {self.env_id} needs ({len(segment.qpos)}, {nv})")
+            raise RenderError(
+                f"segment qvel has shape {segment.qvel.shape}; {self.env_id} needs ({len(segment.qpos)}, {nv})"
+            )
 
     def iter_frames(self, qpos: np.ndarray, qvel: np.ndarray | None, indices: Iterable[int]) -> Iterator[np.ndarray]:
         """Yield one (H, W, 3) uint8 frame per index; the array is reused, copy to keep it."""
@@ -284,7 +286,7 @@ class Renderer:
             self._renderer.close()
             self._renderer = None  # type: ignore[assignment]
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -350,8 +352,8 @@ def thumbnail(segment: Segment, out_path: str | Path, *, width: int = 320, heigh
 
 __all__ = [
     "CameraSpec",
-    "Renderer",
     "RenderError",
+    "Renderer",
     "get_renderer",
     "render_frames",
     "render_segment",

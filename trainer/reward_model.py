@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -81,7 +82,7 @@ class RewardEnsemble(nn.Module):
         d = config.obs_dim + config.act_dim
         sizes = [d, *config.hidden, 1]
         layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        for i, (a, b) in enumerate(itertools.pairwise(sizes)):
             layers.append(EnsembleLinear(config.n_members, a, b))
             if i < len(sizes) - 2:
                 layers.append(nn.LeakyReLU(0.01))
@@ -379,7 +380,7 @@ class RewardModel:
         return directory
 
     @classmethod
-    def load(cls, directory: str | Path) -> "RewardModel":
+    def load(cls, directory: str | Path) -> RewardModel:
         directory = Path(directory)
         cfg_path, w_path = directory / "reward_model.json", directory / "reward_model.pt"
         if not cfg_path.exists() or not w_path.exists():
@@ -412,7 +413,9 @@ def _append_epoch_csv(path: Path, report: FitReport, round_index: int) -> None:
         if new:
             w.writerow(["round", "epoch", "train_loss", "val_loss", "val_acc", "l2_mean", "n_train", "n_val"])
         for e in report.epochs:
-            w.writerow([round_index, e.epoch, e.train_loss, e.val_loss, e.val_acc, e.l2_mean, report.n_train, report.n_val])
+            w.writerow(
+                [round_index, e.epoch, e.train_loss, e.val_loss, e.val_acc, e.l2_mean, report.n_train, report.n_val]
+            )
 
 
 def return_correlation(model: RewardModel, segments: Sequence[Segment]) -> float:

@@ -8,7 +8,8 @@ trained behind ``VecNormalize`` runs on raw env observations here.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -135,7 +136,9 @@ def _cut_segments(
                 buf["qpos"].append(qpos)
                 buf["qvel"].append(qvel)
                 if len(buf["actions"]) == seg_len:
-                    seg_meta = dict(meta or {}, seed=int(seed), episode=episode, episode_seed=ep_seed, start_step=seg_start)
+                    seg_meta = dict(
+                        meta or {}, seed=int(seed), episode=episode, episode_seed=ep_seed, start_step=seg_start
+                    )
                     if fell_at is not None:
                         # Steps from here on come after the end of the true episode.
                         seg_meta["fell_at"] = max(0, fell_at - seg_start)
@@ -178,7 +181,9 @@ def evaluate(
     The episodes run in lock-step so that the policy is called once per step for all of
     them. Episode ``k`` is reset with seed ``seed + k``.
     """
-    returns = episode_returns(policy, env_id, n_episodes, seed, obs_normalizer=obs_normalizer, deterministic=deterministic)
+    returns = episode_returns(
+        policy, env_id, n_episodes, seed, obs_normalizer=obs_normalizer, deterministic=deterministic
+    )
     return float(np.mean(returns)), float(np.std(returns))
 
 

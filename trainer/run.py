@@ -24,9 +24,10 @@ import csv
 import json
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -329,8 +330,8 @@ class Run:
         out: str | Path,
         log: Callable[[str], None] = print,
         *,
-        labels: "LabelSource | None" = None,
-        events: "RunEvents | None" = None,
+        labels: LabelSource | None = None,
+        events: RunEvents | None = None,
     ) -> None:
         self.config = config
         self.out = Path(out)
@@ -400,7 +401,7 @@ class Run:
         fields = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
         append_csv(self.out / name, fields, rows)
 
-    def _load_labelled(self) -> "LabelledData":
+    def _load_labelled(self) -> LabelledData:
         """Labelled segments and preferences saved by finished rounds."""
         data = LabelledData()
         for name, counted in (("labels.csv", True), ("auto_labels.csv", False)):
@@ -493,7 +494,9 @@ class Run:
                 cfg.env_id,
                 self.ckpt_dir / "round_000",
                 seed=cfg.seed,
-                config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled),
+                config=BCConfig(
+                    n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled
+                ),
                 ppo_config=self._ppo_config(),
                 extra_obs=extra,
             )
@@ -517,7 +520,12 @@ class Run:
         }
         self._append_metrics(row)
         self.log(f"round 0: true return {mean:.1f} ± {std:.1f}")
-        state = {"completed_round": 0, "wall_time_s": row["wall_time_s"], "expert_return": expert, "random_return": rand}
+        state = {
+            "completed_round": 0,
+            "wall_time_s": row["wall_time_s"],
+            "expert_return": expert,
+            "random_return": rand,
+        }
         self._write_state(state)
         self.events.round_done(0, row, state)
         return bundle, None, bc_demos, state
@@ -527,7 +535,7 @@ class Run:
         r: int,
         bundle: Any,
         reward_model: Any,
-        data: "LabelledData",
+        data: LabelledData,
         rng: np.random.Generator,
         bc_demos: Demos | None = None,
     ) -> tuple[Any, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
@@ -560,7 +568,15 @@ class Run:
         if cfg.demo_prefs > 0 and bc_demos is not None:
             segs, auto_pairs = demo_comparisons(bc_demos, round_segs, cfg.demo_prefs, rng)
             auto_rows = data.add_round(
-                r, segs, auto_pairs, ["left"] * len(auto_pairs), rng, 0.0, self.segments_dir, prefix="demo", counted=False
+                r,
+                segs,
+                auto_pairs,
+                ["left"] * len(auto_pairs),
+                rng,
+                0.0,
+                self.segments_dir,
+                prefix="demo",
+                counted=False,
             )
         counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
         if not data.prefs:
@@ -601,7 +617,7 @@ class Run:
         r: int,
         answers: Sequence[Answer],
         reward_model: Any,
-        data: "LabelledData",
+        data: LabelledData,
         rng: np.random.Generator,
         round_segs: list[Segment],
     ) -> Any:
@@ -641,7 +657,7 @@ class Run:
         bundle: Any,
         reward_model: Any,
         bc_demos: Demos | None,
-        data: "LabelledData",
+        data: LabelledData,
         state: dict[str, Any],
     ) -> tuple[Any, Any]:
         """One round: (labels and reward refit) → PPO → evaluation → metrics and checkpoint."""
@@ -706,8 +722,7 @@ class Run:
         self.log(f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} ({row['wall_time_s']:.0f}s)")
         return bundle, reward_model
 
-
-    def _maybe_roll_back(self, r: int, bundle: Any, reward_model: Any, data: "LabelledData") -> Any:
+    def _maybe_roll_back(self, r: int, bundle: Any, reward_model: Any, data: LabelledData) -> Any:
         """Round ``r``'s segments come from the policy after round r−1 (checkpoint r−1),
         round r−1's from the policy after round r−2: if the newer scores clearly worse
         under the current reward model, PPO continues from checkpoint r−2."""
@@ -730,7 +745,10 @@ class Run:
         steps = int(bundle.model.num_timesteps)
         bundle.close()
         restored = load_bundle(
-            self.ckpt_dir / f"round_{r - 2:03d}", self.config.env_id, seed=self.config.seed + r, config=self._ppo_config()
+            self.ckpt_dir / f"round_{r - 2:03d}",
+            self.config.env_id,
+            seed=self.config.seed + r,
+            config=self._ppo_config(),
         )
         restored.model.num_timesteps = steps  # the discarded round's steps were spent
         self.log(
@@ -759,7 +777,7 @@ class LabelledData:
     n_labels: int = 0
     n_usable: int = 0  # usable labels (left, right, equal) counted against the budget
 
-    def copy(self) -> "LabelledData":
+    def copy(self) -> LabelledData:
         """A copy that can take more labels without changing this one (segments shared)."""
         return LabelledData(
             list(self.segments), dict(self.index), list(self.prefs), list(self.val_mask), self.n_labels, self.n_usable
@@ -817,7 +835,7 @@ class LabelledData:
     def add_answers(
         self,
         r: int,
-        answers: Sequence["Answer"],
+        answers: Sequence[Answer],
         rng: np.random.Generator,
         val_fraction: float,
         segments_dir: Path,
@@ -890,7 +908,7 @@ class LabelSource:
         n: int,
         reward_model: Any,
         rng: np.random.Generator,
-        preview: "Preview | None" = None,
+        preview: Preview | None = None,
     ) -> list[Answer]:
         """``preview``, where given, fits a throwaway reward model on the labels so far plus
         the answers passed to it, leaving the run as it was: a source whose labels arrive
@@ -926,7 +944,7 @@ class TeacherLabels(LabelSource):
         n: int,
         reward_model: Any,
         rng: np.random.Generator,
-        preview: "Preview | None" = None,
+        preview: Preview | None = None,
     ) -> list[Answer]:
         cfg = self.config
         strategy = cfg.query_strategy if reward_model is not None else "uniform"

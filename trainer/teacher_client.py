@@ -119,7 +119,9 @@ class TeacherClient:
         resp.raise_for_status()
         return None
 
-    def run(self, stop: threading.Event | None = None, *, max_labels: int | None = None, poll_seconds: float = 1.0) -> int:
+    def run(
+        self, stop: threading.Event | None = None, *, max_labels: int | None = None, poll_seconds: float = 1.0
+    ) -> int:
         """Label until stopped or ``max_labels`` answered; sleeps while the queue is empty."""
         stop = stop or threading.Event()
         while not stop.is_set():

@@ -52,7 +52,11 @@ def check_npz_size(path: Path, limit: int | None = None) -> None:
                 with archive.open(info) as member:
                     try:
                         version = np.lib.format.read_magic(member)
-                        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                        read = (
+                            np.lib.format.read_array_header_1_0
+                            if version == (1, 0)
+                            else np.lib.format.read_array_header_2_0
+                        )
                         shape, _, dtype = read(member)
                     except (ValueError, OSError, SyntaxError) as exc:
                         raise DemoFormatError(f"{path}: array {name!r} has a broken header ({exc})") from None
@@ -88,7 +92,9 @@ def check_env_dims(obs: np.ndarray, actions: np.ndarray, env_id: str | None, sou
     finally:
         env.close()
     if obs_shape is None or len(obs_shape) != 1 or act_shape is None or len(act_shape) != 1:
-        raise DemoFormatError(f"{source}: {env_id} has non-vector spaces {obs_shape}/{act_shape}; only Box spaces are supported")
+        raise DemoFormatError(
+            f"{source}: {env_id} has non-vector spaces {obs_shape}/{act_shape}; only Box spaces are supported"
+        )
     for what, arr, want in (("observations", obs, obs_shape[0]), ("actions", actions, act_shape[0])):
         if arr.shape[1] != want:
             raise DemoFormatError(
@@ -158,7 +164,7 @@ class Demos:
     def episode_returns(self) -> np.ndarray:
         return np.array([float(np.sum(self.rewards[s])) for s in self.episodes()])
 
-    def take_episodes(self, indices: "list[int] | np.ndarray") -> "Demos":
+    def take_episodes(self, indices: list[int] | np.ndarray) -> Demos:
         """A new ``Demos`` holding only the episodes at ``indices`` (in that order)."""
         spans = self.episodes()
         bad = [i for i in indices if not 0 <= int(i) < len(spans)]
@@ -205,7 +211,7 @@ class Demos:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "Demos":
+    def load(cls, path: str | Path) -> Demos:
         path = Path(path)
         if not path.is_file():
             raise DemoFormatError(f"demo file {path} does not exist")
@@ -215,7 +221,9 @@ class Demos:
         except Exception as exc:  # zipfile/ValueError/OSError: all mean "not a demo npz"
             raise DemoFormatError(f"{path} is not a readable .npz demo file: {exc}") from exc
         if not hasattr(data, "files"):
-            raise DemoFormatError(f"{path} holds a single array, not a demo .npz (obs, actions, rewards, terminals, episode_ends)")
+            raise DemoFormatError(
+                f"{path} holds a single array, not a demo .npz (obs, actions, rewards, terminals, episode_ends)"
+            )
         required = ("obs", "actions", "rewards", "terminals", "episode_ends")
         missing = [k for k in required if k not in data.files]
         if missing:
@@ -278,7 +286,7 @@ class Segment:
         return path
 
     @classmethod
-    def synthetic(cls, rng: np.random.Generator, n_steps: int, **meta: Any) -> "Segment":
+    def synthetic(cls, rng: np.random.Generator, n_steps: int, **meta: Any) -> Segment:
         """Random contents with Hopper-v5's shapes (11-d observations, 3-d actions), for
         tests and load benchmarks that store and pair segments without simulating any."""
         return cls(
@@ -292,7 +300,7 @@ class Segment:
         )
 
     @classmethod
-    def load(cls, path: str | Path) -> "Segment":
+    def load(cls, path: str | Path) -> Segment:
         data = np.load(Path(path), allow_pickle=False)
         meta = json.loads(str(data["meta"]))
         return cls(

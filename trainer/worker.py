@@ -30,11 +30,11 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from sqlalchemy import delete, exists, func, select, update
@@ -97,7 +97,6 @@ def disk_full_cause(exc: BaseException | None) -> OSError | None:
     return None
 
 
-
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, json.dumps(data, indent=2).encode())  # a full disk leaves no partial file
@@ -117,9 +116,6 @@ def atomic_dir(final: Path, build: Callable[[Path], None]) -> Path:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return final
-
-
-
 
 
 class ExperimentWorker(LabelSource, RunEvents):
@@ -180,7 +176,6 @@ class ExperimentWorker(LabelSource, RunEvents):
     def clip_rel(self, p: int, i: int) -> str:
         return f"clips/{self.experiment_id}/r{p:03d}_{i:03d}.mp4"
 
-
     # ------------------------------------------------------------------ lease + heartbeat
     def acquire(self) -> None:
         """Take the experiment's lease, or raise WorkerLockedError if a live worker holds it."""
@@ -196,7 +191,9 @@ class ExperimentWorker(LabelSource, RunEvents):
                     if row is None:
                         row = WorkerState(experiment_id=self.experiment_id)
                         s.add(row)
-                    elif row.worker_id and row.worker_id != self.worker_id and row.lease_until and row.lease_until > now:
+                    elif (
+                        row.worker_id and row.worker_id != self.worker_id and row.lease_until and row.lease_until > now
+                    ):
                         raise WorkerLockedError(
                             f"experiment {self.name!r} is being trained by worker {row.worker_id} "
                             f"(heartbeat {row.heartbeat_at:%H:%M:%S} UTC); stop it first or wait "
@@ -219,7 +216,7 @@ class ExperimentWorker(LabelSource, RunEvents):
         now = utcnow()
         try:
             progress = self._progress()
-        except Exception:
+        except Exception:  # noqa: BLE001 - the heartbeat goes out without progress rather than not at all
             progress = None
         with self.db.session() as s:
             res = s.execute(
@@ -259,7 +256,7 @@ class ExperimentWorker(LabelSource, RunEvents):
     def _beat_safely(self) -> None:
         try:
             self.heartbeat()
-        except Exception as exc:  # a briefly unreachable database must not kill training
+        except Exception as exc:  # noqa: BLE001 - a briefly unreachable database must not kill training
             log.warning("heartbeat failed (%s); retrying", exc)
 
     def _heartbeat_loop(self) -> None:
@@ -269,7 +266,7 @@ class ExperimentWorker(LabelSource, RunEvents):
                 return
             try:
                 self.top_up()
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - the next beat tries again
                 log.warning("queue top-up failed: %s", exc)
 
     @contextmanager
@@ -283,7 +280,7 @@ class ExperimentWorker(LabelSource, RunEvents):
             self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
             try:
                 self.put_metrics(round_index, {f"seconds_{name}": self.timings[key]})
-            except Exception as exc:  # timing is best effort; never fail a stage over it
+            except Exception as exc:  # noqa: BLE001 - timing is best effort; never fail a stage over it
                 log.warning("could not record timing %s: %s", name, exc)
 
     def check_lease(self) -> None:
@@ -542,8 +539,11 @@ class ExperimentWorker(LabelSource, RunEvents):
                 fresh = (*self._unstarted(), Comparison.round_id == round_id)
                 order = (Comparison.priority.asc(), Comparison.id.desc())
                 dropped = self._delete_unclaimed(s, fresh, limit=excess, order=order)
-                log.info("[%s] stale pairs claimed during the publish; dropped %d new pairs to keep the backlog bound",
-                         self.name, dropped)
+                log.info(
+                    "[%s] stale pairs claimed during the publish; dropped %d new pairs to keep the backlog bound",
+                    self.name,
+                    dropped,
+                )
         return retired
 
     def _record_latency(self, r: int, cursor: int, upto: int) -> None:
@@ -664,7 +664,9 @@ class ExperimentWorker(LabelSource, RunEvents):
                 return top
             # Shown capped at the round's target: labels past it count towards the next round.
             shown = min(n_new, n)
-            self.set_phase(f"round {r}: waiting for labels ({shown}/{n} usable)", lambda: min(1.0, n_new / max(1, n)))
+            self.set_phase(
+                f"round {r}: waiting for labels ({shown}/{n} usable)", lambda done=n_new: min(1.0, done / max(1, n))
+            )
             self.top_up()
             if preview is not None and n_new and top > previewed:
                 self._preview(r, preview, top, n_new)
@@ -826,7 +828,7 @@ class ExperimentWorker(LabelSource, RunEvents):
             if not self.lost_lease.is_set():
                 try:
                     self.release()
-                except Exception as exc:  # do not hide why the worker stopped
+                except Exception as exc:  # noqa: BLE001 - do not hide why the worker stopped
                     log.warning("could not release the lease (%s); it expires by itself", exc)
 
     @property

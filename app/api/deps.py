@@ -10,9 +10,9 @@ from functools import lru_cache
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
-from starlette.concurrency import run_in_threadpool
 from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app import websession
 from app.auth import hash_token, token_expires_at
@@ -128,7 +128,7 @@ def _lookup(db: Database, token: str) -> Caller | None:
     if not active or not hmac.compare_digest(token_hash, digest):
         return None
     end = token_expires_at(_as_utc(issued_at), db.settings)
-    if end is not None and dt.datetime.now(dt.timezone.utc) >= end:
+    if end is not None and dt.datetime.now(dt.UTC) >= end:
         return None
     return Caller(id=id_, name=name, role=role)
 
@@ -137,7 +137,7 @@ def _as_utc(value: dt.datetime | str) -> dt.datetime:
     """A timestamp as the DBAPI returns it (SQLite: ISO text; PostgreSQL: aware), in UTC."""
     if isinstance(value, str):
         value = dt.datetime.fromisoformat(value)
-    return value.replace(tzinfo=dt.timezone.utc) if value.tzinfo is None else value.astimezone(dt.timezone.utc)
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value.astimezone(dt.UTC)
 
 
 async def get_current_labeller(request: Request, db: DatabaseDep) -> Caller:

@@ -74,7 +74,9 @@ class BodySizeLimitMiddleware:
 
     @property
     def message(self) -> str:
-        return f"Request body is larger than {self.max_body_bytes} bytes (PREFLAB_MAX_BODY_BYTES); send smaller batches."
+        return (
+            f"Request body is larger than {self.max_body_bytes} bytes (PREFLAB_MAX_BODY_BYTES); send smaller batches."
+        )
 
     async def _reject(self, send: Send) -> None:
         body = json.dumps({"detail": self.message}).encode()

@@ -62,7 +62,8 @@ class LabellerPublic(_Out):
     active: bool
     created_at: dt.datetime
     token_expires_at: dt.datetime | None = Field(
-        default=None, description="When the token and its sign-in link stop working (PREFLAB_TOKEN_TTL_DAYS); null: never."
+        default=None,
+        description="When the token and its sign-in link stop working (PREFLAB_TOKEN_TTL_DAYS); null: never.",
     )
 
 
@@ -81,7 +82,9 @@ class LabellersPublic(BaseModel):
 class ExperimentCreate(BaseModel):
     name: str = _NAME
     env_id: str = Field(min_length=1, max_length=100, pattern=_NO_CONTROL, examples=["Hopper-v5"])
-    description: str = Field(default="", max_length=10_000, pattern=_NO_NUL, description="The task, as labellers read it.")
+    description: str = Field(
+        default="", max_length=10_000, pattern=_NO_NUL, description="The task, as labellers read it."
+    )
     config: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("env_id")
@@ -137,7 +140,9 @@ def check_relative_path(value: str) -> str:
 
 
 class ClipCreate(BaseModel):
-    key: str = Field(min_length=1, max_length=200, pattern=_NO_NUL, description="Idempotency key chosen by the producer.")
+    key: str = Field(
+        min_length=1, max_length=200, pattern=_NO_NUL, description="Idempotency key chosen by the producer."
+    )
     video_path: str = Field(max_length=500, description="MP4, relative to the data dir.")
     segment_path: str | None = Field(default=None, max_length=500, description="NPZ, relative to the data dir.")
     n_steps: int = Field(ge=1, le=1_000_000)
@@ -198,7 +203,7 @@ class ComparisonCreate(BaseModel):
     round_index: int | None = Field(default=None, ge=0)
 
     @model_validator(mode="after")
-    def _distinct(self) -> "ComparisonCreate":
+    def _distinct(self) -> ComparisonCreate:
         if self.clip_a_id == self.clip_b_id:
             raise ValueError(f"clip_a_id and clip_b_id are both {self.clip_a_id}; a pair needs two clips")
         return self
@@ -312,10 +317,18 @@ class Problem(BaseModel):
 # Answers documented in the OpenAPI schema of the routes they apply to (a route adds its
 # own: 404, 409, 410...; 422 is FastAPI's own, listed on every route with input).
 EVERY_ROUTE: dict[int | str, dict[str, Any]] = {
-    401: {"model": Problem, "description": "No credentials, or a token or session that is unknown, revoked or expired."},
-    503: {"model": Problem, "description": "The database is unavailable; nothing was changed. Retry after `Retry-After` seconds."},
+    401: {
+        "model": Problem,
+        "description": "No credentials, or a token or session that is unknown, revoked or expired.",
+    },
+    503: {
+        "model": Problem,
+        "description": "The database is unavailable; nothing was changed. Retry after `Retry-After` seconds.",
+    },
 }
-ADMIN_ONLY: dict[int | str, dict[str, Any]] = {403: {"model": Problem, "description": "The caller is a labeller; admins only."}}
+ADMIN_ONLY: dict[int | str, dict[str, Any]] = {
+    403: {"model": Problem, "description": "The caller is a labeller; admins only."}
+}
 
 
 class LabelRefused(BaseModel):

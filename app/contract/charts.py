@@ -124,8 +124,18 @@ def format_number(value: float) -> str:
     return f"{value:.2g}"
 
 
-def _text(x: float, y: float, content: str, *, size: int = 12, anchor: str = "middle", color: str = INK,
-          weight: str = "normal", cls: str = "", rotate: float | None = None) -> str:
+def _text(
+    x: float,
+    y: float,
+    content: str,
+    *,
+    size: int = 12,
+    anchor: str = "middle",
+    color: str = INK,
+    weight: str = "normal",
+    cls: str = "",
+    rotate: float | None = None,
+) -> str:
     transform = f' transform="rotate({rotate:.0f} {x:.1f} {y:.1f})"' if rotate is not None else ""
     klass = f' class="{cls}"' if cls else ""
     return (
@@ -174,8 +184,16 @@ def _empty(parts: list[str], frame: _Frame, message: str) -> None:
         f'<rect x="{frame.left:.1f}" y="{frame.top:.1f}" width="{frame.right - frame.left:.1f}" '
         f'height="{frame.bottom - frame.top:.1f}" fill="#f6f7f9" stroke="{GRID}"/>'
     )
-    parts.append(_text((frame.left + frame.right) / 2, (frame.top + frame.bottom) / 2, message, size=13,
-                       color=MUTED, cls="chart-empty"))
+    parts.append(
+        _text(
+            (frame.left + frame.right) / 2,
+            (frame.top + frame.bottom) / 2,
+            message,
+            size=13,
+            color=MUTED,
+            cls="chart-empty",
+        )
+    )
 
 
 def _y_axis(parts: list[str], frame: _Frame, ticks: Sequence[float], y_label: str) -> None:
@@ -184,8 +202,9 @@ def _y_axis(parts: list[str], frame: _Frame, ticks: Sequence[float], y_label: st
         parts.append(
             f'<line x1="{frame.left:.1f}" y1="{y:.1f}" x2="{frame.right:.1f}" y2="{y:.1f}" stroke="{GRID}" stroke-width="1"/>'
         )
-        parts.append(_text(frame.left - 8, y + 4, format_number(tick), size=11, anchor="end", color=MUTED,
-                           cls="tick-label"))
+        parts.append(
+            _text(frame.left - 8, y + 4, format_number(tick), size=11, anchor="end", color=MUTED, cls="tick-label")
+        )
     mid = (frame.top + frame.bottom) / 2
     parts.append(_text(16, mid, y_label, size=12, color=INK, rotate=-90, cls="axis-label"))
     parts.append(
@@ -272,7 +291,9 @@ def line_chart(
         if not (frame.x0 <= tick <= frame.x1):
             continue
         x = frame.px(tick)
-        parts.append(f'<line x1="{x:.1f}" y1="{frame.bottom:.1f}" x2="{x:.1f}" y2="{frame.bottom + 5:.1f}" stroke="{MUTED}"/>')
+        parts.append(
+            f'<line x1="{x:.1f}" y1="{frame.bottom:.1f}" x2="{x:.1f}" y2="{frame.bottom + 5:.1f}" stroke="{MUTED}"/>'
+        )
         parts.append(_text(x, frame.bottom + 18, format_number(tick), size=11, color=MUTED, cls="tick-label"))
     parts.append(_text((frame.left + frame.right) / 2, height - 10, x_label, size=12, cls="axis-label"))
 
@@ -287,8 +308,16 @@ def line_chart(
         )
 
     if not series:
-        parts.append(_text((frame.left + frame.right) / 2, (frame.top + frame.bottom) / 2 - 8, empty_message,
-                           size=13, color=MUTED, cls="chart-empty"))
+        parts.append(
+            _text(
+                (frame.left + frame.right) / 2,
+                (frame.top + frame.bottom) / 2 - 8,
+                empty_message,
+                size=13,
+                color=MUTED,
+                cls="chart-empty",
+            )
+        )
     for s, color in zip(series, colors):
         points = sorted(zip(s.points, s.spread or [None] * len(s.points)), key=lambda p: p[0][0])
         parts.append(f'<g class="series" data-series="{escape(s.label)}">')
@@ -299,7 +328,9 @@ def line_chart(
             parts.append(f'<polygon class="band" points="{poly}" fill="{color}" fill-opacity="0.15" stroke="none"/>')
         if len(points) > 1:
             path = " ".join(f"{frame.px(x):.1f},{frame.py(y):.1f}" for (x, y), _ in points)
-            parts.append(f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="2.5" stroke-linejoin="round"/>')
+            parts.append(
+                f'<polyline points="{path}" fill="none" stroke="{color}" stroke-width="2.5" stroke-linejoin="round"/>'
+            )
         if s.spread and len(points) == 1:  # a band needs two points: draw the lone point's ± as a bar
             (x, y), d = points[0]
             px, hi_y, lo_y = frame.px(x), frame.py(min(y + (d or 0), frame.y1)), frame.py(max(y - (d or 0), frame.y0))
@@ -372,11 +403,22 @@ def bar_chart(
         if show_values:
             parts.append(_text(cx, y - 5, format_number(value), size=11, cls="bar-value"))
         if i % label_every == 0 and slanted:
-            parts.append(_text(cx + 3, frame.bottom + 12, _truncate(label, max_chars), size=11, anchor="end",
-                               color=MUTED, cls="tick-label", rotate=-40))
+            parts.append(
+                _text(
+                    cx + 3,
+                    frame.bottom + 12,
+                    _truncate(label, max_chars),
+                    size=11,
+                    anchor="end",
+                    color=MUTED,
+                    cls="tick-label",
+                    rotate=-40,
+                )
+            )
         elif i % label_every == 0:
-            parts.append(_text(cx, frame.bottom + 17, _truncate(label, max_chars), size=11, color=MUTED,
-                               cls="tick-label"))
+            parts.append(
+                _text(cx, frame.bottom + 17, _truncate(label, max_chars), size=11, color=MUTED, cls="tick-label")
+            )
     parts.append("</g>")
     parts.append(_text((frame.left + frame.right) / 2, height - 12, x_label, size=12, cls="axis-label"))
     parts.append("</svg>")

@@ -91,7 +91,9 @@ class LearningSettings(BaseModel):
 
     # ---------------------------------------------------------------- demos and BC
     demo_episodes: int = setting(0, "Whole demo episodes kept, drawn by seed (0: all).", "bc", ge=0)
-    n_demo_segments: int = setting(5, "Demo windows BC trains on (0: every transition of the kept episodes).", "bc", ge=0)
+    n_demo_segments: int = setting(
+        5, "Demo windows BC trains on (0: every transition of the kept episodes).", "bc", ge=0
+    )
     demo_segment_len: int = setting(60, "Steps per demo window.", "bc", ge=2)
     bc_updates: int = setting(1000, "BC gradient steps.", "bc", ge=1)
     bc_batch_size: int = setting(10_000, "BC minibatch size (transitions).", "bc", ge=1)
@@ -103,9 +105,14 @@ class LearningSettings(BaseModel):
     )
 
     # ---------------------------------------------------------------- clips and queries
-    segment_seconds: float = setting(1.5, "Length of a segment to label (a clip), in seconds.", "clips", gt=0.0, le=60.0)
+    segment_seconds: float = setting(
+        1.5, "Length of a segment to label (a clip), in seconds.", "clips", gt=0.0, le=60.0
+    )
     segments_per_round: int = setting(
-        0, "Segments rolled out per round (0: enough for candidates_factor × the round's pairs, at least 20).", "clips", ge=0
+        0,
+        "Segments rolled out per round (0: enough for candidates_factor × the round's pairs, at least 20).",
+        "clips",
+        ge=0,
     )
     query_strategy: Literal["disagreement", "uniform"] = setting(
         "disagreement", "Pairs to label: where the reward ensemble disagrees most, or uniform.", "clips"
@@ -116,7 +123,9 @@ class LearningSettings(BaseModel):
     demo_prefs: int = setting(0, "Automatic 'demo beats policy' pairs per round (not labels).", "clips", ge=0)
 
     # ---------------------------------------------------------------- reward model
-    val_fraction: float = setting(0.2, "Share of labels held out to validate the reward model.", "reward", ge=0.0, lt=1.0)
+    val_fraction: float = setting(
+        0.2, "Share of labels held out to validate the reward model.", "reward", ge=0.0, lt=1.0
+    )
     ensemble_size: int = setting(3, "Reward ensemble members.", "reward", ge=1)
     reward_epochs: int = setting(40, "Reward fit epochs per round.", "reward", ge=1)
     reward_disagreement: float = setting(
@@ -132,8 +141,12 @@ class LearningSettings(BaseModel):
         0.0, "Stop a PPO update's epochs once its approximate KL passes 1.5 × this (0: no limit).", "ppo", ge=0.0
     )
     ppo_n_epochs: int = setting(10, "Passes over each PPO rollout.", "ppo", ge=1)
-    ppo_gamma: float = setting(0.99, "PPO's discount: how much a reward k steps ahead counts (γ^k).", "ppo", gt=0.0, le=1.0)
-    ppo_gae_lambda: float = setting(0.95, "PPO's GAE λ: bias (0) against variance (1) of advantages.", "ppo", ge=0.0, le=1.0)
+    ppo_gamma: float = setting(
+        0.99, "PPO's discount: how much a reward k steps ahead counts (γ^k).", "ppo", gt=0.0, le=1.0
+    )
+    ppo_gae_lambda: float = setting(
+        0.95, "PPO's GAE λ: bias (0) against variance (1) of advantages.", "ppo", ge=0.0, le=1.0
+    )
     ppo_batch_size: int = setting(64, "PPO minibatch size.", "ppo", ge=2)
     value_warmup_timesteps: int = setting(20_000, "Critic-only PPO steps before the first policy update.", "ppo", ge=0)
     value_rewarmup_timesteps: int = setting(
@@ -156,7 +169,9 @@ class LearningSettings(BaseModel):
     )
 
     # ---------------------------------------------------------------- evaluation
-    eval_episodes: int = setting(10, "True-env episodes per evaluation (deterministic, fixed seeds).", "evaluation", ge=1)
+    eval_episodes: int = setting(
+        10, "True-env episodes per evaluation (deterministic, fixed seeds).", "evaluation", ge=1
+    )
 
     # ---------------------------------------------------------------- labelling (experiments only)
     labels_per_pair: int = setting(1, "Labellers asked per pair (overlap).", "labelling", ge=1)
@@ -174,7 +189,9 @@ class LearningSettings(BaseModel):
         "live fit; the round's own fit is unchanged).",
         "labelling",
     )
-    poll_seconds: float = setting(2.0, "How often a waiting worker looks for new labels.", "labelling", gt=0.0, le=3600.0)
+    poll_seconds: float = setting(
+        2.0, "How often a waiting worker looks for new labels.", "labelling", gt=0.0, le=3600.0
+    )
 
     @field_validator("fallen_learned_reward", mode="before")
     @classmethod
@@ -194,7 +211,7 @@ class LearningSettings(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _consistent(self) -> "LearningSettings":
+    def _consistent(self) -> LearningSettings:
         from app.contract.budget import first_round_share_fits, labels_schedule
 
         if self.uses_labels and self.labels < self.rounds:
@@ -227,7 +244,7 @@ class LearningSettings(BaseModel):
         """Every setting, as JSON-ready data (``config.json``)."""
         return self.model_dump(mode="json")
 
-    def changed(self, **updates: Any) -> "LearningSettings":
+    def changed(self, **updates: Any) -> LearningSettings:
         """A validated copy with ``updates`` applied."""
         return LearningSettings.model_validate({**self.model_dump(), **updates})
 
@@ -301,7 +318,8 @@ def describe(exc: ValidationError) -> str:
     if unknown:
         hint = RETIRED_HINTS.get(unknown[0], "")
         parts.insert(
-            0, f"unknown setting(s) {', '.join(sorted(unknown))}{hint}; valid ones: {', '.join(LearningSettings.model_fields)}"
+            0,
+            f"unknown setting(s) {', '.join(sorted(unknown))}{hint}; valid ones: {', '.join(LearningSettings.model_fields)}",
         )
     return "bad setting(s): " + "; ".join(parts)
 

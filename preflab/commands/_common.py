@@ -11,7 +11,6 @@ from typing import Any, NoReturn
 
 import typer
 
-
 NO_DATABASE_HINT = (
     "run `preflab up` (everything, locally) or `preflab db upgrade` to create it, or point "
     "PREFLAB_DATA_DIR / PREFLAB_DATABASE_URL at the one you meant"
@@ -24,7 +23,7 @@ def safe_url(url: str) -> str:
 
     try:
         return make_url(url).render_as_string(hide_password=True)
-    except Exception:
+    except Exception:  # noqa: BLE001 - any unparsable URL is shown the same way
         return "<invalid database URL>"
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -29,7 +29,7 @@ def default_doc(env_id: str, out: Path | None = None) -> Path:
     if out is not None and out.parent.resolve() == DEFAULT_OUT.parent.resolve():
         prefix = DEFAULT_OUT.name + "-"
         if out.name.startswith(prefix) and out.name != default_out(env_id).name:
-            return Path(f"docs/results-{out.name[len(prefix):]}.md")
+            return Path(f"docs/results-{out.name[len(prefix) :]}.md")
     return Path("docs/results.md") if env_id == "Hopper-v5" else Path(f"docs/results-{env_id.lower()}.md")
 
 
@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(bench_app, name="bench")
 
 
-def _split(value: Optional[str], cast: Any = str) -> tuple[Any, ...] | None:
+def _split(value: str | None, cast: Any = str) -> tuple[Any, ...] | None:
     if value is None:
         return None
     items = [v.strip() for v in value.split(",") if v.strip()]
@@ -57,42 +57,48 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
 
 @bench_app.command("paper")
 def paper(
-    out: Annotated[Optional[Path], typer.Option("--out", help="Results directory (resumes if it exists).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Results directory (resumes if it exists).")] = None,
     env: Annotated[
-        Optional[str],
+        str | None,
         typer.Option("--env", help="Environment, e.g. Humanoid-v5 (default Hopper-v5; its demos must be bundled)."),
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help="A small grid that finishes in a few minutes.")] = False,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Cells run side by side (one core each).")] = 1,
     methods: Annotated[
-        Optional[str], typer.Option("--methods", help="Comma-separated: default,bc_only,bc_pref,pref_only,imitation,true_reward (trainer/grid_methods.toml).")
+        str | None,
+        typer.Option(
+            "--methods",
+            help="Comma-separated: default,bc_only,bc_pref,pref_only,imitation,true_reward (trainer/grid_methods.toml).",
+        ),
     ] = None,
-    regimes: Annotated[Optional[str], typer.Option("--regimes", help="Demo regimes: few,some,bundled.")] = None,
-    teachers: Annotated[Optional[str], typer.Option("--teachers", help="Synthetic teachers: oracle,mistake.")] = None,
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="Comma-separated seeds, e.g. 0,1,2.")] = None,
-    labels: Annotated[Optional[int], typer.Option("--labels", min=1, help="Headline label budget.")] = None,
+    regimes: Annotated[str | None, typer.Option("--regimes", help="Demo regimes: few,some,bundled.")] = None,
+    teachers: Annotated[str | None, typer.Option("--teachers", help="Synthetic teachers: oracle,mistake.")] = None,
+    seeds: Annotated[str | None, typer.Option("--seeds", help="Comma-separated seeds, e.g. 0,1,2.")] = None,
+    labels: Annotated[int | None, typer.Option("--labels", min=1, help="Headline label budget.")] = None,
     sweep: Annotated[
-        Optional[str], typer.Option("--sweep", help="Other label budgets for the sweep methods ('' for none).")
+        str | None, typer.Option("--sweep", help="Other label budgets for the sweep methods ('' for none).")
     ] = None,
     sweep_methods: Annotated[
-        Optional[str],
-        typer.Option("--sweep-methods", help="Methods the label sweep runs (default default,pref_only,bc_pref,imitation)."),
+        str | None,
+        typer.Option(
+            "--sweep-methods", help="Methods the label sweep runs (default default,pref_only,bc_pref,imitation)."
+        ),
     ] = None,
-    steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="PPO env steps per run.")] = None,
-    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds per run.")] = None,
-    eval_episodes: Annotated[Optional[int], typer.Option("--eval-episodes", min=1, help="Evaluation episodes.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", min=1, help="PPO env steps per run.")] = None,
+    rounds: Annotated[int | None, typer.Option("--rounds", min=1, help="Rounds per run.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option("--eval-episodes", min=1, help="Evaluation episodes.")] = None,
     set_: Annotated[
         list[str], typer.Option("--set", help="A `preflab run` setting for every cell, KEY=VALUE (repeatable).")
     ] = [],
     doc: Annotated[
-        Optional[Path], typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
+        Path | None, typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
     ] = None,
     path: Annotated[
-        Optional[str],
+        str | None,
         typer.Option("--path", help="in-process (default) or product: server + worker + the teacher over REST."),
     ] = None,
     pace: Annotated[
-        Optional[float], typer.Option("--pace", min=0.0, help="Product path: seconds the teacher takes per answer.")
+        float | None, typer.Option("--pace", min=0.0, help="Product path: seconds the teacher takes per answer.")
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List the cells that would run, run nothing.")] = False,
     setup_peer: Annotated[
@@ -107,7 +113,8 @@ def paper(
     from dataclasses import replace
     from subprocess import CalledProcessError
 
-    from trainer.bench import GridSpec, peer_available, quick_spec, run_grid, setup_peer as build_peer, write_report
+    from trainer.bench import GridSpec, peer_available, quick_spec, run_grid, write_report
+    from trainer.bench import setup_peer as build_peer
 
     spec = quick_spec() if quick else GridSpec()
     changes: dict[str, Any] = {}
@@ -170,11 +177,13 @@ def paper(
 @bench_app.command("report")
 def report(
     out: Annotated[
-        Optional[Path],
-        typer.Option("--out", help="Results directory of `preflab bench paper` (default: every grid under benchmarks/results)."),
+        Path | None,
+        typer.Option(
+            "--out", help="Results directory of `preflab bench paper` (default: every grid under benchmarks/results)."
+        ),
     ] = None,
     doc: Annotated[
-        Optional[Path], typer.Option("--doc", help="Markdown file to write (plots go beside it; default per env).")
+        Path | None, typer.Option("--doc", help="Markdown file to write (plots go beside it; default per env).")
     ] = None,
 ) -> None:
     """Rewrite the report from the CSV files of a grid (finished cells only).

@@ -31,7 +31,9 @@ def show(
         fail("Give exactly one of --env ENV or --experiment NAME.", code=2)
     if env is not None:
         check_env(env)
-    given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
+    given = parse_key_values(
+        sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True
+    )
     if experiment is not None:
         from preflab.commands.worker import find_experiment
 

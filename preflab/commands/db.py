@@ -35,4 +35,3 @@ def register(app: typer.Typer) -> None:
         from app.settings import get_settings
 
         command.revision(alembic_config(get_settings().resolved_database_url), message=message, autogenerate=True)
-

@@ -9,20 +9,22 @@ from __future__ import annotations
 import json
 import shlex
 import sys
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-demos_app = typer.Typer(help="Collect, import and inspect expert demonstrations (for behavioural cloning).", no_args_is_help=True)
+demos_app = typer.Typer(
+    help="Collect, import and inspect expert demonstrations (for behavioural cloning).", no_args_is_help=True
+)
 
 
 def register(app: typer.Typer) -> None:
     app.add_typer(demos_app, name="demos")
 
 
-class ImportFormat(str, Enum):
+class ImportFormat(StrEnum):
     minari = "minari"
     imitation = "imitation"
 
@@ -38,7 +40,7 @@ def _check_out(out: Path) -> None:
         raise typer.BadParameter(f"{out} is a directory; give a file name like {out / 'demos.npz'}", param_hint="--out")
 
 
-def _summary(demos) -> str:  # noqa: ANN001 - Demos, imported lazily
+def _summary(demos) -> str:
     import numpy as np
 
     rets = demos.episode_returns()
@@ -54,7 +56,9 @@ def _summary(demos) -> str:  # noqa: ANN001 - Demos, imported lazily
     if np.all(np.isnan(rets)):
         lines.append("returns:          unknown (the source had no rewards)")
     else:
-        lines.append(f"returns:          mean {np.nanmean(rets):.1f} ± {np.nanstd(rets):.1f}  (min {np.nanmin(rets):.1f}, max {np.nanmax(rets):.1f})")
+        lines.append(
+            f"returns:          mean {np.nanmean(rets):.1f} ± {np.nanstd(rets):.1f}  (min {np.nanmin(rets):.1f}, max {np.nanmax(rets):.1f})"
+        )
     return "\n".join(lines)
 
 
@@ -64,7 +68,7 @@ def collect(
     out: Annotated[Path, typer.Option("--out", help="Demo file to write (.npz).")],
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Full episodes to record.")] = 10,
     seed: Annotated[int, typer.Option("--seed", help="Episode i is reset with seed+i.")] = 0,
-    env: Annotated[Optional[str], typer.Option("--env", help="Env id (default: the expert's).")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="Env id (default: the expert's).")] = None,
     stochastic: Annotated[bool, typer.Option("--stochastic", help="Sample actions instead of the mean.")] = False,
 ) -> None:
     """Roll out an expert and save its demonstrations (raw obs, true rewards)."""
@@ -95,7 +99,7 @@ def import_(
     src: Annotated[Path, typer.Argument(help="Minari dataset dir / main_data.hdf5, or imitation .npz / dataset dir.")],
     out: Annotated[Path, typer.Option("--out", help="Demo file to write (.npz).")],
     env: Annotated[
-        Optional[str], typer.Option("--env", help="Env id the demos are for (checked; Minari datasets name their own).")
+        str | None, typer.Option("--env", help="Env id the demos are for (checked; Minari datasets name their own).")
     ] = None,
 ) -> None:
     """Convert demonstrations from Minari or imitation into preflab's demo file."""
@@ -136,7 +140,16 @@ def info(
     if as_json:
         typer.echo(json.dumps(meta, indent=2, sort_keys=True))
     else:
-        for key in ("expert_return", "expert_timesteps", "seed", "deterministic", "dataset_id", "source_path", "command", "created_at"):
+        for key in (
+            "expert_return",
+            "expert_timesteps",
+            "seed",
+            "deterministic",
+            "dataset_id",
+            "source_path",
+            "command",
+            "created_at",
+        ):
             if meta.get(key) is not None:
                 value = meta[key]
                 if isinstance(value, dict) and {"mean", "std"} <= value.keys():

@@ -9,7 +9,9 @@ import typer
 
 from preflab.commands._common import api_fields, check_env, database, fail
 
-experiment_app = typer.Typer(help="Experiments: the task labellers judge and the trainer's settings.", no_args_is_help=True)
+experiment_app = typer.Typer(
+    help="Experiments: the task labellers judge and the trainer's settings.", no_args_is_help=True
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -31,7 +33,7 @@ def parse_config(config: str | None, sets: list[str]) -> dict[str, Any]:
         except RecursionError:
             fail("--config is nested too deeply to be a config")
         if not isinstance(result, dict):
-            fail('--config must be a JSON object, e.g. \'{"segment_seconds": 1.5}\'')
+            fail("--config must be a JSON object, e.g. '{\"segment_seconds\": 1.5}'")
     for item in sets:
         key, sep, raw = item.partition("=")
         key = key.strip().replace("-", "_")
@@ -49,7 +51,9 @@ def parse_config(config: str | None, sets: list[str]) -> dict[str, Any]:
 EXPERIMENT_OPTIONS = {"name": "--name", "env_id": "--env", "description": "--description", "config": "--config/--set"}
 
 
-def check_new_experiment(name: str, env_id: str, description: str, config: dict[str, Any], options: dict[str, str] | None = None) -> None:
+def check_new_experiment(
+    name: str, env_id: str, description: str, config: dict[str, Any], options: dict[str, str] | None = None
+) -> None:
     """Exit non-zero with a message unless the API would create this experiment: its
     body rules (``ExperimentCreate``), then the env (``app.contract.envs.env_problem``),
     then the settings (``experiment_problem``). ``options`` names each field's option."""
@@ -104,6 +108,8 @@ def list_() -> None:
         pairs = dict(s.execute(select(Comparison.experiment_id, func.count()).group_by(Comparison.experiment_id)).all())
         rows = s.scalars(select(Experiment).order_by(Experiment.id)).all()
         for e in rows:
-            typer.echo(f"{e.id:>4}  {e.name:<24} {e.env_id:<14} {e.status:<7} pairs={pairs.get(e.id, 0)} labels={labels.get(e.id, 0)}")
+            typer.echo(
+                f"{e.id:>4}  {e.name:<24} {e.env_id:<14} {e.status:<7} pairs={pairs.get(e.id, 0)} labels={labels.get(e.id, 0)}"
+            )
         if not rows:
             typer.echo("No experiments yet: `preflab experiment create --name ... --env Hopper-v5`.")

@@ -10,13 +10,15 @@ from __future__ import annotations
 import shlex
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 from preflab.commands._common import parse_key_values
 
-expert_app = typer.Typer(help="Train and evaluate the experts (PPO, SAC, TD3) that demonstrations come from.", no_args_is_help=True)
+expert_app = typer.Typer(
+    help="Train and evaluate the experts (PPO, SAC, TD3) that demonstrations come from.", no_args_is_help=True
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -33,21 +35,38 @@ def _check_env_id(env_id: str) -> None:
 @expert_app.command("train")
 def train(
     env: Annotated[str, typer.Option("--env", help="Gymnasium env id, e.g. Hopper-v5.")],
-    out: Annotated[Path, typer.Option("--out", help="Directory to write model.zip, expert.json, train_log.csv (+ vecnormalize.pkl for PPO).")],
-    steps: Annotated[int, typer.Option("--steps", min=1, help="Total env steps to train for (across resumes).")] = 1_000_000,
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out", help="Directory to write model.zip, expert.json, train_log.csv (+ vecnormalize.pkl for PPO)."
+        ),
+    ],
+    steps: Annotated[
+        int, typer.Option("--steps", min=1, help="Total env steps to train for (across resumes).")
+    ] = 1_000_000,
     seed: Annotated[int, typer.Option("--seed", help="Seed for the algorithm and the training envs.")] = 0,
     algo: Annotated[
-        Optional[str],
-        typer.Option("--algo", help="ppo, sac or td3. Default: the env's (sac for Humanoid-v5, ppo otherwise); on --resume, the run's."),
+        str | None,
+        typer.Option(
+            "--algo",
+            help="ppo, sac or td3. Default: the env's (sac for Humanoid-v5, ppo otherwise); on --resume, the run's.",
+        ),
     ] = None,
     param: Annotated[
-        list[str], typer.Option("--param", help="Override one setting, KEY=VALUE with a JSON value (repeatable), e.g. learning_starts=1000.")
+        list[str],
+        typer.Option(
+            "--param", help="Override one setting, KEY=VALUE with a JSON value (repeatable), e.g. learning_starts=1000."
+        ),
     ] = [],
-    resume: Annotated[bool, typer.Option("--resume", help="Continue from the newest checkpoint (same algorithm and settings).")] = False,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue from the newest checkpoint (same algorithm and settings).")
+    ] = False,
     checkpoints: Annotated[
-        Optional[Path], typer.Option("--checkpoints", help="Checkpoint directory (default OUT/checkpoints).")
+        Path | None, typer.Option("--checkpoints", help="Checkpoint directory (default OUT/checkpoints).")
     ] = None,
-    checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", min=1, help="Steps between checkpoints.")] = 50_000,
+    checkpoint_every: Annotated[
+        int, typer.Option("--checkpoint-every", min=1, help="Steps between checkpoints.")
+    ] = 50_000,
     replay_buffer_checkpoint: Annotated[
         bool,
         typer.Option(
@@ -58,16 +77,21 @@ def train(
     ] = True,
     n_envs: Annotated[int, typer.Option("--n-envs", min=1, help="Parallel envs (in one process).")] = 1,
     eval_every: Annotated[
-        int, typer.Option("--eval-every", min=0, help="Steps between evaluations logged to OUT/train_log.csv (0: none).")
+        int,
+        typer.Option("--eval-every", min=0, help="Steps between evaluations logged to OUT/train_log.csv (0: none)."),
     ] = 25_000,
     eval_every_episodes: Annotated[
         int, typer.Option("--eval-every-episodes", min=1, help="Deterministic episodes per periodic evaluation.")
     ] = 5,
     final_model: Annotated[
-        Optional[str],
-        typer.Option("--final-model", help="best (highest periodic eval; default for sac/td3) or last (default for ppo)."),
+        str | None,
+        typer.Option(
+            "--final-model", help="best (highest periodic eval; default for sac/td3) or last (default for ppo)."
+        ),
     ] = None,
-    eval_episodes: Annotated[int, typer.Option("--eval-episodes", min=1, help="Episodes for the final evaluation.")] = 10,
+    eval_episodes: Annotated[
+        int, typer.Option("--eval-episodes", min=1, help="Episodes for the final evaluation.")
+    ] = 10,
     log_every: Annotated[int, typer.Option("--log-every", min=1, help="Steps between progress lines.")] = 10_000,
 ) -> None:
     """Train an expert on the env's true reward: PPO + VecNormalize, SAC or TD3 (resumable).
@@ -81,7 +105,9 @@ def train(
         try:
             algo = check_algo(algo)
         except ValueError:
-            raise typer.BadParameter(f"unknown algorithm {algo!r}; use one of {', '.join(ALGOS)}", param_hint="--algo") from None
+            raise typer.BadParameter(
+                f"unknown algorithm {algo!r}; use one of {', '.join(ALGOS)}", param_hint="--algo"
+            ) from None
     if final_model is not None and final_model not in ("best", "last"):
         raise typer.BadParameter(f"{final_model!r}: use best or last", param_hint="--final-model")
     hyperparams = parse_key_values(param, "--param", example="learning_starts=1000")  # unknown keys: check_settings

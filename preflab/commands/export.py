@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import sys
 from pathlib import Path
@@ -18,13 +19,14 @@ def register(app: typer.Typer) -> None:
         experiment: str = typer.Option(None, "--experiment", "-e", help="Experiment id or name."),
         labeller: str = typer.Option(None, "--labeller", help="Labeller id or name."),
         since_id: int = typer.Option(None, "--since-id", help="Only labels with a larger id."),
-        since: str = typer.Option(None, "--since", help="Only labels created/changed at or after (ISO 8601, UTC if no zone)."),
+        since: str = typer.Option(
+            None, "--since", help="Only labels created/changed at or after (ISO 8601, UTC if no zone)."
+        ),
         offset: int = typer.Option(0, "--offset", min=0),
         limit: int = typer.Option(None, "--limit", min=1),
         out: Path = typer.Option(None, "--out", "-o", help="Write here instead of stdout."),
     ) -> None:
         """Export labels, oldest first; rows carry a schema_version."""
-        from sqlalchemy import select
 
         from app.export import FORMATS, ExportFilter, iter_export
         from app.models import Experiment, Labeller
@@ -38,20 +40,18 @@ def register(app: typer.Typer) -> None:
             except ValueError:
                 fail(f"--since {since!r} is not an ISO 8601 time, e.g. 2026-12-13T10:00:00Z")
             if when.tzinfo is None:
-                when = when.replace(tzinfo=dt.timezone.utc)
+                when = when.replace(tzinfo=dt.UTC)
         with database() as db:
             with db.read_session() as s:
                 exp_id = _resolve(s, Experiment, experiment, "experiment", "preflab experiment list")
                 lab_id = _resolve(s, Labeller, labeller, "labeller", "preflab labeller list")
-            filt = ExportFilter(experiment_id=exp_id, labeller_id=lab_id, since_id=since_id, since=when, offset=offset, limit=limit)
-            stream = open(out, "w", encoding="utf-8", newline="") if out else sys.stdout
-            try:
-                with db.read_session() as s:
-                    for chunk in iter_export(s, format, filt):  # type: ignore[arg-type]
-                        stream.write(chunk)
-            finally:
-                if out:
-                    stream.close()
+            filt = ExportFilter(
+                experiment_id=exp_id, labeller_id=lab_id, since_id=since_id, since=when, offset=offset, limit=limit
+            )
+            target = open(out, "w", encoding="utf-8", newline="") if out else contextlib.nullcontext(sys.stdout)  # noqa: SIM115
+            with target as stream, db.read_session() as s:
+                for chunk in iter_export(s, format, filt):  # type: ignore[arg-type]
+                    stream.write(chunk)
         if out:
             typer.echo(f"wrote {out}", err=True)
 

@@ -81,10 +81,12 @@ def list_() -> None:
 
     with database() as db, db.read_session() as s:
         rows = s.scalars(select(Labeller).order_by(Labeller.id)).all()
-        for l in rows:
-            end = l.token_expires_at
+        for lab in rows:
+            end = lab.token_expires_at
             until = "token never expires" if end is None else f"token until {end:%Y-%m-%d %H:%M} UTC"
-            typer.echo(f"{l.id:>4}  {l.name:<24} {l.role:<9} {'active' if l.active else 'inactive':<8}  {until}")
+            typer.echo(
+                f"{lab.id:>4}  {lab.name:<24} {lab.role:<9} {'active' if lab.active else 'inactive':<8}  {until}"
+            )
         if not rows:
             typer.echo("No labellers yet: `preflab labeller add NAME`.")
 

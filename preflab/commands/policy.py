@@ -88,45 +88,44 @@ def export(
         fail("Give at most one of --round N, --best, --last.", code=2)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         fail(f"{out} exists and is not an empty directory; give a new directory to --out (nothing was written).")
-    with database() as db:
-        with db.read_session() as s:
-            exp = find_experiment(s, experiment)
-            name, exp_id, env_id = exp.name, exp.id, exp.env_id
-            root = experiment_dir(db.settings.data_dir, exp_id)
-            rounds = trained_rounds(root)
-            if not rounds:
+    with database() as db, db.read_session() as s:
+        exp = find_experiment(s, experiment)
+        name, exp_id, env_id = exp.name, exp.id, exp.env_id
+        root = experiment_dir(db.settings.data_dir, exp_id)
+        rounds = trained_rounds(root)
+        if not rounds:
+            fail(
+                f"Experiment {name!r} has no trained policy yet (looked in {root / 'checkpoints'}); "
+                f"start its trainer: preflab worker --experiment {name}"
+            )
+        pick = None
+        if round_ is not None:
+            if round_ not in rounds:
                 fail(
-                    f"Experiment {name!r} has no trained policy yet (looked in {root / 'checkpoints'}); "
-                    f"start its trainer: preflab worker --experiment {name}"
+                    f"Round {round_} of {name!r} has no policy yet; trained rounds: "
+                    f"{_span(rounds)}. Give one of those to --round, or --best / --last."
                 )
-            pick = None
-            if round_ is not None:
-                if round_ not in rounds:
-                    fail(
-                        f"Round {round_} of {name!r} has no policy yet; trained rounds: "
-                        f"{_span(rounds)}. Give one of those to --round, or --best / --last."
-                    )
-                chosen, how = round_, f"round {round_}, asked for with --round"
-            elif last:
-                chosen, how = rounds[-1], "the last trained round (--last)"
+            chosen, how = round_, f"round {round_}, asked for with --round"
+        elif last:
+            chosen, how = rounds[-1], "the last trained round (--last)"
+        else:
+            pick = _read_pick(root)
+            if pick is None:
+                chosen, how = rounds[-1], "the last trained round (no learned-reward pick yet)"
+                typer.echo(
+                    f"No learned-reward pick yet for {name!r} (the worker makes it when the experiment "
+                    f"finishes); exporting the last trained round, {chosen}.",
+                    err=True,
+                )
+            elif pick["round"] not in rounds:
+                fail(
+                    f"best_policy.json under {root} names round {pick['round']}, which has no policy "
+                    f"directory; export --last or --round N (trained rounds: {_span(rounds)})."
+                )
             else:
-                pick = _read_pick(root)
-                if pick is None:
-                    chosen, how = rounds[-1], "the last trained round (no learned-reward pick yet)"
-                    typer.echo(
-                        f"No learned-reward pick yet for {name!r} (the worker makes it when the experiment "
-                        f"finishes); exporting the last trained round, {chosen}.",
-                        err=True,
-                    )
-                elif pick["round"] not in rounds:
-                    fail(
-                        f"best_policy.json under {root} names round {pick['round']}, which has no policy "
-                        f"directory; export --last or --round N (trained rounds: {_span(rounds)})."
-                    )
-                else:
-                    chosen = int(pick["round"])
-                    how = f"{pick.get('method') or PICK_METHOD} (reward model of round {pick.get('reward_model_round')})"
-            env_steps = _env_steps(s, exp_id, chosen)
+                chosen = int(pick["round"])
+                how = f"{pick.get('method') or PICK_METHOD} (reward model of round {pick.get('reward_model_round')})"
+        env_steps = _env_steps(s, exp_id, chosen)
     source = round_policy_dir(root, chosen)
     info = {
         "experiment": name,
@@ -138,7 +137,7 @@ def export(
         "scores": pick.get("scores") if pick else None,
         "reward_model_round": pick.get("reward_model_round") if pick else None,
         "source": str(source),
-        "exported_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "exported_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
     _write_export(source, out, info)
     typer.echo(f"exported round {chosen} of {name!r} ({how}) to {out}")
@@ -146,7 +145,11 @@ def export(
 
 
 def _span(rounds: list[int]) -> str:
-    return f"{rounds[0]}..{rounds[-1]}" if rounds == list(range(rounds[0], rounds[-1] + 1)) else ", ".join(map(str, rounds))
+    return (
+        f"{rounds[0]}..{rounds[-1]}"
+        if rounds == list(range(rounds[0], rounds[-1] + 1))
+        else ", ".join(map(str, rounds))
+    )
 
 
 def _write_export(source: Path, out: Path, info: dict[str, Any]) -> None:
@@ -211,7 +214,15 @@ def eval_(
 
     try:
         bundle = load_bundle(directory, env_id, seed=seed)
-    except (gymnasium.error.Error, ValueError, OSError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+    except (
+        gymnasium.error.Error,
+        ValueError,
+        OSError,
+        EOFError,
+        KeyError,
+        pickle.UnpicklingError,
+        zipfile.BadZipFile,
+    ) as exc:
         fail(f"Could not load the policy in {directory} for {env_id}: {exc}")
     try:
         mean, std = evaluate_bundle(bundle, env_id, episodes, seed=seed)

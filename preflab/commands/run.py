@@ -6,7 +6,7 @@ Heavy imports happen inside the command."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -16,10 +16,12 @@ from preflab.commands._common import number, parse_key_values
 def register(app: typer.Typer) -> None:
     @app.command("run")
     def run(
-        out: Annotated[Path, typer.Option("--out", help="Run directory: metrics.csv, labels, checkpoints (resumes if it exists).")],
+        out: Annotated[
+            Path, typer.Option("--out", help="Run directory: metrics.csv, labels, checkpoints (resumes if it exists).")
+        ],
         env: Annotated[str, typer.Option("--env", help="Gymnasium MuJoCo env id.")] = "Hopper-v5",
         demos: Annotated[
-            Optional[Path], typer.Option("--demos", help="Demo file (.npz); default: the bundled demos of --env.")
+            Path | None, typer.Option("--demos", help="Demo file (.npz); default: the bundled demos of --env.")
         ] = None,
         teacher: Annotated[
             str, typer.Option("--teacher", help="Synthetic labeller: oracle, stoc, mistake, skip, myopic, equal.")
@@ -27,16 +29,25 @@ def register(app: typer.Typer) -> None:
         teacher_param: Annotated[
             list[str], typer.Option("--teacher-param", help="Override a teacher knob, KEY=VALUE (repeatable).")
         ] = [],
-        labels: Annotated[Optional[int], typer.Option("--labels", min=1, help="Label budget (default 500).")] = None,
-        steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="PPO step budget (default 1,000,000).")] = None,
-        rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Label → reward fit → PPO rounds (default 10).")] = None,
+        labels: Annotated[int | None, typer.Option("--labels", min=1, help="Label budget (default 500).")] = None,
+        steps: Annotated[
+            int | None, typer.Option("--steps", min=1, help="PPO step budget (default 1,000,000).")
+        ] = None,
+        rounds: Annotated[
+            int | None, typer.Option("--rounds", min=1, help="Label → reward fit → PPO rounds (default 10).")
+        ] = None,
         seed: Annotated[int, typer.Option("--seed")] = 0,
-        method: Annotated[str, typer.Option("--method", help="bc_pref | pref_only | bc_only | true_reward.")] = "bc_pref",
+        method: Annotated[
+            str, typer.Option("--method", help="bc_pref | pref_only | bc_only | true_reward.")
+        ] = "bc_pref",
         sets: Annotated[
             list[str], typer.Option("--set", help="Any other setting, KEY=VALUE (repeatable; `preflab config show`).")
         ] = [],
         preset: Annotated[
-            str, typer.Option("--preset", help="product: the env's product defaults; baseline: the model's own (the grid's).")
+            str,
+            typer.Option(
+                "--preset", help="product: the env's product defaults; baseline: the model's own (the grid's)."
+            ),
         ] = "product",
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
@@ -51,8 +62,12 @@ def register(app: typer.Typer) -> None:
         from trainer.teachers import make_teacher
         from trainer.types import DemoFormatError, Demos, check_env_dims
 
-        params = parse_key_values(teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True)
-        given = parse_key_values(sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True)
+        params = parse_key_values(
+            teacher_param, "--teacher-param", example="eps_mistake=0.2", value=number, empty_key=True
+        )
+        given = parse_key_values(
+            sets, "--set", keys=set(LearningSettings.model_fields) - {"env_id"}, value=text_value, dashes=True
+        )
         given.update(teacher=teacher, teacher_params=params, seed=seed, method=method)
         given.update({k: v for k, v in (("labels", labels), ("steps", steps), ("rounds", rounds)) if v is not None})
         if demos is not None:

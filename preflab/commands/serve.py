@@ -14,7 +14,9 @@ def register(app: typer.Typer) -> None:
         upgrade: bool = typer.Option(True, help="Apply database migrations first (safe to repeat)."),
         log_level: str = typer.Option("info", help="uvicorn log level."),
         keep_alive: float = typer.Option(
-            None, min=0.1, help="Seconds an idle HTTP connection stays open (default PREFLAB_KEEP_ALIVE_S, 5). "
+            None,
+            min=0.1,
+            help="Seconds an idle HTTP connection stays open (default PREFLAB_KEEP_ALIVE_S, 5). "
             "Behind a reverse proxy that reuses connections, make it longer than the proxy's own idle timeout.",
         ),
     ) -> None:
@@ -35,7 +37,9 @@ def register(app: typer.Typer) -> None:
             try:
                 require_database(settings.resolved_database_url)
             except SQLAlchemyError as exc:
-                fail(f"Could not open the database: {exc}\nCheck PREFLAB_DATABASE_URL and that the database server is running.")
+                fail(
+                    f"Could not open the database: {exc}\nCheck PREFLAB_DATABASE_URL and that the database server is running."
+                )
         if upgrade:
             from app.db import upgrade as do_upgrade
 

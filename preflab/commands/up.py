@@ -133,13 +133,13 @@ def up(
     # 2. Preparation.
     data_dir.mkdir(parents=True, exist_ok=True)
     lock = _claim(data_dir, {"pid": os.getpid(), "url": base, "host": host, "port": port,
-                             "started_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")})  # fmt: skip
+                             "started_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds")})  # fmt: skip
     secret = _secret(data_dir)
     from app.db import upgrade
 
     try:
         upgrade(db_url)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any failure is shown to the operator with what to do
         fail(f"Could not prepare the database: {exc}\nCheck PREFLAB_DATABASE_URL.")
     exp_id = _ensure_experiment(experiment, env, description, config)
     with database() as db:
@@ -166,7 +166,9 @@ def up(
             py + ["serve", "--host", host, "--port", str(port), "--no-upgrade", "--log-level", "warning"], env=env_vars
         )
         _wait_server(base, procs["server"], port)
-        trainer_line = "  Trainer:        not started (--no-worker): start one with preflab worker --experiment " + experiment
+        trainer_line = (
+            "  Trainer:        not started (--no-worker): start one with preflab worker --experiment " + experiment
+        )
         if worker:
             typer.echo("Starting the trainer worker (it loads torch and MuJoCo first) ...")
             procs["worker"] = subprocess.Popen(py + ["worker", "--experiment", experiment], env=env_vars)
@@ -174,14 +176,29 @@ def up(
                 trainer_line = f"  Trainer:        running (pid {procs['worker'].pid})"
             else:
                 procs.pop("worker")
-                trainer_line = "  Trainer:        finished: nothing left to train (preflab status says which policy it ships)"
+                trainer_line = (
+                    "  Trainer:        finished: nothing left to train (preflab status says which policy it ships)"
+                )
         if teacher:
             typer.echo(f"Starting the {teacher} teacher ...")
             with tempfile.TemporaryDirectory(prefix="preflab-up-") as tmp:
                 ready = Path(tmp) / "teacher-ready"
-                teach_env = dict(env_vars, PREFLAB_TEACHER_TOKEN=tokens[f"teacher-{teacher}"], PREFLAB_ADMIN_TOKEN=tokens["operator"])
+                teach_env = dict(
+                    env_vars, PREFLAB_TEACHER_TOKEN=tokens[f"teacher-{teacher}"], PREFLAB_ADMIN_TOKEN=tokens["operator"]
+                )
                 procs["teacher"] = subprocess.Popen(
-                    py + ["teach", "--experiment", experiment, "--teacher", teacher, "--url", base, "--ready-file", str(ready)],
+                    py
+                    + [
+                        "teach",
+                        "--experiment",
+                        experiment,
+                        "--teacher",
+                        teacher,
+                        "--url",
+                        base,
+                        "--ready-file",
+                        str(ready),
+                    ],
                     env=teach_env,
                 )
                 _wait_teacher(procs["teacher"], ready, stop)
@@ -270,7 +287,9 @@ def _port_problem(host: str, port: int) -> str | None:
     """Why the server could not listen on host:port (None: it can), found by binding a
     socket the way uvicorn does (SO_REUSEADDR) and closing it again."""
     try:
-        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+        family, kind, proto, _, address = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
     except socket.gaierror as exc:
         return f"--host {host!r} is not an address to listen on ({exc.strerror}); pass --host 127.0.0.1 or set PREFLAB_HOST."
     with socket.socket(family, kind, proto) as sock:
@@ -310,7 +329,9 @@ def _existing_experiment(db_url: str, name: str) -> dict[str, Any] | None:
     try:
         with db.read_session() as s:
             row = s.execute(
-                select(Experiment.id, Experiment.env_id, Experiment.config, Experiment.status).where(Experiment.name == name)
+                select(Experiment.id, Experiment.env_id, Experiment.config, Experiment.status).where(
+                    Experiment.name == name
+                )
             ).first()
             if row is None:
                 return None
@@ -327,7 +348,9 @@ def _existing_experiment(db_url: str, name: str) -> dict[str, Any] | None:
             "lease": None if lease is None else dict(lease._mapping)}  # fmt: skip
 
 
-def _new_experiment_config(name: str, env: str, description: str, config: dict[str, Any], demos: Path | None) -> dict[str, Any]:
+def _new_experiment_config(
+    name: str, env: str, description: str, config: dict[str, Any], demos: Path | None
+) -> dict[str, Any]:
     """The config of the experiment to create, after the checks the API makes and the
     demos' (checked now: BC would otherwise fail minutes later)."""
     from preflab.commands.experiment import check_new_experiment
@@ -350,7 +373,7 @@ def _new_experiment_config(name: str, env: str, description: str, config: dict[s
 
         try:
             bundled_demos_path(env)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure is shown to the operator with what to do
             fail(f"{exc}\nPass --demos FILE (see `preflab demos collect`).")
     return config
 
@@ -362,22 +385,28 @@ def _check_existing(existing: dict[str, Any], worker: bool, new_only_options: bo
 
     name = existing["name"]
     if new_only_options:
-        typer.echo(f"Experiment {name!r} exists: --set and --demos apply to a new experiment only and are not used.", err=True)
+        typer.echo(
+            f"Experiment {name!r} exists: --set and --demos apply to a new experiment only and are not used.", err=True
+        )
     if not worker:
         return
     if problem := experiment_problem(existing["env_id"], existing["config"]):
-        fail(f"The worker would refuse experiment {name!r}: {problem}. Change its config (PATCH /api/v1/experiments/{existing['id']}).")
+        fail(
+            f"The worker would refuse experiment {name!r}: {problem}. Change its config (PATCH /api/v1/experiments/{existing['id']})."
+        )
     demos = existing["config"].get("demos")
     if isinstance(demos, str) and demos and not Path(demos).is_file():
-        fail(f"Experiment {name!r} trains from the demo file {demos}, which does not exist; put it back, or pass --no-worker.")
+        fail(
+            f"Experiment {name!r} trains from the demo file {demos}, which does not exist; put it back, or pass --no-worker."
+        )
     lease = existing["lease"]
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     until = lease and lease["lease_until"]
     if until is not None and until.tzinfo is None:
-        until = until.replace(tzinfo=dt.timezone.utc)
+        until = until.replace(tzinfo=dt.UTC)
     if lease and lease["worker_id"] and until and until > now:
         beat = lease["heartbeat_at"]
-        age = f"{(now - beat.replace(tzinfo=beat.tzinfo or dt.timezone.utc)).total_seconds():.0f} s ago" if beat else "never"
+        age = f"{(now - beat.replace(tzinfo=beat.tzinfo or dt.UTC)).total_seconds():.0f} s ago" if beat else "never"
         fail(
             f"A trainer worker is already running for experiment {name!r}: {lease['worker_id']} "
             f"(heartbeat {age}; its lease runs {(until - now).total_seconds():.0f} s more). Stop it first, "
@@ -407,7 +436,9 @@ def _wait_server(base: str, proc: subprocess.Popen, port: int, timeout: float = 
     while time.monotonic() < deadline:
         code = proc.poll()
         if code is not None:
-            raise _PartFailed(f"The server exited with code {code} before answering on {base} (its messages are above); is port {port} taken? Try --port.")
+            raise _PartFailed(
+                f"The server exited with code {code} before answering on {base} (its messages are above); is port {port} taken? Try --port."
+            )
         try:
             if httpx.get(base + "/healthz", timeout=1).status_code == 200:
                 return
@@ -433,7 +464,9 @@ def _wait_worker(proc: subprocess.Popen, exp_id: int, stop: dict[str, bool], tim
             if code == 0:
                 return False
             if code is not None:
-                raise _PartFailed(f"The trainer worker exited with code {code} while starting (its messages are above).")
+                raise _PartFailed(
+                    f"The trainer worker exited with code {code} while starting (its messages are above)."
+                )
             with db.read_session() as s:
                 holder = s.scalar(select(WorkerState.worker_id).where(WorkerState.experiment_id == exp_id))
             if holder and holder.rsplit(":", 2)[-2:-1] == [str(proc.pid)]:
@@ -469,7 +502,9 @@ def _supervise(procs: dict[str, subprocess.Popen], stop: dict[str, bool]) -> str
             if name in ("teacher", "worker") and code == 0:
                 procs.pop(name)
                 if name == "worker":
-                    typer.echo("Training finished (preflab status says which policy it ships); the server keeps running.")
+                    typer.echo(
+                        "Training finished (preflab status says which policy it ships); the server keeps running."
+                    )
                 continue
             part = {"worker": "trainer worker"}.get(name, name)
             return f"The {part} exited with code {code}; stopped the others."

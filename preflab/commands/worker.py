@@ -97,9 +97,7 @@ def _supervise_all(max_seconds: float | None) -> None:
                         if child.returncode == 0:
                             continue
                         typer.echo(f"worker for {name!r} exited with {child.returncode}; restarting", err=True)
-                    children[name] = subprocess.Popen(
-                        [sys.executable, "-m", "preflab", "worker", "--experiment", name]
-                    )
+                    children[name] = subprocess.Popen([sys.executable, "-m", "preflab", "worker", "--experiment", name])
             stop.wait(10)
     except KeyboardInterrupt:
         pass
@@ -114,7 +112,9 @@ def _supervise_all(max_seconds: float | None) -> None:
                 child.kill()
 
 
-def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Experiment name or id (default: all).")) -> None:
+def status(
+    experiment: str = typer.Option(None, "--experiment", "-e", help="Experiment name or id (default: all)."),
+) -> None:
     """Show each experiment's worker phase, heartbeat, round, queue and latest metrics."""
     from sqlalchemy import select
 
@@ -122,7 +122,11 @@ def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Expe
     from app.stats import counts, current_round, worker_status
 
     with database() as db, db.read_session() as s:
-        exps = [find_experiment(s, experiment)] if experiment else s.scalars(select(Experiment).order_by(Experiment.id)).all()
+        exps = (
+            [find_experiment(s, experiment)]
+            if experiment
+            else s.scalars(select(Experiment).order_by(Experiment.id)).all()
+        )
         if not exps:
             typer.echo("No experiments yet: `preflab experiment create --name ... --env Hopper-v5`.")
         for e in exps:
@@ -131,7 +135,11 @@ def status(experiment: str = typer.Option(None, "--experiment", "-e", help="Expe
                 worker_line = f"no worker has run yet (start one: preflab worker --experiment {e.name})"
             else:
                 prog = f" {ws.progress:.0%}" if ws.progress is not None else ""
-                hint = "  (no heartbeat for over a minute: the worker died or hangs; restart it)" if ws.state == "stale" else ""
+                hint = (
+                    "  (no heartbeat for over a minute: the worker died or hangs; restart it)"
+                    if ws.state == "stale"
+                    else ""
+                )
                 worker_line = f"{ws.state}: {ws.phase}{prog} (heartbeat {ws.heartbeat_age_s:.0f} s ago){hint}"
             latest_round = current_round(s, e.id)
             rounds = latest_round.index if latest_round is not None else None
@@ -167,7 +175,9 @@ def teach(
     max_labels: int = typer.Option(None, help="Stop after this many labels."),
     seed: int = typer.Option(0),
     think_seconds: float = typer.Option(0.0, help="Pause before each answer (to watch it at a human pace)."),
-    ready_file: Path = typer.Option(None, hidden=True, help="Created once both tokens signed in (`preflab up` waits for it)."),
+    ready_file: Path = typer.Option(
+        None, hidden=True, help="Created once both tokens signed in (`preflab up` waits for it)."
+    ),
 ) -> None:
     """Label through the REST API with a synthetic B-Pref teacher (no person needed).
 
@@ -220,6 +230,8 @@ def _sign_in(base: str, experiment_id: int, token: str, admin_token: str) -> Non
         except httpx.HTTPError as exc:
             fail(f"The server at {base} does not answer ({exc}); start it (`preflab serve`) or pass --url.")
         if resp.status_code in (401, 403):
-            fail(f"The server at {base} refuses {what} ({resp.status_code}); issue one with `preflab labeller add` or `rotate`.")
+            fail(
+                f"The server at {base} refuses {what} ({resp.status_code}); issue one with `preflab labeller add` or `rotate`."
+            )
         if resp.status_code != 200:
             fail(f"GET {base}{path} with {what} answered {resp.status_code}: {resp.text[:200]}")

@@ -26,7 +26,9 @@ def round_ids(session: Session, experiment_id: int, indexes: Iterable[int | None
         return {}
     found = {
         r.index: r.id
-        for r in session.execute(select(Round.index, Round.id).where(Round.experiment_id == experiment_id, Round.index.in_(wanted)))
+        for r in session.execute(
+            select(Round.index, Round.id).where(Round.experiment_id == experiment_id, Round.index.in_(wanted))
+        )
     }
     for index in sorted(wanted - found.keys()):
         new = Round(experiment_id=experiment_id, index=index)
@@ -59,7 +61,8 @@ def insert_clips(experiment_id: int, body: ClipsCreate, _admin: AdminUser, sessi
     for start in range(0, len(keys), 1000):
         chunk = keys[start : start + 1000]
         existing.update(
-            (c.key, c) for c in session.scalars(select(Clip).where(Clip.experiment_id == experiment_id, Clip.key.in_(chunk)))
+            (c.key, c)
+            for c in session.scalars(select(Clip).where(Clip.experiment_id == experiment_id, Clip.key.in_(chunk)))
         )
     rounds = round_ids(session, experiment_id, (c.round_index for c in body.clips if c.key not in existing))
     created = 0

@@ -23,14 +23,20 @@ def _out(c: Comparison, indexes: dict[int, int]) -> ComparisonPublic:
 
 
 @router.post("/{experiment_id}/comparisons", status_code=status.HTTP_201_CREATED)
-def insert_comparisons(experiment_id: int, body: ComparisonsCreate, _admin: AdminUser, session: SessionDep) -> ComparisonsInserted:
+def insert_comparisons(
+    experiment_id: int, body: ComparisonsCreate, _admin: AdminUser, session: SessionDep
+) -> ComparisonsInserted:
     """Insert pairs in bulk; a pair that exists (either order) returns the stored one unchanged."""
     get_experiment(session, experiment_id)
     clip_ids = {c.clip_a_id for c in body.comparisons} | {c.clip_b_id for c in body.comparisons}
     known: set[int] = set()
     ids = sorted(clip_ids)
     for start in range(0, len(ids), 1000):
-        known.update(session.scalars(select(Clip.id).where(Clip.experiment_id == experiment_id, Clip.id.in_(ids[start : start + 1000]))))
+        known.update(
+            session.scalars(
+                select(Clip.id).where(Clip.experiment_id == experiment_id, Clip.id.in_(ids[start : start + 1000]))
+            )
+        )
     missing = sorted(clip_ids - known)
     if missing:
         shown = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
@@ -38,6 +44,7 @@ def insert_comparisons(experiment_id: int, body: ComparisonsCreate, _admin: Admi
             ("body", "comparisons"),
             f"clip ids not in experiment {experiment_id}: {shown}; insert the clips first (POST .../clips)",
         )
+
     # A pair is unordered: (a, b) and (b, a) are the same comparison.
     def key(a: int, b: int) -> tuple[int, int]:
         return (a, b) if a < b else (b, a)
@@ -100,5 +107,3 @@ def list_comparisons(
     rows = session.scalars(select(Comparison).where(*where).order_by(Comparison.id).offset(offset).limit(limit)).all()
     indexes = round_indexes(session, (c.round_id for c in rows))
     return ComparisonsPublic(data=[_out(c, indexes) for c in rows], count=total)
-
-

@@ -7,7 +7,14 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.api.deps import AdminUser, Caller, CurrentLabeller, ReadSessionDep, SessionDep
-from app.api.schemas import ADMIN_ONLY, ExperimentCreate, ExperimentDetail, ExperimentPublic, ExperimentsPublic, ExperimentUpdate
+from app.api.schemas import (
+    ADMIN_ONLY,
+    ExperimentCreate,
+    ExperimentDetail,
+    ExperimentPublic,
+    ExperimentsPublic,
+    ExperimentUpdate,
+)
 from app.contract.settings import experiment_problem
 from app.errors import unprocessable
 from app.models import Experiment
@@ -18,9 +25,13 @@ router = APIRouter(prefix="/experiments", tags=["experiments"])
 def get_experiment(session: Session, experiment_id: int, labeller: Caller | None = None) -> Experiment:
     """The experiment, or 404; labellers (not admins) only see active ones."""
     experiment = session.get(Experiment, experiment_id)
-    hidden = labeller is not None and labeller.role != "admin" and experiment is not None and experiment.status != "active"
+    hidden = (
+        labeller is not None and labeller.role != "admin" and experiment is not None and experiment.status != "active"
+    )
     if experiment is None or hidden:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"No experiment {experiment_id}; list them with GET /api/v1/experiments.")
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"No experiment {experiment_id}; list them with GET /api/v1/experiments."
+        )
     return experiment
 
 
@@ -42,7 +53,9 @@ def list_experiments(labeller: CurrentLabeller, session: ReadSessionDep) -> Expe
     return ExperimentsPublic(data=[ExperimentPublic.model_validate(e) for e in rows], count=len(rows))
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, responses={**ADMIN_ONLY, 409: {"description": "The name is taken."}})
+@router.post(
+    "", status_code=status.HTTP_201_CREATED, responses={**ADMIN_ONLY, 409: {"description": "The name is taken."}}
+)
 def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: SessionDep) -> ExperimentDetail:
     """Create an experiment (name must be new)."""
     if session.scalar(select(func.count()).where(Experiment.name == body.name)):
@@ -54,8 +67,13 @@ def create_experiment(body: ExperimentCreate, _admin: AdminUser, session: Sessio
     return ExperimentDetail.model_validate(experiment)
 
 
-@router.get("/{experiment_id}", responses={404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}})
-def read_experiment(experiment_id: int, labeller: CurrentLabeller, session: ReadSessionDep) -> ExperimentDetail | ExperimentPublic:
+@router.get(
+    "/{experiment_id}",
+    responses={404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}},
+)
+def read_experiment(
+    experiment_id: int, labeller: CurrentLabeller, session: ReadSessionDep
+) -> ExperimentDetail | ExperimentPublic:
     """One experiment (admins also see its config)."""
     experiment = get_experiment(session, experiment_id, labeller)
     if labeller.role == "admin":
@@ -64,7 +82,9 @@ def read_experiment(experiment_id: int, labeller: CurrentLabeller, session: Read
 
 
 @router.patch("/{experiment_id}", responses={**ADMIN_ONLY, 404: {"description": "No such experiment."}})
-def update_experiment(experiment_id: int, body: ExperimentUpdate, _admin: AdminUser, session: SessionDep) -> ExperimentDetail:
+def update_experiment(
+    experiment_id: int, body: ExperimentUpdate, _admin: AdminUser, session: SessionDep
+) -> ExperimentDetail:
     """Change description, status (active/paused/done) or config (replaced whole)."""
     experiment = get_experiment(session, experiment_id)
     if body.config is not None:

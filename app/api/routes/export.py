@@ -41,14 +41,18 @@ def export_labels(
     experiment_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID),
     labeller_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID),
     since_id: int | None = Query(None, ge=-MAX_ID, le=MAX_ID, description="Only labels with id > since_id."),
-    since: dt.datetime | None = Query(None, description="Only labels created or changed at/after this time (ISO 8601)."),
+    since: dt.datetime | None = Query(
+        None, description="Only labels created or changed at/after this time (ISO 8601)."
+    ),
     offset: int = Query(0, ge=0, le=MAX_INT64),
     limit: int | None = Query(None, ge=1, le=MAX_INT64),
 ) -> StreamingResponse:
     """Export labels, oldest first, as a stream (rows carry schema_version)."""
     if since is not None and since.tzinfo is None:
         raise unprocessable(("query", "since"), "since needs a timezone, e.g. 2026-12-13T10:00:00Z")
-    filt = ExportFilter(experiment_id=experiment_id, labeller_id=labeller_id, since_id=since_id, since=since, offset=offset, limit=limit)
+    filt = ExportFilter(
+        experiment_id=experiment_id, labeller_id=labeller_id, since_id=since_id, since=since, offset=offset, limit=limit
+    )
     name = f"labels{'-e' + str(experiment_id) if experiment_id is not None else ''}.{format}"
     return StreamingResponse(
         _stream(db, format, filt),

@@ -17,7 +17,9 @@ router = APIRouter(prefix="/labellers", tags=["labellers"])
 def _get(session: Session, labeller_id: int) -> Labeller:
     labeller = session.get(Labeller, labeller_id)
     if labeller is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"No labeller {labeller_id}; list them with GET /api/v1/labellers.")
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"No labeller {labeller_id}; list them with GET /api/v1/labellers."
+        )
     return labeller
 
 

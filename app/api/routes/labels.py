@@ -7,8 +7,8 @@ The rules live in app/labelling.py; this module maps them to HTTP. A refused ope
 from __future__ import annotations
 
 from fastapi import APIRouter, Query, Response, status
-from starlette.concurrency import run_in_threadpool
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import CurrentLabeller, DatabaseDep, ReadSessionDep, SettingsDep
 from app.api.routes.queue import assignment_views
@@ -18,7 +18,9 @@ from app.models import Label
 
 router = APIRouter(prefix="/labels", tags=["labels"])
 
-_CLOSED = "The experiment is paused (code `experiment_paused`) or finished (`experiment_done`): nothing stored or changed."
+_CLOSED = (
+    "The experiment is paused (code `experiment_paused`) or finished (`experiment_done`): nothing stored or changed."
+)
 _YOURS = {"model": LabelRefused, "description": "You have no such label."}
 
 
@@ -30,7 +32,9 @@ _YOURS = {"model": LabelRefused, "description": "You have no such label."}
                409: {"model": LabelRefused, "description": "You answered this pair differently (use PUT); or " + _CLOSED},
                410: {"model": LabelRefused, "description": "The lease expired and the pair went to others."}},
 )  # fmt: skip
-async def create_label(body: LabelCreate, labeller: CurrentLabeller, db: DatabaseDep, response: Response) -> LabelPublic:
+async def create_label(
+    body: LabelCreate, labeller: CurrentLabeller, db: DatabaseDep, response: Response
+) -> LabelPublic:
     """Answer an assignment; repeating the same answer is a no-op (200)."""
 
     def work() -> tuple[LabelPublic, bool]:
@@ -55,7 +59,12 @@ def my_labels(
     limit: int = Query(50, ge=1, le=1000),
 ) -> LabelsPublic:
     """Your most recent labels, newest first."""
-    stmt = select(Label).where(Label.labeller_id == labeller.id).order_by(Label.created_at.desc(), Label.id.desc()).limit(limit)
+    stmt = (
+        select(Label)
+        .where(Label.labeller_id == labeller.id)
+        .order_by(Label.created_at.desc(), Label.id.desc())
+        .limit(limit)
+    )
     if experiment_id is not None:
         stmt = stmt.where(Label.experiment_id == experiment_id)
     rows = session.scalars(stmt).all()
@@ -64,7 +73,10 @@ def my_labels(
 
 @router.put(
     "/{label_id}",
-    responses={404: _YOURS, 409: {"model": LabelRefused, "description": "A skip whose pair is full since; or " + _CLOSED}},
+    responses={
+        404: _YOURS,
+        409: {"model": LabelRefused, "description": "A skip whose pair is full since; or " + _CLOSED},
+    },
 )
 def update_label(label_id: int, body: LabelUpdate, labeller: CurrentLabeller, db: DatabaseDep) -> LabelPublic:
     """Change your answer to a pair (same label id and sides)."""
@@ -75,7 +87,10 @@ def update_label(label_id: int, body: LabelUpdate, labeller: CurrentLabeller, db
 
 @router.delete(
     "/{label_id}",
-    responses={404: _YOURS, 409: {"model": LabelRefused, "description": "A skip whose pair is full since; or " + _CLOSED}},
+    responses={
+        404: _YOURS,
+        409: {"model": LabelRefused, "description": "A skip whose pair is full since; or " + _CLOSED},
+    },
 )
 def delete_label(label_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> UndoPublic:
     """Undo your answer: the pair comes back to you first, same sides."""

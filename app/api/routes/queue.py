@@ -37,7 +37,13 @@ def assignment_views(session: Session, assignments: Sequence[Lease | Assignment]
 
     def view(clip_id: int) -> ClipView:
         c = clips[clip_id]
-        return ClipView(clip_id=c.id, url=media_url(c.video_path), n_steps=c.n_steps, fps=c.fps, duration_s=round(c.n_steps / c.fps, 3))
+        return ClipView(
+            clip_id=c.id,
+            url=media_url(c.video_path),
+            n_steps=c.n_steps,
+            fps=c.fps,
+            duration_s=round(c.n_steps / c.fps, 3),
+        )
 
     return [
         AssignmentPublic(
@@ -57,13 +63,17 @@ def _progress_stmt():  # type: ignore[no-untyped-def]
     mine = (
         select(func.count())
         .select_from(Label)
-        .where(Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, Label.choice.in_(sorted(COUNTED_CHOICES)))
+        .where(
+            Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, Label.choice.in_(sorted(COUNTED_CHOICES))
+        )
     )
     today = mine.where(Label.created_at >= bindparam("midnight", type_=UTCDateTime()))
     return select(today.scalar_subquery(), mine.scalar_subquery(), queue_remaining())
 
 
-def progress_of(session: Session | Connection, labeller_id: int, experiment_id: int, *, active: bool = True) -> Progress:
+def progress_of(
+    session: Session | Connection, labeller_id: int, experiment_id: int, *, active: bool = True
+) -> Progress:
     """Today's and all-time answers (skips not counted) and what is left, in one query."""
     now = utcnow()
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
@@ -72,7 +82,9 @@ def progress_of(session: Session | Connection, labeller_id: int, experiment_id: 
     return Progress(labelled_today=today, labelled_total=total, queue_remaining=max(0, remaining) if active else 0)
 
 
-def _queue(db: DatabaseDep, labeller: Caller, experiment_id: int, n: int, lease_seconds: int) -> tuple[list[AssignmentPublic], Progress]:
+def _queue(
+    db: DatabaseDep, labeller: Caller, experiment_id: int, n: int, lease_seconds: int
+) -> tuple[list[AssignmentPublic], Progress]:
     # The claim runs in a short write transaction; progress is read afterwards without
     # the write lock, so on SQLite other labellers wait only for the claim itself.
     # A paused or finished experiment is a 404 to labellers (as on every route; the page
@@ -108,7 +120,9 @@ async def read_queue(
 
 
 @router.get("/{experiment_id}/next", responses=_HIDDEN)
-async def read_next(experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep) -> NextPublic:
+async def read_next(
+    experiment_id: int, labeller: CurrentLabeller, db: DatabaseDep, settings: SettingsDep
+) -> NextPublic:
     """The pair to label now (null when nothing is left), with your progress."""
     views, progress = await run_in_threadpool(_queue, db, labeller, experiment_id, 1, settings.lease_seconds)
     return NextPublic(assignment=views[0] if views else None, progress=progress)
