@@ -18,11 +18,13 @@ import jinja2
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from markupsafe import Markup, escape
 from sqlalchemy import select
 
 from app import websession
 from app.api.deps import DatabaseDep
 from app.auth import TokenCheck, check_token
+from app.contract import keys
 from app.db import Database
 from app.models import Experiment, Labeller
 
@@ -66,6 +68,35 @@ def _environment() -> jinja2.Environment:
 
 
 templates = Jinja2Templates(env=_environment())
+
+
+def _text(s: str) -> Markup:
+    """The key map's text for element content: ``<`` and ``&`` escaped, quotes kept as
+    written (as they were when this text stood in the template)."""
+    return Markup(str(escape(s)).replace("&#39;", "'").replace("&#34;", '"'))
+
+
+def _key_view(s: keys.Shortcut) -> dict[str, Any]:
+    return {
+        "action": s.action,
+        "aria": s.aria,
+        "hint": s.hint,
+        "label": _text(s.label),
+        "help": _text(s.help),
+        "key_list": Markup(s.key_list(lambda part: f"<kbd>{escape(part)}</kbd>")),
+    }
+
+
+def label_page_keys() -> dict[str, Any]:
+    """``keys`` for ``label.html``, all from ``app.contract.keys.KEY_MAP``: ``help`` (the
+    help table, in map order), ``answers`` (the answer buttons, left to right), ``by``
+    (an action's entry, for the playback buttons) and ``script`` (label.js's JSON)."""
+    return {
+        "help": [_key_view(s) for s in keys.KEY_MAP],
+        "answers": [_key_view(s) for s in keys.answer_row()],
+        "by": {s.action: _key_view(s) for s in keys.KEY_MAP},
+        "script": keys.for_script(),
+    }
 
 
 def ensure_csrf(request: Request) -> str:
@@ -226,4 +257,4 @@ def label_page(request: Request, experiment_id: int, database: DatabaseDep) -> R
             },
             status_code=404,
         )
-    return render(request, "label.html", {"labeller": labeller, "experiment": experiment})
+    return render(request, "label.html", {"labeller": labeller, "experiment": experiment, "keys": label_page_keys()})

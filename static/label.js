@@ -15,18 +15,15 @@ const EMPTY_POLL_MS = 4000; // how often an empty queue asks again
 const CLOSED_POLL_MS = 15000; // how often a paused (or unknown) experiment asks again
 const KEEP_HISTORY = 20;    // answers that can be undone, newest last
 
-const CHOICE_KEYS = {
-  ArrowLeft: "left",
-  ArrowRight: "right",
-  ArrowUp: "equal",
-  e: "equal",
-  ArrowDown: "cant_tell",
-  c: "cant_tell",
-  s: "skip",
-};
 const CHOICE_TEXT = { left: "Left is better", right: "Right is better", equal: "Equal", cant_tell: "Can't tell", skip: "Skipped" };
 
 const root = document.getElementById("label-app");
+// The key map (app/contract/keys.py), rendered into the page by label.html: per action
+// (a choice, or a PAGE_ACTIONS name) its keys as aria-keyshortcuts writes them
+// ("ArrowUp", "E", "Space", "Control+Z"), the key shown on its button and its label.
+const KEY_MAP = JSON.parse(root.dataset.keys);
+const KEY_ACTIONS = keyLookup(KEY_MAP);
+const SKIP = KEY_MAP.find((k) => k.action === "skip");
 const experimentId = Number(root.dataset.experimentId);
 const labellerId = Number(root.dataset.labellerId);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
@@ -254,13 +251,13 @@ function onClipError(player) {
     stats.errors.push({ assignmentId: player.assignment.assignment_id, errors: { ...player.errors } });
   }
   const sides = Object.keys(player.errors).map((side) => `the ${side} clip`);
-  showStageMessage(`Could not load ${sides.join(" and ")}. Press S or “Skip” to move on (skips are kept and the operator sees them).`, null, true);
+  showStageMessage(`Could not load ${sides.join(" and ")}. Press ${SKIP.hint} or “${SKIP.label}” to move on (skips are kept and the operator sees them).`, null, true);
   stats.state = "clip-error";
 }
 
 function onClipSlow(player) {
   if (player !== current) return;
-  showStageMessage("The clips are slow to load… You can wait, or press S to skip this pair.", null, true);
+  showStageMessage(`The clips are slow to load… You can wait, or press ${SKIP.hint} to skip this pair.`, null, true);
 }
 
 // ---------------------------------------------------------------- answers
@@ -422,50 +419,57 @@ function toggleHelp() {
 
 // ---------------------------------------------------------------- input
 
+// What the page actions of the key map do; repeat: whether a held key does it again.
+// Every other action in the map is an answer with that choice (never repeated: a held
+// key must not answer several pairs).
+const PAGE_ACTIONS = {
+  toggle: { run: togglePlay, repeat: false },
+  replay: { run: replay, repeat: true },
+  undo: { run: undo, repeat: false },
+  help: { run: toggleHelp, repeat: true },
+};
+
+/** The name a keydown is looked up by: "E" -> "e", "Space" -> " ", "Control+Z" -> "Control+z". */
+function keyName(key, control) {
+  const k = key === "Space" ? " " : key.length === 1 ? key.toLowerCase() : key;
+  return control ? `Control+${k}` : k;
+}
+
+/** Key name -> action, from the key map. */
+function keyLookup(map) {
+  const lookup = new Map();
+  for (const { action, keys } of map) {
+    for (const key of keys) {
+      const [, control, name] = /^(Control\+)?(.+)$/.exec(key);
+      lookup.set(keyName(name, Boolean(control)), action);
+    }
+  }
+  return lookup;
+}
+
 function onKeyDown(e) {
   if (e.defaultPrevented || e.isComposing) return;
   const t = e.target;
   if (t && (t.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(t.tagName))) return;
+  const plain = KEY_ACTIONS.get(keyName(e.key, false));
   if (el.help.open) {
-    if (e.key === "?") {
+    if (plain === "help") {
       e.preventDefault();
       el.help.close();
     }
     return; // Esc and Tab belong to the dialog
   }
-  const key = e.key.length === 1 ? e.key.toLowerCase() : e.key;
   const t0 = e.timeStamp > 0 ? e.timeStamp : performance.now();
-  if ((e.ctrlKey || e.metaKey) && key === "z") {
-    e.preventDefault();
-    if (!e.repeat) undo();
-    return;
-  }
-  if (e.ctrlKey || e.metaKey || e.altKey) return; // leave browser shortcuts alone
-  if (key === "?") {
-    e.preventDefault();
-    toggleHelp();
-    return;
-  }
-  if (key === " ") {
-    e.preventDefault(); // no page scroll, and no "click" of a focused button
-    if (!e.repeat) togglePlay();
-    return;
-  }
-  if (key === "r") {
-    e.preventDefault();
-    replay();
-    return;
-  }
-  if (key === "u" || key === "Backspace") {
-    e.preventDefault();
-    if (!e.repeat) undo();
-    return;
-  }
-  const choice = CHOICE_KEYS[key];
-  if (choice) {
-    e.preventDefault();
-    if (!e.repeat) answer(choice, t0); // a held key must not answer several pairs
-  }
+  let action;
+  if (e.ctrlKey || e.metaKey) action = KEY_ACTIONS.get(keyName(e.key, true)); // Cmd counts as Ctrl
+  else if (!e.altKey) action = plain;
+  if (!action) return; // not ours: browser shortcuts (Ctrl, Cmd or Alt with other keys) stay the browser's
+  // No page scroll (arrows, Space), and no "click" of a focused button (Space).
+  e.preventDefault();
+  const page = PAGE_ACTIONS[action];
+  if (e.repeat && !(page && page.repeat)) return;
+  if (page) page.run();
+  else answer(action, t0);
 }
 
 // Space on a focused button would click it on keyup; Space means pause/play here.
