@@ -36,9 +36,6 @@ from trainer.experts import (  # noqa: F401
     ExpertResult,
     IdentityObsNormalizer,
     Log,
-    _asset_name,
-    _bundled_envs,
-    _run_episodes,
     bundled_expert_dir,
     check_algo,
     check_settings,
@@ -53,6 +50,7 @@ from trainer.experts import (  # noqa: F401
     train_expert,
     uses_vecnormalize,
 )
+from trainer.experts.loading import _asset_name, _bundled_envs, _run_episodes
 from trainer.types import DemoFormatError, Demos, check_env_dims, check_npz_size
 
 # --------------------------------------------------------------------------- bundled files

@@ -99,7 +99,7 @@ def train(
     SIGTERM or Ctrl-C writes a checkpoint and exits (code 130); continue with --resume.
     """
     _check_env_id(env)
-    from trainer.experts import ALGOS, check_algo, latest_checkpoint, train_expert
+    from trainer.experts import ALGOS, ExpertConfig, ExpertSettingsError, check_algo, latest_checkpoint, train_expert
 
     if algo is not None:
         try:
@@ -110,7 +110,7 @@ def train(
             ) from None
     if final_model is not None and final_model not in ("best", "last"):
         raise typer.BadParameter(f"{final_model!r}: use best or last", param_hint="--final-model")
-    hyperparams = parse_key_values(param, "--param", example="learning_starts=1000")  # unknown keys: check_settings
+    hyperparams = parse_key_values(param, "--param", example="learning_starts=1000")  # checked by ExpertConfig
     ckpt_dir = checkpoints if checkpoints is not None else out / "checkpoints"
     latest = latest_checkpoint(ckpt_dir)
     if resume and latest is None:
@@ -137,26 +137,28 @@ def train(
                 param_hint="--param",
             )
     try:
-        train_expert(
-            env,
-            out,
-            steps,
-            seed,
-            algo,
+        config = ExpertConfig(
+            env_id=env,
+            out_dir=out,
+            total_timesteps=steps,
+            seed=seed,
+            algo=algo,
             checkpoint_dir=ckpt_dir,
             checkpoint_every=checkpoint_every,
             resume=resume,
             n_envs=n_envs,
-            hyperparams=hyperparams or None,
+            hyperparams=hyperparams,
             eval_episodes=eval_episodes,
             eval_every=eval_every,
             eval_every_episodes=eval_every_episodes,
             final_model=final_model,
             replay_buffer_checkpoints=replay_buffer_checkpoint,
             log_every=log_every,
-            log=lambda s: typer.echo(s),
-            command=shlex.join(["preflab", *sys.argv[1:]]),
         )
+    except ExpertSettingsError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--param" if hyperparams else None) from None
+    try:
+        train_expert(config, log=lambda s: typer.echo(s), command=shlex.join(["preflab", *sys.argv[1:]]))
     except KeyboardInterrupt:
         raise typer.Exit(130) from None
     except ValueError as exc:

@@ -242,12 +242,12 @@ def test_the_cli_refuses_the_names_and_settings_the_api_refuses(cli_env, tmp_pat
 
 
 def test_unknown_env_ids_are_refused_up_front_with_the_nearest_known_one(cli_env):
+    """(`preflab expert train`: tests/trainer/experts/test_hyperparameters.py.)"""
     for command in (
         ["experiment", "create", "--name", "hop", "--env", "Hoper-v5"],
         ["config", "show", "--env", "Hoper-v5"],
         ["run", "--env", "Hoper-v5", "--out", "never-written"],
         ["demos", "import", "--format", "imitation", "missing.npz", "--out", "o.npz", "--env", "Hoper-v5"],
-        ["expert", "train", "--env", "Hoper-v5", "--out", "never-written"],
     ):
         r = preflab(*command)
         assert r.exit_code == 2, (command, r.output)

@@ -223,22 +223,24 @@ def test_a_full_disk_while_checkpointing_an_expert_keeps_the_previous_checkpoint
     (space back) continues from it to the total."""
     from stable_baselines3 import PPO
 
-    from trainer.experts import latest_checkpoint, train_expert
+    from trainer.experts import ExpertConfig, latest_checkpoint, train_expert
 
     tiny = {"n_steps": 256, "batch_size": 128, "n_epochs": 1, "policy_kwargs": {"net_arch": [16, 16]}}
     ckpt = tmp_path / "ckpt"
     disk = FullDisk(tmp_path, monkeypatch)
     disk.fill_when(lambda p: "expert_512_steps" in p.name and p.suffix == ".zip", room=3000)
     with pytest.raises(OSError) as caught:
-        train_expert("Hopper-v5", tmp_path / "a", 768, seed=1, algo="ppo", checkpoint_dir=ckpt, checkpoint_every=256,
-                     hyperparams=tiny, eval_episodes=1, log=lambda s: None)  # fmt: skip
+        train_expert(ExpertConfig(env_id="Hopper-v5", out_dir=tmp_path / "a", total_timesteps=768, seed=1, algo="ppo",
+                                  checkpoint_dir=ckpt, checkpoint_every=256, hyperparams=tiny, eval_episodes=1),
+                     log=lambda s: None)  # fmt: skip
     assert caught.value.errno == errno.ENOSPC, repr(caught.value)
     latest = latest_checkpoint(ckpt)
     assert latest is not None and latest.timesteps == 256, latest
     PPO.load(latest.model, device="cpu")  # whole and loadable
     disk.free()
-    result = train_expert("Hopper-v5", tmp_path / "b", 768, seed=1, algo="ppo", checkpoint_dir=ckpt,
-                          checkpoint_every=256, resume=True, eval_episodes=1, log=lambda s: None)  # fmt: skip
+    result = train_expert(ExpertConfig(env_id="Hopper-v5", out_dir=tmp_path / "b", total_timesteps=768, seed=1, algo="ppo",
+                                       checkpoint_dir=ckpt, checkpoint_every=256, resume=True, eval_episodes=1),
+                          log=lambda s: None)  # fmt: skip
     assert result.timesteps == 768
     assert latest_checkpoint(ckpt).timesteps == 768
     assert _no_temporaries(ckpt) == [] and not list(ckpt.glob("tmp_*"))

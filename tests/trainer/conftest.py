@@ -1,5 +1,5 @@
-"""Shared fixtures for the trainer tests: tiny demos from a known scripted policy, and
-synthetic segments whose true reward is a known function."""
+"""Shared fixtures for the trainer tests: tiny demos from a known scripted policy,
+synthetic segments whose true reward is a known function, and a tiny trained expert."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.trainer.experts.support import TINY_PPO, train
 from trainer.envs import training_env
 from trainer.types import Demos, Segment
 
@@ -106,3 +107,15 @@ def make_segments() -> Callable[..., list[Segment]]:
 def make_demos() -> Callable[..., Demos]:
     """``make_demos(policy, episodes=3, horizon=200)``: record demos of a policy on Hopper."""
     return record_demos
+
+
+@pytest.fixture(scope="module")
+def tiny_expert(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 512-step PPO expert on Hopper (its checkpoints beside it, in ``../ckpt``)."""
+    root = tmp_path_factory.mktemp("expert")
+    out = root / "out"
+    train(
+        "Hopper-v5", out, 512, seed=3, checkpoint_dir=root / "ckpt", checkpoint_every=256,
+        hyperparams=TINY_PPO, eval_episodes=2, log=lambda s: None, command="test",
+    )  # fmt: skip
+    return out

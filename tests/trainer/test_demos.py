@@ -1,13 +1,10 @@
-"""Demonstrations: expert training/resume, demo collection, Minari/imitation import, slicing, CLI."""
+"""Demonstrations: demo collection, Minari/imitation import, slicing, CLI. (The experts they
+come from: tests/trainer/experts/.)"""
 
 from __future__ import annotations
 
 import json
 import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -19,7 +16,6 @@ from typer.testing import CliRunner
 
 from preflab.cli import app
 from trainer.demos import bundled_demos_path, collect_demos, import_imitation, import_minari, slice_demos
-from trainer.experts import bundled_expert_dir, evaluate_expert, latest_checkpoint, load_expert, train_expert
 from trainer.types import DemoFormatError, Demos
 
 torch.set_num_threads(1)
@@ -29,19 +25,6 @@ runner = CliRunner()
 def flat(output: str) -> str:
     """CLI output without rich's box drawing and line wrapping, for substring checks."""
     return re.sub(r"[\s│╭╮╰╯─]+", " ", output)
-
-# Small enough to train in a few seconds; big enough to exercise rollouts, updates, checkpoints.
-TINY_PPO = {"n_steps": 256, "batch_size": 128, "n_epochs": 1, "policy_kwargs": {"net_arch": [16, 16]}}
-
-
-@pytest.fixture(scope="module")
-def tiny_expert(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("expert")
-    train_expert(
-        "Hopper-v5", out, 512, seed=3, checkpoint_dir=out.parent / "ckpt", checkpoint_every=256,
-        hyperparams=TINY_PPO, eval_episodes=2, log=lambda s: None, command="test",
-    )  # fmt: skip
-    return out
 
 
 def random_episodes(env_id: str, n: int, max_steps: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -67,70 +50,6 @@ def random_episodes(env_id: str, n: int, max_steps: int, seed: int = 0) -> list[
     return eps
 
 
-# ----------------------------------------------------------------------------- expert
-
-
-def test_train_expert_writes_a_loadable_expert_with_provenance(tiny_expert: Path) -> None:
-    assert {p.name for p in tiny_expert.iterdir()} >= {"model.zip", "vecnormalize.pkl", "expert.json"}
-    meta = json.loads((tiny_expert / "expert.json").read_text())
-    assert meta["env_id"] == "Hopper-v5" and meta["seed"] == 3 and meta["timesteps"] == 512
-    assert meta["eval"]["episodes"] == 2 and np.isfinite(meta["eval"]["mean_return"])
-    assert meta["wall_time_s"] > 0 and meta["command"] == "test"
-    model, vecnorm = load_expert(tiny_expert)
-    assert model.observation_space.shape == (11,)
-    assert vecnorm.training is False and vecnorm.norm_reward is False
-    # The saved statistics are the trained ones, not a fresh normaliser.
-    assert not np.allclose(vecnorm.obs_rms.mean, 0.0)
-
-
-def test_training_resumes_from_the_latest_checkpoint(tmp_path: Path) -> None:
-    ckpt = tmp_path / "ckpt"
-    train_expert("Hopper-v5", tmp_path / "a", 512, seed=1, checkpoint_dir=ckpt, checkpoint_every=256,
-                 hyperparams=TINY_PPO, eval_episodes=1, log=lambda s: None)  # fmt: skip
-    assert latest_checkpoint(ckpt)[2] == 512
-    state = json.loads((ckpt / "train_state.json").read_text())
-    assert state["hyperparams"]["n_steps"] == 256 and state["wall_time_s"] > 0
-
-    logs: list[str] = []
-    result = train_expert("Hopper-v5", tmp_path / "b", 1024, seed=99, checkpoint_dir=ckpt, checkpoint_every=256,
-                          resume=True, eval_episodes=1, log=logs.append)  # fmt: skip
-    assert result.timesteps == 1024  # continued to the total, did not start again from 0
-    assert any("resuming Hopper-v5 from expert_512_steps.zip" in line for line in logs)
-    meta = json.loads((tmp_path / "b" / "expert.json").read_text())
-    assert meta["seed"] == 1 and meta["hyperparams"]["n_steps"] == 256  # the run's own settings
-    assert meta["wall_time_s"] >= state["wall_time_s"]
-    # Old checkpoints are pruned to the newest few.
-    assert len(list(ckpt.glob("expert_*_steps.zip"))) == 3
-
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        train_expert("Hopper-v5", tmp_path / "c", 512, checkpoint_dir=tmp_path / "empty", resume=True, log=lambda s: None)
-    with pytest.raises(ValueError, match="for 'Hopper-v5', not 'Walker2d-v5'"):
-        train_expert("Walker2d-v5", tmp_path / "d", 2048, checkpoint_dir=ckpt, resume=True, log=lambda s: None)
-
-
-def test_sigterm_leaves_a_checkpoint_to_resume_from(tmp_path: Path) -> None:
-    """A killed training run (``kill``, a container stop) must not lose its progress."""
-    ckpt = tmp_path / "ckpt"
-    code = (
-        "from trainer.experts import train_expert\n"
-        f"train_expert('Hopper-v5', {str(tmp_path / 'out')!r}, 10_000_000, seed=0, checkpoint_dir={str(ckpt)!r},"
-        f" checkpoint_every=10_000_000, hyperparams={TINY_PPO!r}, log=lambda s: print(s, flush=True))\n"
-    )
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=Path(__file__).resolve().parents[2])  # fmt: skip
-    assert proc.stdout is not None
-    first = proc.stdout.readline()
-    assert "training PPO on Hopper-v5" in first, first
-    time.sleep(2.0)  # let it take some steps
-    proc.send_signal(signal.SIGTERM)
-    out = first + proc.stdout.read()
-    assert proc.wait(timeout=60) != 0
-    assert "checkpoint saved, continue with --resume" in out, out
-    found = latest_checkpoint(ckpt)
-    assert found is not None and found[2] > 0
-    assert json.loads((ckpt / "train_state.json").read_text())["timesteps"] == found[2]
-
-
 def test_collected_demos_are_raw_observations_and_true_rewards(tmp_path: Path, tiny_expert: Path) -> None:
     demos = collect_demos(tiny_expert, n_episodes=2, seed=5, command="t")
     assert demos.n_episodes == 2 and demos.meta["source"] == "expert" and demos.meta["env_id"] == "Hopper-v5"
@@ -150,44 +69,6 @@ def test_collected_demos_are_raw_observations_and_true_rewards(tmp_path: Path, t
     again = Demos.load(demos.save(tmp_path / "demos.npz"))
     np.testing.assert_array_equal(again.actions, demos.actions)
     assert again.meta["expert_return"] == demos.meta["expert_return"]
-
-
-def test_bundled_hopper_expert_and_demos_are_good() -> None:
-    expert_dir = bundled_expert_dir("Hopper-v5")
-    meta = json.loads((expert_dir / "expert.json").read_text())
-    assert meta["eval"]["mean_return"] > 2500, meta["eval"]
-    demos = Demos.load(bundled_demos_path("Hopper-v5"))
-    assert demos.n_episodes == 10 and demos.obs.shape[1] == 11 and demos.meta["source"] == "expert"
-    assert demos.episode_returns().mean() > 2500
-    # The shipped expert still performs in this install (model, stats and env agree).
-    returns, _ = evaluate_expert(expert_dir, n_episodes=1)
-    assert returns[0] > 2000
-    total = sum(p.stat().st_size for p in expert_dir.rglob("*") if p.is_file())
-    assert total < 8_000_000, "bundled files should stay small (no checkpoints)"
-
-
-def test_bundled_humanoid_expert_walks_a_whole_episode_and_its_demos_are_expert_level() -> None:
-    """The Humanoid-v5 SAC expert preflab trained itself (450k steps, 188 min on one core;
-    docs/trainer.md): above issue 7's 5,000, and it walks the whole 1,000-step episode."""
-    expert_dir = bundled_expert_dir("Humanoid-v5")
-    meta = json.loads((expert_dir / "expert.json").read_text())
-    assert meta["algo"] == "sac" and meta["eval"]["mean_return"] > 5000, meta["eval"]
-    demos = Demos.load(bundled_demos_path("Humanoid-v5"))
-    assert demos.n_episodes == 10 and demos.obs.shape[1] == 348 and demos.actions.shape[1] == 17
-    assert demos.meta["source"] == "expert" and demos.episode_returns().mean() > 3000
-    returns, lengths = evaluate_expert(expert_dir, n_episodes=1)
-    assert returns[0] > 4000 and lengths[0] == 1000  # random actions: ~120 in ~25 steps
-    total = sum(p.stat().st_size for p in expert_dir.rglob("*") if p.is_file())
-    # model.zip (7.1 MB, optimiser states kept so training can continue) + 10 demo
-    # episodes (8 MB): a checkpoint or a replay buffer more would pass this.
-    assert total < 17_000_000, "bundled files should stay small (no checkpoints or replay buffers)"
-
-
-def test_no_bundled_files_for_other_envs_says_how_to_make_them() -> None:
-    with pytest.raises(FileNotFoundError, match="preflab expert train --env Walker2d-v5"):
-        bundled_expert_dir("Walker2d-v5")
-    with pytest.raises(FileNotFoundError, match="preflab demos collect"):
-        bundled_demos_path("Walker2d-v5")
 
 
 # ----------------------------------------------------------------------------- Minari
@@ -378,7 +259,7 @@ def test_cli_demos_collect_info_and_import(tmp_path: Path, tiny_expert: Path) ->
     assert Demos.load(tmp_path / "i.npz").meta["command"].startswith("preflab")
 
 
-def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path, tiny_expert: Path) -> None:
+def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path) -> None:
     res = runner.invoke(app, ["demos", "info", str(tmp_path / "missing.npz")])
     assert res.exit_code == 2 and "does not exist" in flat(res.output)
     res = runner.invoke(app, ["demos", "import", "--format", "minari", str(tmp_path), "--out", str(tmp_path / "o.npz")])
@@ -387,15 +268,6 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path: Path, tiny_expert: Pat
     assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
     res = runner.invoke(app, ["demos", "collect", "--expert", str(tmp_path), "--out", str(tmp_path / "o.txt")])
     assert res.exit_code == 2 and ".npz" in flat(res.output)
-    res = runner.invoke(app, ["expert", "train", "--env", "Hoper-v5", "--out", str(tmp_path / "e")])
-    assert res.exit_code == 2 and "unknown gymnasium env id" in flat(res.output)
-    res = runner.invoke(app, ["expert", "train", "--env", "Hopper-v5", "--out", str(tmp_path / "e"), "--resume"])
-    assert res.exit_code == 2 and "no checkpoint to resume" in flat(res.output)
-    used = tiny_expert.parent / "ckpt"
-    res = runner.invoke(app, ["expert", "train", "--env", "Hopper-v5", "--out", str(tmp_path / "e"), "--checkpoints", str(used)])
-    assert res.exit_code == 2 and "already holds checkpoints; add --resume" in flat(res.output)
-    res = runner.invoke(app, ["expert", "eval", "--expert", str(tmp_path)])
-    assert res.exit_code == 2 and "not an expert directory" in flat(res.output)
 
 
 
