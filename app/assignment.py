@@ -41,8 +41,23 @@ import random
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
-from sqlalchemy import Integer, and_, bindparam, exists, func, insert, select, update
+from sqlalchemy import (
+    BindParameter,
+    ColumnElement,
+    Exists,
+    Integer,
+    ScalarSelect,
+    Select,
+    and_,
+    bindparam,
+    exists,
+    func,
+    insert,
+    select,
+    update,
+)
 from sqlalchemy.orm import Session, aliased
 
 from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
@@ -74,11 +89,12 @@ EXPERIMENT = bindparam("experiment_id", type_=Integer())
 NOW = bindparam("now", type_=UTCDateTime())
 
 
-def _is_live(a, now=NOW):  # type: ignore[no-untyped-def]
+def _is_live(a: Any, now: BindParameter[dt.datetime] = NOW) -> ColumnElement[bool]:
+    """``a``: an aliased Assignment or the assignment table's columns (``_T.c``)."""
     return and_(a.completed_at.is_(None), a.expires_at > now)
 
 
-def _others_live_leases():  # type: ignore[no-untyped-def]
+def _others_live_leases() -> ScalarSelect[int]:
     """Scalar subquery: live leases on the current comparison held by other labellers."""
     other = aliased(Assignment)
     return (
@@ -89,16 +105,16 @@ def _others_live_leases():  # type: ignore[no-untyped-def]
     )
 
 
-def _labelled_by():  # type: ignore[no-untyped-def]
+def _labelled_by() -> Exists:
     return exists().where(Label.comparison_id == Comparison.id, Label.labeller_id == LABELLER)
 
 
-def _leased_by():  # type: ignore[no-untyped-def]
+def _leased_by() -> Exists:
     mine = aliased(Assignment)
     return exists().where(mine.comparison_id == Comparison.id, mine.labeller_id == LABELLER, _is_live(mine))
 
 
-def available_condition():  # type: ignore[no-untyped-def]
+def available_condition() -> ColumnElement[bool]:
     """SQL condition on ``Comparison``: a free slot that labeller :labeller_id may take at :now."""
     return and_(
         Comparison.needs_labels == True,  # noqa: E712  (index column; `IS true` defeats the index)
@@ -109,7 +125,7 @@ def available_condition():  # type: ignore[no-untyped-def]
 
 
 @cache
-def _free_slot_stmt():  # type: ignore[no-untyped-def]
+def _free_slot_stmt() -> Select[int, int, int]:
     return select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases()).where(
         Comparison.id == bindparam("comparison_id")
     )
@@ -127,7 +143,7 @@ _LEASE_COLUMNS = (
 
 
 @cache
-def _own_open_stmt():  # type: ignore[no-untyped-def]
+def _own_open_stmt() -> Select[int, int, int, int, int, dt.datetime]:
     return (
         select(*_LEASE_COLUMNS)
         .where(_T.c.labeller_id == LABELLER, _T.c.experiment_id == EXPERIMENT, _is_live(_T.c))
@@ -146,7 +162,7 @@ _RENEW_LEASE = (
 
 
 @cache
-def _candidates_stmt(lock: bool):  # type: ignore[no-untyped-def]
+def _candidates_stmt(lock: bool) -> Select[int, int, int, bool]:
     # has_row: the labeller holds an old row for the pair (a lease that expired unanswered).
     old_row = aliased(Assignment)
     has_row = exists().where(old_row.comparison_id == Comparison.id, old_row.labeller_id == LABELLER)
@@ -160,7 +176,7 @@ def _candidates_stmt(lock: bool):  # type: ignore[no-untyped-def]
 
 
 @cache
-def _recheck_stmt():  # type: ignore[no-untyped-def]
+def _recheck_stmt() -> Select[int]:
     return select(Comparison.id).where(Comparison.id.in_(bindparam("ids", expanding=True)), available_condition())
 
 
@@ -264,7 +280,7 @@ def _claim(
     return claimed, len(candidates) < want and len(fresh) == len(candidates)
 
 
-def queue_remaining():  # type: ignore[no-untyped-def]
+def queue_remaining() -> ColumnElement[int]:
     """Scalar SQL expression: pairs labeller :labeller_id could still be given in :experiment_id at :now.
 
     = pairs still wanting labels − those this labeller labelled − those whose free slots

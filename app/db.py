@@ -7,11 +7,15 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.settings import Settings, get_settings
+
+if TYPE_CHECKING:
+    from alembic.config import Config
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
@@ -57,7 +61,7 @@ def make_engine(settings: Settings | None = None, url: str | None = None, *, imm
         busy_ms, synchronous = settings.sqlite_busy_timeout_ms, settings.sqlite_synchronous
 
         @event.listens_for(engine, "connect")
-        def _sqlite_pragmas(dbapi_conn, _record):  # type: ignore[no-untyped-def]
+        def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
             # pysqlite's own transaction handling defers BEGIN until the first write, which
             # lets two readers race to upgrade; we issue BEGIN ourselves (see below).
             dbapi_conn.isolation_level = None
@@ -69,7 +73,7 @@ def make_engine(settings: Settings | None = None, url: str | None = None, *, imm
             cur.close()
 
         @event.listens_for(engine, "begin")
-        def _sqlite_begin(conn):  # type: ignore[no-untyped-def]
+        def _sqlite_begin(conn: Connection) -> None:
             # IMMEDIATE takes the write lock at the start of every transaction: writers queue
             # on the busy timeout instead of failing with "database is locked" mid-transaction.
             # Read-only work (exports, dashboards) uses a second engine with a plain BEGIN so a
@@ -139,7 +143,7 @@ class Database:
             self.read_engine.dispose()
 
 
-def alembic_config(url: str):  # type: ignore[no-untyped-def]
+def alembic_config(url: str) -> Config:
     from alembic.config import Config
 
     cfg = Config()

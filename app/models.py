@@ -7,7 +7,7 @@ displayed, plus the choice), never only as "left"/"right".
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from sqlalchemy import (
     JSON,
@@ -20,6 +20,7 @@ from sqlalchemy import (
     Integer,
     MetaData,
     String,
+    Table,
     Text,
     TypeDecorator,
     UniqueConstraint,
@@ -74,6 +75,11 @@ NAMING = {
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING)
     type_annotation_map: ClassVar[dict[Any, Any]] = {dt.datetime: UTCDateTime(), dict[str, Any]: JSON}
+
+    if TYPE_CHECKING:
+        # Every model here maps one Table; SQLAlchemy types ``__table__`` as the wider FromClause
+        # (a class may be mapped onto a join), which core insert()/update() on it do not accept.
+        __table__: ClassVar[Table]
 
 
 class Experiment(Base):

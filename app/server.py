@@ -54,7 +54,7 @@ class SlowClientDeadlines(HttpToolsProtocol):
         if not self.transport.is_closing():
             self.transport.close()
 
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]  # as uvicorn types it
         super().connection_made(transport)
         self._arm(self._head_s)  # a connection that never sends a byte
 
@@ -105,7 +105,9 @@ def run(
     keep_alive = get_settings().keep_alive_s if keep_alive_s is None else keep_alive_s
     uvicorn.run(
         "app.main:app_factory", factory=True, host=host, port=port, workers=workers, log_level=log_level,
-        access_log=access_log, http=SlowClientDeadlines, timeout_keep_alive=keep_alive,
+        access_log=access_log, http=SlowClientDeadlines,
+        # uvicorn annotates this int, but uses it as a call_later delay: fractions of a second work.
+        timeout_keep_alive=keep_alive,  # type: ignore[arg-type]
     )  # fmt: skip
 
 

@@ -41,6 +41,7 @@ import logging
 import re
 import secrets
 from dataclasses import dataclass, field
+from typing import TypeGuard
 
 from sqlalchemy import delete, or_, select, update
 from sqlalchemy.orm import Session
@@ -91,8 +92,8 @@ def session_digest(secret: str, session_id: str) -> str:
     return hmac.new(secret.encode("utf-8"), session_id.encode("ascii"), hashlib.sha256).hexdigest()
 
 
-def _plausible(value: str | None) -> bool:
-    return bool(value) and _ID_SHAPE.fullmatch(value) is not None  # type: ignore[arg-type]
+def _plausible(value: str | None) -> TypeGuard[str]:
+    return value is not None and _ID_SHAPE.fullmatch(value) is not None
 
 
 # --- the database side ------------------------------------------------------------------
@@ -118,7 +119,7 @@ def lookup(database: Database, session_id: str | None, now: dt.datetime | None =
         return None, False
     settings = database.settings
     now = now or utcnow()
-    digest = session_digest(settings.secret, session_id)  # type: ignore[arg-type]
+    digest = session_digest(settings.secret, session_id)
     with database.read_engine.connect() as conn:
         row = conn.execute(_BY_DIGEST.where(BrowserSession.id_hash == digest)).first()
     if row is None:
@@ -301,7 +302,7 @@ def csrf_token(request: Request) -> str:
             return queued.split(";", 1)[0].split("=", 1)[1]
         value = secrets.token_urlsafe(32)
         _queue(request, _cookie(request, CSRF_COOKIE, value, None))
-    return value  # type: ignore[return-value]
+    return value
 
 
 def csrf_matches(request: Request, submitted: str | None) -> bool:
@@ -310,7 +311,7 @@ def csrf_matches(request: Request, submitted: str | None) -> bool:
         return False
     signed_in, _ = _resolve(request)
     expected = signed_in.csrf if signed_in is not None else request.cookies.get(CSRF_COOKIE)
-    return _plausible(expected) and hmac.compare_digest(submitted.encode(), expected.encode())  # type: ignore[union-attr]
+    return _plausible(expected) and hmac.compare_digest(submitted.encode(), expected.encode())
 
 
 class WebSessionMiddleware:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import re
 from pathlib import PurePosixPath
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -19,9 +19,9 @@ from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES
 Choice = Literal["left", "right", "equal", "cant_tell", "skip"]
 Role = Literal["admin", "labeller"]
 Status = Literal["active", "paused", "done"]
-assert set(Choice.__args__) == set(CHOICES)  # type: ignore[attr-defined]
-assert set(Role.__args__) == set(ROLES)  # type: ignore[attr-defined]
-assert set(Status.__args__) == set(EXPERIMENT_STATUSES)  # type: ignore[attr-defined]
+assert set(get_args(Choice)) == set(CHOICES)
+assert set(get_args(Role)) == set(ROLES)
+assert set(get_args(Status)) == set(EXPERIMENT_STATUSES)
 
 MAX_BULK = 10_000
 

@@ -267,8 +267,8 @@ def line_chart(
     ys: list[float] = [y for s in series for _, y in s.points]
     for s in series:
         if s.spread:
-            for (_, y), d in zip(s.points, s.spread):
-                ys += [y - d, y + d]
+            for (_, y), dy in zip(s.points, s.spread):
+                ys += [y - dy, y + dy]
     ys += [r.value for r in ref_lines]
     finite = [y for y in ys if math.isfinite(y)] or [0.0]
     y_ticks = nice_ticks(*(y_range or (min(finite), max(finite))))
@@ -319,7 +319,8 @@ def line_chart(
             )
         )
     for s, color in zip(series, colors):
-        points = sorted(zip(s.points, s.spread or [None] * len(s.points)), key=lambda p: p[0][0])
+        spread: Sequence[float | None] = s.spread or [None] * len(s.points)
+        points = sorted(zip(s.points, spread), key=lambda p: p[0][0])
         parts.append(f'<g class="series" data-series="{escape(s.label)}">')
         if s.spread:
             upper = [(frame.px(x), frame.py(min(y + (d or 0), frame.y1))) for (x, y), d in points]

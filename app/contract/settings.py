@@ -387,7 +387,7 @@ def reference_markdown() -> str:
         lines += [f"## {title}", "", "| setting | type | default | product | " + " | ".join(envs) + " | meaning |"]
         lines.append("|---" * (5 + len(envs)) + "|")
         for name, f in fields.items():
-            if (f.json_schema_extra or {}).get("group") != group:
+            if not isinstance(f.json_schema_extra, dict) or f.json_schema_extra.get("group") != group:
                 continue
             kind = str(f.annotation).replace("typing.", "").replace("<class '", "").replace("'>", "")
             cells = [f"`{name}`", kind.replace("|", "or"), _show(f.default)]

@@ -24,12 +24,11 @@ def round_ids(session: Session, experiment_id: int, indexes: Iterable[int | None
     wanted = {i for i in indexes if i is not None}
     if not wanted:
         return {}
-    found = {
-        r.index: r.id
-        for r in session.execute(
+    found = dict(
+        session.execute(
             select(Round.index, Round.id).where(Round.experiment_id == experiment_id, Round.index.in_(wanted))
-        )
-    }
+        ).all()
+    )
     for index in sorted(wanted - found.keys()):
         new = Round(experiment_id=experiment_id, index=index)
         session.add(new)
@@ -43,7 +42,7 @@ def round_indexes(session: Session, ids: Iterable[int | None]) -> dict[int, int]
     wanted = {i for i in ids if i is not None}
     if not wanted:
         return {}
-    return {r.id: r.index for r in session.execute(select(Round.id, Round.index).where(Round.id.in_(wanted)))}
+    return dict(session.execute(select(Round.id, Round.index).where(Round.id.in_(wanted))).all())
 
 
 def _out(clip: Clip, indexes: dict[int, int]) -> ClipPublic:

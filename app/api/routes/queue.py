@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import cache
+from typing import Any
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query
-from sqlalchemy import Connection, bindparam, func, select
+from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -59,7 +60,7 @@ def assignment_views(session: Session, assignments: Sequence[Lease | Assignment]
 
 
 @cache
-def _progress_stmt():  # type: ignore[no-untyped-def]
+def _progress_stmt() -> Select[int, int, int]:
     mine = (
         select(func.count())
         .select_from(Label)
@@ -100,7 +101,9 @@ def _queue(
     return views, progress
 
 
-_HIDDEN = {404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}}
+_HIDDEN: dict[int | str, dict[str, Any]] = {
+    404: {"description": "No such experiment, or (to labellers) one that is paused or finished."}
+}
 
 
 # The labelling routes are async and hand their database work to the thread pool
