@@ -196,12 +196,12 @@ def clone(
     stats_obs = demos.obs if extra_obs is None or len(extra_obs) == 0 else np.concatenate([demos.obs, extra_obs])
     mean, var = obs_stats(stats_obs, config.min_obs_std)
     bundle = new_bundle(env_id, seed=seed, config=ppo_config, obs_mean=mean, obs_var=var)
-    if demos.obs.shape[1] != bundle.vecnorm.observation_space.shape[0]:
-        raise ValueError(
-            f"demo observations have {demos.obs.shape[1]} features but {env_id} observes "
-            f"{bundle.vecnorm.observation_space.shape[0]}"
-        )
+    obs_shape = bundle.vecnorm.observation_space.shape
+    assert obs_shape is not None  # a Box observation space has a shape
+    if demos.obs.shape[1] != obs_shape[0]:
+        raise ValueError(f"demo observations have {demos.obs.shape[1]} features but {env_id} observes {obs_shape[0]}")
     norm_obs = bundle.vecnorm.normalize_obs(demos.obs.astype(np.float32))
+    assert isinstance(norm_obs, np.ndarray)  # an array in, an array out (dicts are for dict spaces)
     log_path = Path(out_dir) / "bc_loss.csv" if out_dir is not None else None
     report = train_bc(
         bundle.model.policy, norm_obs, demos.actions, config=config, rng=np.random.default_rng(seed), log_path=log_path

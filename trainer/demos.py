@@ -369,7 +369,7 @@ def _imitation_hf_trajectories(src: Path) -> list[_Traj]:
             f"{src} is a directory but not a saved HuggingFace dataset (no dataset_info.json/state.json)"
         )
     try:
-        import datasets  # type: ignore[import-not-found]
+        import datasets
     except ImportError as exc:
         raise DemoFormatError(
             f"{src} is imitation's HuggingFace-datasets format; reading it needs `pip install datasets` "

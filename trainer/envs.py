@@ -19,7 +19,7 @@ is exactly what PPO learned. The episode return is then the true env's return.
 from __future__ import annotations
 
 from functools import cache
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -53,7 +53,7 @@ class IgnoreTermination(gym.Wrapper):
         self._ended = False
         return self.env.reset(**kwargs)
 
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._ended = self._ended or bool(terminated)
         if self._ended:

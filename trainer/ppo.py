@@ -37,6 +37,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
@@ -407,9 +408,11 @@ def new_bundle(
     frozen = obs_mean is not None
     vecnorm = VecNormalize(venv, training=not frozen, norm_obs=True, norm_reward=False)
     if frozen:
-        vecnorm.obs_rms.mean = np.asarray(obs_mean, dtype=np.float64).copy()
-        vecnorm.obs_rms.var = np.asarray(obs_var, dtype=np.float64).copy()
-        vecnorm.obs_rms.count = 1e6
+        rms = vecnorm.obs_rms
+        assert isinstance(rms, RunningMeanStd)  # a Box observation space: one normaliser, not a dict of them
+        rms.mean = np.asarray(obs_mean, dtype=np.float64).copy()
+        rms.var = np.asarray(obs_var, dtype=np.float64).copy()
+        rms.count = 1e6
     model = BCRegularizedPPO(
         "MlpPolicy",
         vecnorm,
@@ -499,6 +502,7 @@ def finetune(
     bundle = policy if isinstance(policy, PolicyBundle) else load_bundle(policy, env_id, seed=seed, config=config)
     bundle.reward_env.set_reward_fn(reward_fn_of(reward_model, bundle.config.reward_disagreement))
     norm_obs = None if bc_obs is None else bundle.vecnorm.normalize_obs(np.asarray(bc_obs, dtype=np.float32))
+    assert norm_obs is None or isinstance(norm_obs, np.ndarray)  # an array in, an array out (dicts: dict spaces)
     bundle.model.configure(
         value_warmup_timesteps=value_warmup_timesteps,
         bc_obs=norm_obs,

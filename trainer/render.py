@@ -284,7 +284,7 @@ class Renderer:
         """Free the GL context; the renderer cannot be used afterwards."""
         if self._renderer is not None:
             self._renderer.close()
-            self._renderer = None  # type: ignore[assignment]
+            self._renderer = None
 
     def __enter__(self) -> Renderer:
         return self

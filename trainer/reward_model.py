@@ -77,6 +77,14 @@ class EnsembleLinear(nn.Module):
 class RewardEnsemble(nn.Module):
     """The network: input standardisation → M MLPs → per-member per-step reward."""
 
+    # Buffers, registered in __init__ (Module.__getattr__ would type them Tensor | Module).
+    in_mean: torch.Tensor
+    in_std: torch.Tensor
+    out_mean: torch.Tensor
+    out_std: torch.Tensor
+    member_mean: torch.Tensor
+    member_std: torch.Tensor
+
     def __init__(self, config: RewardModelConfig) -> None:
         super().__init__()
         d = config.obs_dim + config.act_dim

@@ -9,8 +9,9 @@ trained behind ``VecNormalize`` runs on raw env observations here.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -18,6 +19,12 @@ from trainer.envs import evaluation_env, get_state, segment_steps, training_env
 from trainer.types import Segment
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+def _action_bounds(env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of the action space: a Box in every MuJoCo env (``Env`` types it as any ``Space``)."""
+    space = cast(gym.spaces.Box, env.action_space)
+    return space.low, space.high
 
 
 class _Predictor(Protocol):
@@ -116,7 +123,7 @@ def _cut_segments(
         limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
         slack = limit % seg_len if limit >= seg_len else 0
         offset = int(rng.integers(0, slack + 1))
-        buf: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "actions", "rewards", "qpos", "qvel")}
+        buf: dict[str, list[np.ndarray | np.float32]] = {k: [] for k in ("obs", "actions", "rewards", "qpos", "qvel")}
         seg_start = offset
         t = 0
         done = fallen = False
@@ -204,7 +211,7 @@ def episode_returns(
     try:
         obs = np.stack([e.reset(seed=seed + k)[0] for k, e in enumerate(envs)])
         returns = np.zeros(n_episodes)
-        low, high = envs[0].action_space.low, envs[0].action_space.high
+        low, high = _action_bounds(envs[0])
         alive = np.ones(n_episodes, dtype=bool)
         while alive.any():
             idx = np.flatnonzero(alive)
@@ -225,7 +232,7 @@ def random_policy_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> tu
     """Mean and std of the true return of uniformly random actions (the 0 of normalised
     returns), on the same evaluation env and episode seeds as ``evaluate``."""
     env = evaluation_env(env_id)
-    low, high = env.action_space.low, env.action_space.high
+    low, high = _action_bounds(env)
     env.close()
     rng = np.random.default_rng(seed)
 
@@ -241,8 +248,8 @@ def random_action_states(env_id: str, n_steps: int, seed: int = 0) -> np.ndarray
     (fixed horizon, termination off: falls and what follows them included)."""
     env = training_env(env_id, seed=seed)
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low, env.action_space.high
-    out = []
+    low, high = _action_bounds(env)
+    out: list[np.ndarray] = []
     obs, _ = env.reset(seed=seed)
     try:
         while len(out) < n_steps:
