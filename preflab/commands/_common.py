@@ -108,7 +108,8 @@ def database() -> Iterator[Any]:
 
 
 def _database_error(exc: Exception, url: str) -> None:
-    text = str(exc.orig) if getattr(exc, "orig", None) else str(exc)  # type: ignore[attr-defined]
+    orig = getattr(exc, "orig", None)  # a SQLAlchemy DBAPIError wraps the driver's own error
+    text = str(orig) if orig else str(exc)
     typer.secho(f"Database error: {text.splitlines()[0]}", fg="red", err=True)
     if "database" in text and "does not exist" in text:
         typer.echo(f"Create the database {safe_url(url)} (e.g. createdb), then run `preflab db upgrade`.", err=True)

@@ -165,9 +165,9 @@ def paper(
     if dry_run:
         return
     report = doc if doc is not None else (root / "results.md" if quick else default_doc(spec.env_id, root))
-    path = write_report(root, report)
+    written = write_report(root, report)
     failed = [r for r in results if r.status == "failed"]
-    typer.echo(f"report: {path}")
+    typer.echo(f"report: {written}")
     typer.echo(f"tables: {root / 'summary.csv'}, {root / 'rounds.csv'}")
     if failed:
         typer.secho(f"{len(failed)} cell(s) failed; see their run.log; rerun to retry them", fg="red", err=True)

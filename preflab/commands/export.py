@@ -6,10 +6,16 @@ import contextlib
 import datetime as dt
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from preflab.commands._common import database, fail
+
+if TYPE_CHECKING:  # for annotations only: the command imports the server's modules when it runs
+    from sqlalchemy.orm import Session
+
+    from app.models import Experiment, Labeller
 
 
 def register(app: typer.Typer) -> None:
@@ -56,7 +62,9 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"wrote {out}", err=True)
 
 
-def _resolve(session, model, value: str | None, what: str, hint: str) -> int | None:  # type: ignore[no-untyped-def]
+def _resolve(
+    session: Session, model: type[Experiment] | type[Labeller], value: str | None, what: str, hint: str
+) -> int | None:
     from sqlalchemy import select
 
     if value is None:

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import datetime as dt
+from typing import TYPE_CHECKING
 
 import typer
 
 from preflab.commands._common import api_fields, database, fail
+
+if TYPE_CHECKING:  # for annotations only: the commands import the server's modules when they run
+    from sqlalchemy.orm import Session
+
+    from app.models import Labeller
 
 labeller_app = typer.Typer(help="Labellers and their sign-in tokens.", no_args_is_help=True)
 
@@ -25,7 +31,7 @@ def _base_url(base_url: str | None) -> str:
     return f"http://{host}:{s.port}"
 
 
-def _find(session, who: str):  # type: ignore[no-untyped-def]
+def _find(session: Session, who: str) -> Labeller:
     from sqlalchemy import select
 
     from app.models import Labeller
