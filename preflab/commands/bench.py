@@ -1,4 +1,4 @@
-"""``preflab bench``: the paper's comparison as a resumable grid (``trainer.bench``)."""
+"""``preflab bench``: the paper's comparison as a resumable grid (the package ``trainer.bench``)."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def paper(
         str | None,
         typer.Option(
             "--methods",
-            help="Comma-separated: default,bc_only,bc_pref,pref_only,imitation,true_reward (trainer/grid_methods.toml).",
+            help="Comma-separated: default,bc_only,bc_pref,pref_only,imitation,true_reward (trainer/bench/grid_methods.toml).",
         ),
     ] = None,
     regimes: Annotated[str | None, typer.Option("--regimes", help="Demo regimes: few,some,bundled.")] = None,
@@ -113,8 +113,10 @@ def paper(
     from dataclasses import replace
     from subprocess import CalledProcessError
 
-    from trainer.bench import GridSpec, peer_available, quick_spec, run_grid, write_report
-    from trainer.bench import setup_peer as build_peer
+    from trainer.bench.grid import GridSpec, quick_spec
+    from trainer.bench.report import write_report
+    from trainer.bench.runner import peer_available, run_grid
+    from trainer.bench.runner import setup_peer as build_peer
 
     spec = quick_spec() if quick else GridSpec()
     changes: dict[str, Any] = {}
@@ -191,7 +193,8 @@ def report(
     Without --out: Hopper's grid (benchmarks/results/paper) goes to docs/results.md, each
     other env's grid beside it (benchmarks/results/paper-humanoid-v5) to its own report
     (docs/results-humanoid-v5.md), and docs/results.md gets a section for each of them."""
-    from trainer.bench import load_spec, write_report
+    from trainer.bench.grid import load_spec
+    from trainer.bench.report import write_report
 
     if out is not None:
         if not (out / "grid.json").exists():
@@ -211,7 +214,7 @@ def report(
     write_report(DEFAULT_OUT, main_doc, others=others)  # writes the others' reports too
     for path in [*(d for _, d in others), main_doc]:
         typer.echo(f"report: {path}")
-    from trainer.headline import write_headline
+    from trainer.bench.headline import write_headline
 
     grids = sorted(p.parent for p in DEFAULT_OUT.parent.glob("*/grid.json"))
     typer.echo(f"headline: {write_headline(grids)}")

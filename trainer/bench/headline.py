@@ -17,10 +17,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from trainer.bench import GridData, _cpu_seconds, _f, _selection, aggregate, load_spec
+from trainer.bench.aggregate import GridData, aggregate, picked_return
+from trainer.bench.grid import load_spec
+from trainer.bench.stats import to_float
+from trainer.bench.timing import cpu_seconds
 from trainer.files import atomic_write_bytes
 
-HEADLINE_FILE = Path(__file__).resolve().parent.parent / "benchmarks" / "headline.json"
+HEADLINE_FILE = Path(__file__).resolve().parents[2] / "benchmarks" / "headline.json"
 
 
 def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
@@ -39,17 +42,17 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
                 (r for r in data.rows if r["cell"] == str(data.cells[cell].relative_to(root))),
                 key=lambda r: int(r["round"]),
             )
-            norms = [_f(r["normalized_return"]) for r in rounds]
-            returns = [_f(r["true_return_mean"]) for r in rounds]
+            norms = [to_float(r["normalized_return"]) for r in rounds]
+            returns = [to_float(r["true_return_mean"]) for r in rounds]
             finals.append(norms[-1])
-            pick = _selection(data.cells[cell], expert, rand, by_ppo_reward=True) or _selection(
+            pick = picked_return(data.cells[cell], expert, rand, by_ppo_reward=True) or picked_return(
                 data.cells[cell], expert, rand
             )
             shipped.append(pick[0] if pick else norms[-1])
             later = [r for r in returns[1:] if r is not None]
             start = returns[0]
             worst.append(min(later) / start if later and start and start > 0 else None)
-            seconds = _cpu_seconds(data.cells[cell])
+            seconds = cpu_seconds(data.cells[cell])
             cpu.append(round(seconds / 60, 1) if seconds is not None else None)
         out.append(
             {

@@ -1,0 +1,80 @@
+"""The targets table (``trainer.bench.targets``): a variant against its baselines, the
+return's 95 % interval, and CPU time at the reference machine's speed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer.bench.aggregate import GridData
+from trainer.bench.grid import GridSpec
+from trainer.bench.stats import mean_interval
+from trainer.bench.targets import target_checks
+
+
+def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones():
+    """bc_pref+lowlr's targets compare it with pref_only+lowlr (the same PPO) where the grid
+    has it, as well as with plain pref_only; labels-to-0.8 uses the same-PPO baseline."""
+    def row(method, final, labels_to=None, reached="0/3"):
+        uses = method.startswith(("bc_pref", "pref_only"))
+        return {"method": method, "regime": "none" if method.startswith("pref_only") else "few",
+                "teacher": "oracle" if uses else "none", "label_budget": 500 if uses else 0,
+                "final_norm_mean": final, "selected_norm_mean": None, "labels_to_0.8": labels_to,
+                "reached_0.8": reached, "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0,
+                "rounds_done": 10, "cpu_time_s_mean": 600.0, "wall_time_s_mean": 900.0}  # fmt: skip
+
+    spec = GridSpec(methods=("bc_pref+lowlr", "pref_only", "pref_only+lowlr"), regimes=("few",), teachers=("oracle",))
+    summary = [row("bc_pref+lowlr", 0.9, 150, "3/3"), row("pref_only", 0.05, None), row("pref_only+lowlr", 0.6, 400, "1/3")]
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], summary, {}, {}), "bc_pref+lowlr")}
+    assert checks["≥ 1.3× preferences only, lr 1e-4"] == ("0.90 vs 0.60 (1.50×)", "**met**")
+    assert checks["≥ 1.3× preferences only (SB3's PPO lr 3e-4)"][1] == "**met**"
+    assert checks["labels to reach 0.8: ≥ 2× fewer than preferences only, lr 1e-4"][1] == "**met**"  # 400 vs 150
+    # Without the variant in the grid, the plain baseline is the one.
+    plain = {t for t, _, _ in target_checks(GridData(spec, {}, [], summary[:2], {}, {}), "bc_pref+lowlr")}
+    assert "≥ 1.3× preferences only" in plain and "≥ 1.3× preferences only, lr 1e-4" not in plain
+    # A variant of the variant (bc_pref+lowlr+alive) meets the longest shared one (pref_only+lowlr).
+    alive = [dict(summary[0], method="bc_pref+lowlr+alive"), *summary[1:]]
+    deeper = {t for t, _, _ in target_checks(GridData(spec, {}, [], alive, {}, {}), "bc_pref+lowlr+alive")}
+    assert "≥ 1.3× preferences only, lr 1e-4" in deeper and "≥ 1.3× preferences only (SB3's PPO lr 3e-4)" in deeper
+
+
+def test_the_return_target_shows_the_means_95_percent_interval_over_seeds():
+    """Five seeds whose mean meets 0.9 by a little: the targets table says how uncertain
+    that mean is (t with 4 degrees of freedom), so a reader sees it is not settled."""
+    finals = np.array([0.90, 0.81, 1.09, 0.87, 0.93])
+    lo, hi = mean_interval(float(finals.mean()), float(finals.std()), 5)
+    half = 2.776 * finals.std(ddof=1) / np.sqrt(5)
+    assert (lo, hi) == (pytest.approx(finals.mean() - half), pytest.approx(finals.mean() + half))
+    assert mean_interval(0.9, 0.0, 1) is None  # one seed has no interval
+
+    spec = GridSpec(methods=("bc_pref",), regimes=("few",), teachers=("oracle",))
+    ours = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 5,
+            "final_norm_mean": float(finals.mean()), "final_norm_std": float(finals.std()), "selected_norm_mean": None,
+            "labels_to_0.8": 100, "reached_0.8": "5/5", "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0,
+            "rounds_done": 10, "cpu_time_s_mean": 600.0, "wall_time_s_mean": 900.0}  # fmt: skip
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [ours], {}, {}))}
+    measured, verdict = checks["normalised return ≥ 0.9 (final round; the mean over seeds)"]
+    assert measured == f"0.92 (95 % interval {lo:.2f} to {hi:.2f} over 5 seeds)" and verdict == "**met**"
+    assert lo < 0.9  # the interval reaches below the target the mean meets
+
+
+def test_the_cpu_time_target_is_held_at_the_reference_machines_speed():
+    """The target "one run under 25 min of one core" is judged on the CPU time at the
+    reference machine's speed, over the seeds whose machine's speed was recorded."""
+    row = {"method": "bc_pref", "regime": "few", "teacher": "oracle", "label_budget": 500, "seeds": 3,
+           "final_norm_mean": 0.9, "selected_norm_mean": None, "labels_to_0.8": None, "reached_0.8": "0/3",
+           "worst_vs_start_mean": 1.5, "rounds_below_start_mean": 0.0, "rounds_done": 10,
+           "cpu_time_s_mean": 3000.0, "wall_time_s_mean": 3100.0, "ref_cpu_time_s_mean": 1200.0, "ref_cpu_seeds": 3}  # fmt: skip
+    spec = GridSpec(methods=("bc_pref",), regimes=("few",), teachers=("oracle",))
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [row], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"] == (
+        "20.0 CPU-min at the reference speed (50.0 CPU-min as measured)", "**met**")  # fmt: skip
+    partly = dict(row, ref_cpu_time_s_mean=1800.0, ref_cpu_seeds=2)
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [partly], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"] == (
+        "30.0 CPU-min at the reference speed, over the 2 of 3 seeds whose machine's speed was recorded"
+        " (50.0 CPU-min as measured, all seeds)", "**missed**")  # fmt: skip
+    unscaled = dict(row, ref_cpu_time_s_mean=None, ref_cpu_seeds=0)
+    checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [unscaled], {}, {}), "bc_pref")}
+    assert checks["one run under 25 min of one core"][1] == "**missed**"  # 50 CPU-min, speed unknown
+
