@@ -217,4 +217,5 @@ def report(
     from trainer.bench.headline import write_headline
 
     grids = sorted(p.parent for p in DEFAULT_OUT.parent.glob("*/grid.json"))
-    typer.echo(f"headline: {write_headline(grids)}")
+    # Beside the grids it summarises (benchmarks/headline.json from the repo root), never elsewhere.
+    typer.echo(f"headline: {write_headline(grids, DEFAULT_OUT.parent.parent / 'headline.json')}")

@@ -23,7 +23,6 @@ from trainer.bench.stats import to_float
 from trainer.bench.timing import cpu_seconds
 from trainer.files import atomic_write_bytes
 
-HEADLINE_FILE = Path(__file__).resolve().parents[2] / "benchmarks" / "headline.json"
 
 
 def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
@@ -66,7 +65,7 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
     return out
 
 
-def write_headline(roots: Iterable[Path], path: Path = HEADLINE_FILE) -> Path:
+def write_headline(roots: Iterable[Path], path: Path) -> Path:
     """Aggregate each results directory and write every row to ``path``."""
     rows: list[dict[str, Any]] = []
     for root in roots:

@@ -46,6 +46,9 @@ def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one
     result = CliRunner().invoke(app, ["bench", "report"])
     assert result.exit_code == 0, result.output
     hopper = (tmp_path / "docs" / "results.md").read_text()
+    # The machine-readable summary lands beside the grids it read, not in the repo this runs from.
+    headline = json.loads((tmp_path / "benchmarks" / "headline.json").read_text())
+    assert {r["env"] for r in headline["rows"]} <= {"Hopper-v5", "Humanoid-v5"} and "generated" in headline
     humanoid = (tmp_path / "docs" / "results-humanoid-v5.md").read_text()
     assert "Env Hopper-v5" in hopper and "R_expert = 3000.0" in hopper
     assert "Env Humanoid-v5" in humanoid and "R_expert = 5100.0" in humanoid and "Env Hopper-v5" not in humanoid
