@@ -24,7 +24,6 @@ from trainer.bench.timing import cpu_seconds
 from trainer.files import atomic_write_bytes
 
 
-
 def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
     """One row per method × regime × teacher × label budget with every finished seed."""
     spec, expert, rand = data.spec, data.ref["expert_return"], data.ref["random_return"]
