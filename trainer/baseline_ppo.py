@@ -5,7 +5,7 @@ limit), SB3's PPO with the settings commonly used for MuJoCo (``SETTINGS``: 4 en
 VecNormalize on observations and rewards, 2×256 policy and value nets, lr 3e-4, 512
 steps per env per update), and either a random start or a start from a behavioural
 clone of the demos trained into that same network. It is evaluated like every run
-(deterministic, fixed evaluation seeds, ``trainer.run.EVAL_SEED``) after each of the
+(deterministic, fixed evaluation seeds, ``trainer.loop.evaluation.EVAL_SEED``) after each of the
 run's rounds, and writes the same ``metrics.csv`` and ``state.json``, so the grid reads
 it as any cell. A killed run resumes from its last finished round.
 """
@@ -137,7 +137,8 @@ class BaselineRun:
         from stable_baselines3.common.vec_env import VecNormalize
 
         from app.contract.settings import LearningSettings
-        from trainer.run import EVAL_SEED, evaluate_bundle, normalized_return, reference_returns
+        from trainer.loop.evaluation import EVAL_SEED, evaluate_bundle, normalized_return
+        from trainer.loop.start import reference_returns
 
         cfg = self.config
         self.out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +206,7 @@ class BaselineRun:
 
 @dataclass
 class _Evaluated:
-    """What ``trainer.run.evaluate_bundle`` evaluates: a model and its observation normaliser."""
+    """What ``trainer.loop.evaluation.evaluate_bundle`` evaluates: a model and its observation normaliser."""
 
     model: Any
     vecnorm: Any
@@ -219,7 +220,7 @@ def _as_dict(config: BaselineConfig) -> dict[str, Any]:
 
 def _demos(config: BaselineConfig) -> Any:
     from app.contract.settings import LearningSettings
-    from trainer.run import load_demos
+    from trainer.loop.start import load_demos
 
     _, demos, _ = load_demos(
         LearningSettings(

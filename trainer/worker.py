@@ -45,7 +45,10 @@ from app.db import Database
 from app.models import Assignment, Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
 from trainer.files import atomic_write_bytes
 from trainer.labels import SKIP, USABLE_CHOICES
-from trainer.run import SELECTION_FILE, Answer, LabelSource, Preview, Run, RunEvents
+from trainer.loop.events import RunEvents
+from trainer.loop.rundir import SELECTION_FILE
+from trainer.loop.sources import Answer, LabelSource, Preview
+from trainer.run import Run
 from trainer.types import Segment
 
 log = logging.getLogger("preflab.worker")

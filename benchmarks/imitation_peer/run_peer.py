@@ -80,7 +80,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper  # noqa:
 from trainer.envs import TRAINING_HORIZON, segment_steps, training_env  # noqa: E402
 from trainer.labels import EQUAL, LEFT, RIGHT, SKIP  # noqa: E402
 from trainer.rollout import evaluate  # noqa: E402
-from trainer.run import EVAL_SEED, METRIC_FIELDS, append_csv  # noqa: E402  (preflab's columns, eval seeds, CSV append)
+from trainer.loop.evaluation import EVAL_SEED  # noqa: E402  (preflab's evaluation seeds)
+from trainer.loop.rundir import METRIC_FIELDS, append_csv  # noqa: E402  (preflab's columns, CSV append)
 from trainer.teachers import PRESETS, make_teacher  # noqa: E402
 
 METHOD = "imitation"

@@ -2,7 +2,7 @@
 
 The worker keeps every round's policy under ``<data>/experiments/<id>/checkpoints`` and,
 when the experiment finishes, records in ``best_policy.json`` which one the learned
-reward prefers (``trainer.run.select_by_learned_reward``). The last round is not always
+reward prefers (``trainer.loop.pick.select_by_learned_reward``). The last round is not always
 the one to ship: PPO on a learned reward can walk off after reaching expert level.
 """
 
@@ -210,7 +210,7 @@ def eval_(
     import gymnasium
 
     from trainer.ppo import load_bundle
-    from trainer.run import evaluate_bundle
+    from trainer.loop.evaluation import evaluate_bundle
 
     try:
         bundle = load_bundle(directory, env_id, seed=seed)

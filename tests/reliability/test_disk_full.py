@@ -188,28 +188,27 @@ def test_a_full_disk_at_each_worker_checkpoint_is_explained_and_resumed_from(sql
         db.dispose()
 
 
-# --------------------------------------------------------------------------- trainer/run.py state
+# --------------------------------------------------------------------------- trainer/loop/rundir.py state
 
 
 def test_a_full_disk_while_writing_the_run_state_keeps_the_old_state(tmp_path, monkeypatch):
     """``preflab run`` commits each round with state.json (temporary name + rename): a full
     disk while writing it leaves the previous state, from which the run resumes."""
-    from app.contract.settings import LearningSettings as RunConfig
-    from trainer.run import STATE_FILE, Run
+    from trainer.loop.rundir import STATE_FILE, RunFiles
 
     out = tmp_path / "run"
     out.mkdir()
-    r = Run(RunConfig(env_id="Hopper-v5"), out)
-    r._write_state({"completed_round": 1, "wall_time_s": 10.0})
+    r = RunFiles(out)
+    r.write_state({"completed_round": 1, "wall_time_s": 10.0})
     disk = FullDisk(out, monkeypatch)
     disk.fill_when(lambda p: STATE_FILE in p.name, room=5)
     with pytest.raises(OSError) as caught:
-        r._write_state({"completed_round": 2, "wall_time_s": 20.0})
+        r.write_state({"completed_round": 2, "wall_time_s": 20.0})
     assert caught.value.errno == errno.ENOSPC
     assert json.loads((out / STATE_FILE).read_text())["completed_round"] == 1
     assert _no_temporaries(out) == []
     disk.free()
-    r._write_state({"completed_round": 2, "wall_time_s": 20.0})
+    r.write_state({"completed_round": 2, "wall_time_s": 20.0})
     assert json.loads((out / STATE_FILE).read_text())["completed_round"] == 2
 
 

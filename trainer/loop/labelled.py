@@ -1,0 +1,135 @@
+"""What has been labelled so far: every labelled segment and usable preference (what
+the reward model fits), and how many labels a round may still ask for."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.labels import preference_target
+from trainer.loop.sources import Answer
+from trainer.types import Segment
+
+
+def round_quota(schedule: list[int], r: int, used: int) -> int:
+    """Usable labels round ``r`` asks for: its share of the budget, less whatever earlier
+    rounds got beyond theirs (labellers answering at once can pass a round's quota), so
+    the run never uses more than its budget."""
+    over = max(0, used - sum(schedule[: r - 1]))
+    return max(0, schedule[r - 1] - over)
+
+
+@dataclass
+class LabelledData:
+    """Every labelled segment and usable preference so far (what the reward model fits)."""
+
+    segments: list[Segment] = field(default_factory=list)
+    index: dict[str, int] = field(default_factory=dict)  # segment file name → position
+    prefs: list[tuple[int, int, float]] = field(default_factory=list)
+    val_mask: list[bool] = field(default_factory=list)
+    n_labels: int = 0
+    n_usable: int = 0  # usable labels (left, right, equal) counted against the budget
+
+    def copy(self) -> LabelledData:
+        """A copy that can take more labels without changing this one (segments shared)."""
+        return LabelledData(
+            list(self.segments), dict(self.index), list(self.prefs), list(self.val_mask), self.n_labels, self.n_usable
+        )
+
+    def _add_label(self, left: str, right: str, choice: str, is_val: bool, counted: bool = True) -> float | None:
+        self.n_labels += int(counted)
+        target = preference_target(choice, self.index[left], self.index[right])
+        if target is None:
+            return None
+        self.n_usable += int(counted)
+        self.prefs.append(target)
+        self.val_mask.append(is_val)
+        return target[2]
+
+    def round_segments(self, r: int) -> list[Segment]:
+        """The labelled policy segments of round ``r`` (automatic demo pairs left out)."""
+        prefix = f"r{r:03d}_"
+        return [
+            self.segments[i]
+            for name, i in self.index.items()
+            if name.startswith(prefix) and name[len(prefix) :][:1].isdigit()
+        ]
+
+    def add_row(self, row: dict[str, str], segments_dir: Path, counted: bool = True) -> None:
+        """Re-add one saved ``labels.csv`` row (on resume)."""
+        for name in (row["left"], row["right"]):
+            if name not in self.index:
+                self.index[name] = len(self.segments)
+                self.segments.append(Segment.load(segments_dir / name))
+        self._add_label(row["left"], row["right"], row["choice"], row["is_val"] == "1", counted)
+
+    def add_round(
+        self,
+        r: int,
+        round_segs: Sequence[Segment],
+        pairs: Sequence[tuple[int, int]],
+        choices: Sequence[str],
+        rng: np.random.Generator,
+        val_fraction: float,
+        segments_dir: Path,
+        *,
+        prefix: str = "",
+        counted: bool = True,
+    ) -> list[dict[str, Any]]:
+        """Add labels of pairs of ``round_segs`` (named ``r<round>_<prefix><index>``)."""
+        answers = [
+            Answer(
+                f"r{r:03d}_{prefix}{i:03d}.npz", f"r{r:03d}_{prefix}{j:03d}.npz", choice, round_segs[i], round_segs[j]
+            )
+            for (i, j), choice in zip(pairs, choices)
+        ]
+        return self.add_answers(r, answers, rng, val_fraction, segments_dir, counted=counted)
+
+    def add_answers(
+        self,
+        r: int,
+        answers: Sequence[Answer],
+        rng: np.random.Generator,
+        val_fraction: float,
+        segments_dir: Path,
+        *,
+        counted: bool = True,
+    ) -> list[dict[str, Any]]:
+        """Add a round's answers (saving segments not saved yet); returns the ``labels.csv`` rows.
+
+        The validation rule, the one both paths follow: each label is held out with
+        probability ``val_fraction``, drawn here from the round's generator in the order
+        the labels came, once, and kept. ``counted=False`` adds preferences that are not
+        labels (automatic ones)."""
+        rows = []
+        for answer in answers:
+            segs = []
+            for name, seg in ((answer.left, answer.left_segment), (answer.right, answer.right_segment)):
+                if name not in self.index:
+                    path = segments_dir / name
+                    if seg is None:
+                        seg = Segment.load(path)
+                    elif not path.exists():
+                        seg.save(path)
+                    self.index[name] = len(self.segments)
+                    self.segments.append(seg)
+                segs.append(self.segments[self.index[name]])
+            is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
+            target = self._add_label(answer.left, answer.right, answer.choice, is_val, counted)
+            rows.append(
+                {
+                    "round": r,
+                    "left": answer.left,
+                    "right": answer.right,
+                    "choice": answer.choice,
+                    "target": "" if target is None else target,
+                    "is_val": int(is_val),
+                    "left_true_return": segs[0].true_return,
+                    "right_true_return": segs[1].true_return,
+                }
+            )
+        return rows
