@@ -7,8 +7,8 @@ process adds clips and pairs to the same experiment, then checks that nothing we
 Starts a real uvicorn (``--workers`` processes) on a fresh SQLite file or a fresh
 PostgreSQL database (created on 127.0.0.1:5432, dropped afterwards). A separate
 "worker" process inserts clips and pairs throughout, through the trainer worker's own
-code path (``trainer.worker.ExperimentWorker``: ``round_row`` → ``insert_clips`` →
-``publish_pairs``, which also retires the previous rounds' unstarted pairs, and
+code path (``trainer.worker.ExperimentWorker``: ``clips.round_row`` → ``clips.insert_clips`` →
+``pairs.publish_pairs``, which also retires the previous rounds' unstarted pairs, and
 ``heartbeat``): a new round of clips every ``--round-every`` seconds, and between rounds
 the queue topped up from the current round's clips. Clip rows point at hard links of
 one small MP4 written once; segments are small random arrays (nothing is rendered).
@@ -109,20 +109,20 @@ def publish_round(worker: Any, r: int, n_clips: int, n_pairs: int, mp4: Path) ->
     import numpy as np
 
     rng = np.random.default_rng([r, 7])
-    seg_dir = worker.segments_dir(r)
+    seg_dir = worker.files.segments_dir(r)
     seg_dir.mkdir(parents=True, exist_ok=True)
     files, segments = [], []
     for i in range(n_clips):
         seg = _fake_segment(rng, r, i)
         files.append(seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz"))
         segments.append(seg)
-        video = worker.data_dir / worker.clip_rel(r, i)
+        video = worker.files.data_dir / worker.files.clip_rel(r, i)
         video.parent.mkdir(parents=True, exist_ok=True)
         if not video.exists():
             os.link(mp4, video)
-    round_id = worker.round_row(r)
-    clip_ids = worker.insert_clips(r, round_id, files, segments)
-    added = worker.publish_pairs(r, round_id, clip_ids, segments, n_pairs, model=None)  # uniform
+    round_id = worker.clips.round_row(r)
+    clip_ids = worker.clips.insert_clips(r, round_id, files, segments)
+    added = worker.pairs.publish_pairs(r, round_id, clip_ids, segments, n_pairs, model=None)  # uniform
     return round_id, clip_ids, segments, added
 
 
@@ -144,19 +144,19 @@ def inserter_main(spec_path: Path) -> None:
     cfg = LoadConfig(**spec["config"])
     run_dir = Path(spec["run_dir"])
     w = _worker_for(spec["url"], Path(spec["data_dir"]), spec["experiment_id"])
-    w.acquire()
+    w.lease.acquire()
     # Round 0 was published before the load; continue from its clips.
     from sqlalchemy import select
 
     from app.models import Clip
 
     r = 0
-    round_id = w.round_row(0)
+    round_id = w.clips.round_row(0)
     with w.db.read_session() as s:
         clip_ids = list(s.scalars(select(Clip.id).where(Clip.round_id == round_id).order_by(Clip.key)))
     from trainer.types import Segment
 
-    segments = [Segment.load(f) for f in sorted(w.segments_dir(0).glob("*.npz"))]  # clip-key order
+    segments = [Segment.load(f) for f in sorted(w.files.segments_dir(0).glob("*.npz"))]  # clip-key order
     out: dict[str, Any] = {"rounds": 1, "clips": len(clip_ids), "pairs": 0, "round_s": [], "topup_s": [], "errors": []}
     (run_dir / "worker.ready").write_text("ready\n")
     next_round = time.monotonic() + cfg.round_every
@@ -172,7 +172,7 @@ def inserter_main(spec_path: Path) -> None:
                 out["clips"] += len(clip_ids)
                 next_round = time.monotonic() + cfg.round_every
             else:
-                added = w.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round, model=None)
+                added = w.pairs.publish_pairs(r, round_id, clip_ids, segments, cfg.pairs_per_round, model=None)
                 out["topup_s"].append(time.perf_counter() - t0)
             out["pairs"] += added
             if time.monotonic() - last_beat > 1.0:
@@ -183,7 +183,7 @@ def inserter_main(spec_path: Path) -> None:
         pause = time.monotonic() + cfg.topup_every
         while time.monotonic() < pause and not (run_dir / "worker.stop").exists():
             time.sleep(0.05)
-    w.release()
+    w.lease.release()
     w.db.dispose()
     (run_dir / "worker.json").write_text(json.dumps(out))
 

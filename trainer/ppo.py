@@ -335,7 +335,7 @@ class PolicyBundle:
         so a full disk mid-save raises ``OSError(ENOSPC)`` and leaves any earlier files of
         this directory as they were. (torch writing to a path on a full disk fails with an
         obscure "unexpected pos" RuntimeError instead.) For the three files to change
-        together, save into a fresh directory and rename it (trainer/worker.py's
+        together, save into a fresh directory and rename it (trainer/worker/paths.py's
         ``atomic_dir``) or commit with a state file afterwards (trainer/run.py).
         """
         directory = Path(directory)

@@ -1,8 +1,8 @@
 """Publishing a new round's pairs never leaves a labeller with "nothing to label".
 
 The worker inserts the new round's pairs before it retires the older rounds' unstarted
-pairs (``ExperimentWorker.publish_pairs``). Checked on a real SQLite file and a fresh
-PostgreSQL database through the worker's own code and the app's own assignment rule
+pairs (``trainer.worker.pairs.PairQueue.publish_pairs``). Checked on a real SQLite file
+and a fresh PostgreSQL database through the worker's own code and the app's own assignment rule
 (``app.assignment.next_assignments``), the one that ``GET /experiments/{id}/next`` runs:
 
 - after every transaction the worker commits while publishing, a labeller who asks gets
@@ -67,12 +67,12 @@ def publish_round(
     """What the publish stage does after rendering: round row, clip rows, then ``pairs``
     pairs, uniform (no reward model to rank by)."""
     segments = _segments(r, clips)
-    seg_dir = worker.segments_dir(r)
+    seg_dir = worker.files.segments_dir(r)
     seg_dir.mkdir(parents=True, exist_ok=True)
     files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
-    round_id = worker.round_row(r)
-    clip_ids = worker.insert_clips(r, round_id, files, segments)
-    added = worker.publish_pairs(r, round_id, clip_ids, segments, pairs, model=None)
+    round_id = worker.clips.round_row(r)
+    clip_ids = worker.clips.insert_clips(r, round_id, files, segments)
+    added = worker.pairs.publish_pairs(r, round_id, clip_ids, segments, pairs, model=None)
     return round_id, clip_ids, segments, added
 
 
@@ -123,7 +123,7 @@ def pairs_of_round(db: Database, round_id: int) -> set[int]:
 
 def open_pairs(worker: ExperimentWorker) -> int:
     with worker.db.read_session() as s:
-        return worker.open_pairs(s)
+        return worker.pairs.open_pairs(s)
 
 
 def stale_round(st: Setup) -> tuple[int, int, int]:
@@ -176,16 +176,16 @@ def test_a_worker_killed_between_insert_and_retire_publishes_again_without_dupli
     with st.db.read_session() as s:
         labels_before = s.execute(select(Label.id, Label.comparison_id, Label.choice)).all()
 
-    plain_insert = st.worker.insert_comparisons
+    plain_insert = st.worker.pairs.insert_comparisons
 
     def insert_then_die(round_id: int, pairs: list[tuple[int, int, float]]) -> int:
         plain_insert(round_id, pairs)
         raise Killed("killed after the insert committed")
 
-    st.worker.insert_comparisons = insert_then_die  # type: ignore[method-assign]
+    st.worker.pairs.insert_comparisons = insert_then_die  # type: ignore[method-assign]
     with pytest.raises(Killed):
         publish_round(st.worker, 1)
-    round1 = st.worker.round_row(1)
+    round1 = st.worker.clips.round_row(1)
     first = pairs_of_round(st.db, round1)
     assert len(first) == MAX_BACKLOG - 1
     # Killed before the retirement: both rounds' pairs are open, labellers are served.
@@ -211,7 +211,7 @@ def test_a_stale_pair_claimed_during_the_publish_is_kept_and_the_backlog_bound_h
     round0, labelled, held = stale_round(st)
     late = st.labellers[2]
     claimed: list[int] = []
-    plain_insert = st.worker.insert_comparisons
+    plain_insert = st.worker.pairs.insert_comparisons
 
     def insert_then_a_claim_lands(round_id: int, pairs: list[tuple[int, int, float]]) -> int:
         added = plain_insert(round_id, pairs)
@@ -228,7 +228,7 @@ def test_a_stale_pair_claimed_during_the_publish_is_kept_and_the_backlog_bound_h
             claimed.append(comp.id)
         return added
 
-    st.worker.insert_comparisons = insert_then_a_claim_lands  # type: ignore[method-assign]
+    st.worker.pairs.insert_comparisons = insert_then_a_claim_lands  # type: ignore[method-assign]
     round1, _, _, added = publish_round(st.worker, 1)
 
     assert added == MAX_BACKLOG - 1

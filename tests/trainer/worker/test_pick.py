@@ -158,7 +158,7 @@ def test_status_names_the_pick(trained, cli):
 @pytest.mark.slow
 def test_export_the_best_policy_then_evaluate_it(trained, cli, tmp_path):
     from trainer.ppo import load_bundle
-    from trainer.run import evaluate_bundle
+    from trainer.loop.evaluation import evaluate_bundle
 
     best = json.loads((trained.root / "best_policy.json").read_text())["round"]
     out = tmp_path / "shipped"
