@@ -209,8 +209,8 @@ def eval_(
 
     import gymnasium
 
-    from trainer.ppo import load_bundle
     from trainer.loop.evaluation import evaluate_bundle
+    from trainer.ppo import load_bundle
 
     try:
         bundle = load_bundle(directory, env_id, seed=seed)
