@@ -24,7 +24,8 @@ from trainer.bench.grid import Cell, GridSpec
 from trainer.bench.methods import uses_labels
 from trainer.bench.stats import mean_of, std_of, to_float
 from trainer.bench.timing import cpu_seconds
-from trainer.run import EVAL_SEED, METRIC_FIELDS, SELECTION_FILE, normalized_return
+from trainer.loop.evaluation import EVAL_SEED, normalized_return
+from trainer.loop.rundir import METRIC_FIELDS, SELECTION_FILE
 
 ROUND_FIELDS = ["env_id", "method", "regime", "teacher", "label_budget", "seed", "cell"] + METRIC_FIELDS
 SUMMARY_FIELDS = [
@@ -44,7 +45,7 @@ def reference(root: Path, spec: GridSpec) -> dict[str, Any]:
         saved = json.loads(path.read_text())
         if saved.get("env_id") == spec.env_id and saved.get("eval_episodes") == spec.eval_episodes:
             return saved
-    from trainer.run import reference_returns
+    from trainer.loop.start import reference_returns
 
     expert, rand = reference_returns(LearningSettings(env_id=spec.env_id, eval_episodes=spec.eval_episodes))
     data = {

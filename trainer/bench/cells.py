@@ -14,7 +14,8 @@ from app.contract.settings import LearningSettings
 from trainer.bench.grid import Cell, GridSpec
 from trainer.bench.methods import BASELINES, METHODS, REGIMES, TEACHERS, uses_labels
 from trainer.bench.timing import TIMING_FILE
-from trainer.run import STATE_FILE, config_identity, selection_missing
+from trainer.loop.pick import selection_missing
+from trainer.loop.rundir import STATE_FILE, config_identity
 
 
 def _settings_hash(data: dict[str, Any]) -> str:

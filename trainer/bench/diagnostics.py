@@ -15,7 +15,7 @@ from trainer.bench.grid import Cell
 from trainer.bench.markdown import table
 from trainer.bench.methods import METHOD_LABELS, METHODS
 from trainer.bench.stats import mean_of, to_float
-from trainer.run import PPO_STATS_FILE
+from trainer.loop.rundir import PPO_STATS_FILE
 
 
 def diagnostics(data: GridData, drop: float = 0.2) -> list[str]:

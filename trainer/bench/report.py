@@ -24,7 +24,7 @@ from trainer.bench.runner import REPO_ROOT
 from trainer.bench.stats import mean_of, to_float
 from trainer.bench.targets import target_checks
 from trainer.bench.timing import machine_description, timestamp
-from trainer.run import EVAL_SEED
+from trainer.loop.evaluation import EVAL_SEED
 
 
 def write_report(

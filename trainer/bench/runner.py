@@ -44,7 +44,7 @@ from trainer.bench.timing import (
     wait_with_cpu,
 )
 from trainer.files import atomic_write_bytes
-from trainer.run import STATE_FILE
+from trainer.loop.rundir import STATE_FILE
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PEER_DIR = REPO_ROOT / "benchmarks" / "imitation_peer"

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from trainer.bench.aggregate import _seed_stats
-from trainer.run import normalized_return
+from trainer.loop.evaluation import normalized_return
 
 
 def test_normalised_return_is_zero_for_random_and_one_for_the_expert():
