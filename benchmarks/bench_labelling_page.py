@@ -33,6 +33,8 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
+from preflab.serverproc import stop  # noqa: E402
+
 CHROMIUM = "/usr/bin/chromium"
 STEPS = 188  # 1.5 s of Hopper-v5
 
@@ -169,8 +171,7 @@ def main() -> None:
                           f" | drift corrections: {stats['driftCorrections']}")
                 browser.close()
         finally:
-            proc.terminate()
-            proc.wait(10)
+            stop(proc, grace_s=10)
 
 
 if __name__ == "__main__":

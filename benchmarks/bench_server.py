@@ -29,6 +29,8 @@ import httpx
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _loadgen import calibrate, client_cpu, cpu_seconds, machine, pct, start_server  # noqa: E402
 
+from preflab.serverproc import stop  # noqa: E402
+
 
 def seed(url: str, n_pairs: int, n_labellers: int) -> tuple[int, list[str]]:
     """Experiment, 2 clips per pair, ``n_pairs`` comparisons with random priorities, labellers."""
@@ -129,8 +131,7 @@ def main() -> None:
         stats = asyncio.run(run_load(base, tokens, exp_id, args.duration, args.warmup))
         server_cpu, used_client = cpu_seconds(proc.pid) - server_cpu0, client_cpu() - client_cpu0
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc, grace_s=10)
 
     import sqlite3
 

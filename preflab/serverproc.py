@@ -1,7 +1,7 @@
 """A real uvicorn serving preflab in a subprocess, for the tests and the benchmarks.
 
 ``start_uvicorn`` starts ``python -m app.server`` (uvicorn with its client deadlines) on a free
-port of 127.0.0.1 and returns once ``GET /healthz`` answers 200, so that what is tested
+port of 127.0.0.1 and returns once ``GET /healthz`` answers 200 (``stop`` ends it), so that what is tested
 and measured is the server as deployed: its own processes (``--workers``), real HTTP,
 settings read from the environment. tests/conftest.py (``start_server``) and
 benchmarks/_loadgen.py (``start_server``) both start their servers here; they differ only
@@ -19,6 +19,20 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import httpx
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
+    """Stop a server process as a service manager would: SIGTERM (uvicorn finishes the
+    requests it has), then SIGKILL if it is still there after ``grace_s``; returns once it
+    has exited. A process that already exited is left as it is."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def free_port() -> int:

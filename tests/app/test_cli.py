@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from app.auth import find_labeller_by_token
 from app.models import Experiment, Labeller
 from app.settings import get_settings
+from preflab.serverproc import stop
 from tests.app.api_support import opened
 from tests.conftest import free_port, server_env
 
@@ -320,5 +321,4 @@ def test_serve_migrates_and_answers(tmp_path):
                 pass
             assert time.monotonic() - answered_at < 4
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc, grace_s=10)

@@ -19,6 +19,7 @@ import pytest
 from sqlalchemy import select, text, update
 
 from app.models import BrowserSession, Labeller
+from preflab.serverproc import stop
 from tests.app.api_support import add_labeller, bearer, opened, seed
 from tests.conftest import LiveServer, free_port, make_admin, server_env, start_server
 from tests.security.support import meta_csrf
@@ -90,13 +91,7 @@ def serve_process(db_url, tmp_path) -> Iterator[tuple[str, Path, subprocess.Pope
             time.sleep(0.2)
         yield base, log_path, proc
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop(proc)
 
 
 def test_the_server_log_never_shows_a_token(db_url, serve_process):
