@@ -13,6 +13,10 @@ bench_app = typer.Typer(help="Benchmarks: the paper's comparison grid and its re
 
 DEFAULT_OUT = Path("benchmarks/results/paper")
 QUICK_OUT = Path("benchmarks/out/paper-quick")
+RESULTS = DEFAULT_OUT.parent
+"""Every grid ``preflab bench report`` reads, each in its own folder with its report."""
+INDEX = Path("docs/results.md")
+"""The results index; the env pages go in the folder beside it (``docs/results/``)."""
 
 
 def default_out(env_id: str, quick: bool = False) -> Path:
@@ -20,17 +24,6 @@ def default_out(env_id: str, quick: bool = False) -> Path:
     other env's beside it (benchmarks/results/paper-humanoid-v5)."""
     base = QUICK_OUT if quick else DEFAULT_OUT
     return base if env_id == "Hopper-v5" else base.with_name(f"{base.name}-{env_id.lower()}")
-
-
-def default_doc(env_id: str, out: Path | None = None) -> Path:
-    """A grid's report: docs/results.md for Hopper's, docs/results-humanoid-v5.md for
-    another env's. A grid of its own beside them (``--out benchmarks/results/paper-NAME``,
-    e.g. a longer Humanoid budget) gets docs/results-NAME.md, so it overwrites no other."""
-    if out is not None and out.parent.resolve() == DEFAULT_OUT.parent.resolve():
-        prefix = DEFAULT_OUT.name + "-"
-        if out.name.startswith(prefix) and out.name != default_out(env_id).name:
-            return Path(f"docs/results-{out.name[len(prefix) :]}.md")
-    return Path("docs/results.md") if env_id == "Hopper-v5" else Path(f"docs/results-{env_id.lower()}.md")
 
 
 def register(app: typer.Typer) -> None:
@@ -91,7 +84,7 @@ def paper(
         list[str], typer.Option("--set", help="A `preflab run` setting for every cell, KEY=VALUE (repeatable).")
     ] = [],
     doc: Annotated[
-        Path | None, typer.Option("--doc", help="Report to write (default docs/results.md; --quick: OUT/results.md).")
+        Path | None, typer.Option("--doc", help="Report to write (default OUT/report.md, its figures in OUT/figures).")
     ] = None,
     path: Annotated[
         str | None,
@@ -114,7 +107,7 @@ def paper(
     from subprocess import CalledProcessError
 
     from trainer.bench.grid import GridSpec, quick_spec
-    from trainer.bench.report import write_report
+    from trainer.bench.report import report_path, write_report
     from trainer.bench.runner import peer_available, run_grid
     from trainer.bench.runner import setup_peer as build_peer
 
@@ -166,11 +159,12 @@ def paper(
         raise typer.Exit(130) from None
     if dry_run:
         return
-    report = doc if doc is not None else (root / "results.md" if quick else default_doc(spec.env_id, root))
-    written = write_report(root, report)
+    written = write_report(root, doc if doc is not None else report_path(root))
     failed = [r for r in results if r.status == "failed"]
     typer.echo(f"report: {written}")
     typer.echo(f"tables: {root / 'summary.csv'}, {root / 'rounds.csv'}")
+    if not quick:
+        typer.echo(f"the env pages ({INDEX.with_suffix('')}/) follow with `preflab bench report`")
     if failed:
         typer.secho(f"{len(failed)} cell(s) failed; see their run.log; rerun to retry them", fg="red", err=True)
         raise typer.Exit(1)
@@ -185,37 +179,34 @@ def report(
         ),
     ] = None,
     doc: Annotated[
-        Path | None, typer.Option("--doc", help="Markdown file to write (plots go beside it; default per env).")
+        Path | None,
+        typer.Option(
+            "--doc",
+            help="With --out: the report to write (default OUT/report.md). Without: the index (default "
+            "docs/results.md; the env pages go in the folder of its name, docs/results/).",
+        ),
     ] = None,
 ) -> None:
-    """Rewrite the report from the CSV files of a grid (finished cells only).
+    """Rewrite the reports from the CSV files of the grids (finished cells only).
 
-    Without --out: Hopper's grid (benchmarks/results/paper) goes to docs/results.md, each
-    other env's grid beside it (benchmarks/results/paper-humanoid-v5) to its own report
-    (docs/results-humanoid-v5.md), and docs/results.md gets a section for each of them."""
-    from trainer.bench.grid import load_spec
-    from trainer.bench.report import write_report
+    Without --out: every grid under benchmarks/results gets its full report beside its data
+    (benchmarks/results/GRID/report.md, figures in GRID/figures/), each env a short page
+    (docs/results/hopper-v5.md: the default against its baselines), docs/results.md
+    links them all, and benchmarks/headline.json holds every row."""
+    from trainer.bench.pages import write_results
+    from trainer.bench.report import report_path, write_report
 
     if out is not None:
         if not (out / "grid.json").exists():
             raise typer.BadParameter(f"{out} holds no grid (no grid.json); run `preflab bench paper --out {out}` first",
                                      param_hint="--out")  # fmt: skip
-        env_id = load_spec(out).env_id
-        typer.echo(f"report: {write_report(out, doc if doc is not None else default_doc(env_id, out))}")
+        typer.echo(f"report: {write_report(out, doc if doc is not None else report_path(out))}")
         return
-    others = []
-    for other in sorted(DEFAULT_OUT.parent.glob(f"{DEFAULT_OUT.name}-*")):
-        if (other / "grid.json").exists():
-            others.append((other, default_doc(load_spec(other).env_id, other)))
-    if not (DEFAULT_OUT / "grid.json").exists():
-        raise typer.BadParameter(f"{DEFAULT_OUT} holds no grid (no grid.json); run `preflab bench paper` first",
+    if not list(RESULTS.glob("*/grid.json")):
+        raise typer.BadParameter(f"{RESULTS} holds no grid (no */grid.json); run `preflab bench paper` first",
                                  param_hint="--out")  # fmt: skip
-    main_doc = doc if doc is not None else default_doc("Hopper-v5")
-    write_report(DEFAULT_OUT, main_doc, others=others)  # writes the others' reports too
-    for path in [*(d for _, d in others), main_doc]:
+    # headline.json beside the grids it summarises (benchmarks/ from the repo root), never elsewhere.
+    written = write_results(RESULTS, doc if doc is not None else INDEX, RESULTS.parent / "headline.json")
+    for path in written[:-1]:
         typer.echo(f"report: {path}")
-    from trainer.bench.headline import write_headline
-
-    grids = sorted(p.parent for p in DEFAULT_OUT.parent.glob("*/grid.json"))
-    # Beside the grids it summarises (benchmarks/headline.json from the repo root), never elsewhere.
-    typer.echo(f"headline: {write_headline(grids, DEFAULT_OUT.parent.parent / 'headline.json')}")
+    typer.echo(f"headline: {written[-1]}")

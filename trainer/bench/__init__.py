@@ -26,6 +26,8 @@ One module per job:
 - ``targets``: the report's targets table (issue 5's targets, met or missed);
 - ``diagnostics``: where the return fell, and how far PPO moved the policy;
 - ``markdown``: Markdown values and tables;
-- ``report``: the Markdown report (``docs/results.md``);
+- ``report``: a grid's full Markdown report (``benchmarks/results/<grid>/report.md``);
+- ``pages``: the pages a reader opens first, one per env (``docs/results/hopper-v5.md``),
+  and the index ``docs/results.md``;
 - ``headline``: ``benchmarks/headline.json``, the grids' results in one file.
 """

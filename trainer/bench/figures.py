@@ -1,10 +1,12 @@
 """The report's figures, as SVG files beside it: the learning curves per demo regime and
 teacher (the paper's Figure 4), the BC loss (3a), the reward model's loss (3b) and the
-final return against the label budget."""
+final return against the label budget; and an env page's one figure
+(:func:`comparison_chart`)."""
 
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -169,3 +171,18 @@ def _label_sweep_chart(data: GridData) -> str | None:
             )
     return line_chart(series, title="Final normalised return against the number of labels", x_label="labels",
                       y_label="normalised return", chart_id="labels", ref_lines=[EXPERT_LINE])  # fmt: skip
+
+
+def comparison_chart(
+    title: str,
+    curves: Sequence[tuple[str, list[dict[str, Any]], str | None]],
+    levels: Sequence[tuple[str, float]],
+    chart_id: str,
+) -> str:
+    """An env page's figure: each (label, rounds.csv rows of its finished cells, colour)
+    as its normalised return per round, mean over seeds, against PPO env steps; each
+    (label, value) of ``levels`` (BC only) and the expert as a dashed line."""
+    series = [Series(label, _curve(rows, "env_steps")[0], None, color) for label, rows, color in curves if rows]
+    refs = [EXPERT_LINE, *(RefLine(label, value, BC_COLOR, "2 3") for label, value in levels)]
+    return line_chart(series, title=title, x_label="PPO env steps", y_label="normalised return (mean over seeds)",
+                      chart_id=chart_id, ref_lines=refs, integer_x=False)  # fmt: skip

@@ -1,7 +1,8 @@
 """``benchmarks/headline.json``: the grids' results in one machine-readable summary, one
 value per seed, written with the reports (``preflab bench report``).
 
-A row is one (env, path, demos, teacher, labels, steps, method) over its finished seeds:
+A row is one (grid, env, path, demos, teacher, labels, steps, method) over its finished
+seeds (``grid``: the results directory's name, e.g. ``product``):
 ``final`` is the last round's normalised true return, ``shipped`` that of the policy the
 run ships (the learned reward's pick by the reward PPO trained on, else its raw pick,
 else the last round), ``worst_over_bc`` the worst round after PPO starts over the
@@ -54,7 +55,7 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
             cpu.append(round(seconds / 60, 1) if seconds is not None else None)
         out.append(
             {
-                "env": spec.env_id, "path": spec.path if teacher != "none" else "in-process", "demos": regime,
+                "grid": root.name, "env": spec.env_id, "path": spec.path if teacher != "none" else "in-process", "demos": regime,
                 "teacher": teacher, "labels": labels, "steps": spec.steps, "method": method,
                 "seeds": [c.seed for c in cells], "final": finals, "shipped": shipped,
                 "worst_over_bc": worst, "cpu_min": cpu,
@@ -70,6 +71,11 @@ def write_headline(roots: Iterable[Path], path: Path) -> Path:
     for root in roots:
         spec = load_spec(root, known_methods_only=True)
         rows += headline_rows(aggregate(spec, root), root)
+    return write_headline_rows(rows, path)
+
+
+def write_headline_rows(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Write ``rows`` (:func:`headline_rows` of each grid) to ``path``."""
     doc = {"generated": datetime.now(UTC).isoformat(timespec="seconds"), "rows": rows}
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode())

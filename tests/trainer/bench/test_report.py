@@ -1,5 +1,6 @@
 """The report (``trainer.bench.report``, ``preflab bench report``): methods it does not
-know, one report per env linked from Hopper's, the summary table and the unfinished list."""
+know, a grid's report beside its data (or where --doc says), the summary table and the
+unfinished list. The env pages and the index: test_pages.py."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from dataclasses import asdict
 from typer.testing import CliRunner
 
 from preflab.cli import app
+from tests.trainer.bench.grid_support import flat_text, write_grid
 from trainer.bench.aggregate import GridData
 from trainer.bench.grid import Cell, GridSpec
 from trainer.bench.report import _missing_lines, _summary_table, write_report
@@ -23,46 +25,37 @@ def test_the_report_leaves_out_methods_this_version_does_not_know(tmp_path):
     spec = asdict(GridSpec(methods=("bc_only", "bc_pref+from-a-newer-preflab"), regimes=("few",), teachers=("oracle",),
                            seeds=(0,), sweep=(), steps=2048, rounds=2, eval_episodes=1))  # fmt: skip
     (out / "grid.json").write_text(json.dumps(spec))
-    doc = write_report(out, out / "results.md").read_text()
+    doc = write_report(out, out / "report.md").read_text()
     assert "Cells finished: 0 of 1" in doc
     assert "from-a-newer-preflab" not in doc
     assert json.loads((out / "grid.json").read_text())["methods"] == ["bc_only", "bc_pref+from-a-newer-preflab"]
 
 
-def test_bench_report_writes_each_envs_report_and_links_them_from_the_hopper_one(tmp_path, monkeypatch):
-    """`preflab bench report` with no --out: Hopper's grid to docs/results.md, a Humanoid grid
-    beside it to docs/results-humanoid-v5.md, and a Humanoid section in docs/results.md."""
+def test_bench_report_writes_a_grids_report_beside_its_data_or_where_doc_says(tmp_path, monkeypatch):
+    """`preflab bench report --out GRID`: GRID/report.md with its figures in GRID/figures/;
+    `--doc` chooses another file, its figures beside it under its own name."""
     monkeypatch.chdir(tmp_path)
-    grids = (("Hopper-v5", "paper", 3000.0, 2048), ("Humanoid-v5", "paper-humanoid-v5", 5100.0, 2048),
-             ("Humanoid-v5", "paper-humanoid-v5-long", 5100.0, 4096))  # fmt: skip
-    for env_id, name, expert, steps in grids:
-        root = tmp_path / "benchmarks" / "results" / name
-        root.mkdir(parents=True)
-        spec = GridSpec(env_id=env_id, methods=("bc_only",), regimes=("few",), teachers=("oracle",), seeds=(0,),
-                        sweep=(), steps=steps, rounds=2, eval_episodes=1)  # fmt: skip
-        (root / "grid.json").write_text(json.dumps(asdict(spec)))
-        (root / "reference.json").write_text(json.dumps(
-            {"env_id": env_id, "eval_episodes": 1, "expert_return": expert, "random_return": 10.0}))  # fmt: skip
-    result = CliRunner().invoke(app, ["bench", "report"])
-    assert result.exit_code == 0, result.output
-    hopper = (tmp_path / "docs" / "results.md").read_text()
-    # The machine-readable summary lands beside the grids it read, not in the repo this runs from.
-    headline = json.loads((tmp_path / "benchmarks" / "headline.json").read_text())
-    assert {r["env"] for r in headline["rows"]} <= {"Hopper-v5", "Humanoid-v5"} and "generated" in headline
-    humanoid = (tmp_path / "docs" / "results-humanoid-v5.md").read_text()
-    assert "Env Hopper-v5" in hopper and "R_expert = 3000.0" in hopper
-    assert "Env Humanoid-v5" in humanoid and "R_expert = 5100.0" in humanoid and "Env Hopper-v5" not in humanoid
-    section = hopper[hopper.index("## Humanoid-v5, 2,048 PPO steps"):]
-    assert "[results-humanoid-v5.md](results-humanoid-v5.md)" in section and "R_expert = 5100.0" in section
-    # A second Humanoid grid (another budget) gets its own report and section; neither overwrites the other.
-    long = (tmp_path / "docs" / "results-humanoid-v5-long.md").read_text()
-    assert "paper-humanoid-v5-long" in long and "4,096 PPO env steps" in long and "4,096" not in humanoid
-    assert "[results-humanoid-v5-long.md](results-humanoid-v5-long.md)" in hopper[hopper.index("## Humanoid-v5, 4,096"):]
-    # One grid asked for by --out gets its env's report.
+    results = tmp_path / "benchmarks" / "results"
+    spec = GridSpec(env_id="Humanoid-v5", methods=("bc_only",), regimes=("some",), teachers=("oracle",), seeds=(0,),
+                    sweep=(), steps=4096, rounds=2, eval_episodes=1)  # fmt: skip
+    root = write_grid(results, "paper-humanoid-v5", spec, {("bc_only", 0): [0.25]}, expert=5100.0)
     one = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5"])
-    assert one.exit_code == 0 and "results-humanoid-v5.md" in one.output
-    other = CliRunner().invoke(app, ["bench", "report", "--out", "benchmarks/results/paper-humanoid-v5-long"])
-    assert other.exit_code == 0 and "docs/results-humanoid-v5-long.md" in other.output
+    assert one.exit_code == 0, one.output
+    assert "report: benchmarks/results/paper-humanoid-v5/report.md" in one.output
+    report = (root / "report.md").read_text()
+    assert "Env Humanoid-v5" in report and "R_expert = 5100.0" in report and "4,096 PPO env steps" in report
+    assert "](figures/fig4_some_oracle.svg)" in report and (root / "figures" / "fig4_some_oracle.svg").exists()
+    assert not (tmp_path / "docs").exists()  # one grid's report touches no page
+    chosen = CliRunner().invoke(app, ["bench", "report", "--out", str(root), "--doc", "elsewhere/humanoid.md"])
+    assert chosen.exit_code == 0, chosen.output
+    assert "](humanoid-figures/fig4_some_oracle.svg)" in (tmp_path / "elsewhere" / "humanoid.md").read_text()
+    assert (tmp_path / "elsewhere" / "humanoid-figures" / "fig4_some_oracle.svg").exists()
+    # Without a grid there is nothing to report.
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    monkeypatch.chdir(empty)
+    none = CliRunner().invoke(app, ["bench", "report"])
+    assert none.exit_code == 2 and "holds no grid" in flat_text(none)
 
 
 def test_the_summary_table_shows_the_late_mean_and_the_pick_by_ppos_reward():
@@ -104,4 +97,3 @@ def test_the_reports_unfinished_list_names_each_setting_once_with_its_missing_se
         "- bc_pref few oracle 100 labels: seed 0",
     ]
     assert _missing_lines(missing, most=2)[-1] == "- … and 2 more"
-

@@ -53,7 +53,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert all(s["ref_cpu_seeds"] == "1" and float(s["ref_cpu_time_s_mean"]) > 0 for s in summary)
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
-    doc = (out / "results.md").read_text()
+    doc = (out / "report.md").read_text()
     assert "| normalised return ≥ 0.9 (final round; the mean over seeds) | " in doc
     assert f"preflab bench paper --out {out}" in doc and "Cells finished: 3 of 3" in doc
     for link in re.findall(r"\]\(([^)]+\.svg)\)", doc):
@@ -65,7 +65,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert [r["round"] for r in stats] == ["1", "2"]
     assert "| BC + preferences (SB3's PPO lr 3e-4) | few | oracle | 8 | 1 |" in ppo_section
     assert "| preferences only | none | oracle | 8 | 1 |" in ppo_section
-    fig4 = (out / "results-figures" / "fig4_few_oracle.svg").read_text()
+    fig4 = (out / "figures" / "fig4_few_oracle.svg").read_text()
     assert fig4.count('class="point"') == 6  # two methods with curves × three rounds; BC only is a line
 
     # Starting again finds everything finished and runs nothing.
@@ -102,7 +102,7 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert added.exit_code == 0, added.output
     assert "1 cells, 0 finished, 1 to run" in added.output
     assert load_spec(out).methods == ("bc_only", "bc_pref", "pref_only", "true_reward")
-    assert "Cells finished: 4 of 4" in (out / "results.md").read_text()
+    assert "Cells finished: 4 of 4" in (out / "report.md").read_text()
 
 
 def test_a_cell_locked_by_another_process_is_left_alone(tmp_path):
