@@ -266,6 +266,8 @@ def bench_command(
             args += [flag, str(getattr(spec, key))]
     for key, value in spec.overrides.items():
         args += ["--set", f"{key}={value if isinstance(value, str) else json.dumps(value)}"]
+    if method == "imitation":
+        args.append("--setup-peer")  # its own venv, built where it is missing
     return " ".join(shlex.quote(a) for a in args)
 
 

@@ -109,7 +109,7 @@ def test_a_row_with_no_finished_seed_is_not_run_yet_with_the_command_that_runs_i
     commands = _commands(page)
     assert commands["imitation (peer)"] == (
         "preflab bench paper --out benchmarks/results/default-in-process --methods imitation --regimes bundled "
-        "--teachers oracle --seeds 0,1,2 --sweep ''"
+        "--teachers oracle --seeds 0,1,2 --sweep '' --setup-peer"
     )
     # Humanoid's default has no grid yet: its command makes one at the default's settings.
     humanoid = (reported / "docs" / "results" / "humanoid-v5.md").read_text()
