@@ -35,7 +35,7 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
     out = []
     for (method, regime, teacher, labels), cells in sorted(groups.items()):
         cells.sort(key=lambda c: c.seed)
-        finals, shipped, worst, cpu = [], [], [], []
+        finals, shipped, worst, cpu, cpu_ref = [], [], [], [], []
         for cell in cells:
             rounds = sorted(
                 (r for r in data.rows if r["cell"] == str(data.cells[cell].relative_to(root))),
@@ -53,12 +53,14 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
             worst.append(min(later) / start if later and start and start > 0 else None)
             seconds = cpu_seconds(data.cells[cell])
             cpu.append(round(seconds / 60, 1) if seconds is not None else None)
+            at_ref = cpu_seconds(data.cells[cell], at_reference_speed=True)
+            cpu_ref.append(round(at_ref / 60, 1) if at_ref is not None else None)
         out.append(
             {
                 "grid": root.name, "env": spec.env_id, "path": spec.path if teacher != "none" else "in-process", "demos": regime,
                 "teacher": teacher, "labels": labels, "steps": spec.steps, "method": method,
                 "seeds": [c.seed for c in cells], "final": finals, "shipped": shipped,
-                "worst_over_bc": worst, "cpu_min": cpu,
+                "worst_over_bc": worst, "cpu_min": cpu, "cpu_min_at_reference": cpu_ref,
                 **({"pace_s": spec.teacher_pace} if spec.path == "product" and teacher != "none" else {}),
             }
         )  # fmt: skip

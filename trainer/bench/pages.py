@@ -32,7 +32,7 @@ from trainer.bench.markdown import fmt, table
 from trainer.bench.methods import BASELINES, METHOD_COLORS, METHODS, uses_demos, uses_labels
 from trainer.bench.report import report_path, write_report
 from trainer.bench.stats import mean_interval
-from trainer.bench.targets import target_checks
+from trainer.bench.targets import loop_checks, target_checks
 
 HEADLINE_ENV = "Hopper-v5"
 """The env whose page carries the issue's targets (trainer.bench.targets), and comes first."""
@@ -397,8 +397,13 @@ def _target_lines(env_id: str, rows: list[Row]) -> list[str]:
         summary.append(dict(base, method=role, regime=DEFAULT.regimes[0],
                             teacher=DEFAULT.teachers[0] if labels else "none", label_budget=labels))  # fmt: skip
     spec = replace(DEFAULT, env_id=env_id)
+    return _checklist(target_checks(GridData(spec, {}, [], summary, {}, {}), "default"))
+
+
+def _checklist(checks: list[tuple[str, str, str]]) -> list[str]:
+    """(target, measured, verdict) as a markdown checklist: [x] met, [ ] missed, no box otherwise."""
     lines = []
-    for target, measured, verdict in target_checks(GridData(spec, {}, [], summary, {}, {}), "default"):
+    for target, measured, verdict in checks:
         plain = verdict.replace("**", "")
         box = "[x] " if plain.startswith("met") else "[ ] " if plain.startswith("missed") else ""
         extra = plain.removeprefix("met").removeprefix("missed").strip()
@@ -448,7 +453,10 @@ def env_page_lines(env_id: str, grids: list[Grid], page: Path, results: Path) ->
         "",
     ]
     if env_id == HEADLINE_ENV:
-        lines += ["## The issue's targets", "", "The default's row held against the rows above:", ""]
+        lines += ["## The product loop's targets", "",
+                  "The default as users run it (`benchmarks/headline.json`'s rows; oracle teacher, 1M PPO steps):", ""]  # fmt: skip
+        lines += _checklist(loop_checks([r for g in grids for r in g.seed_rows if r["env"] == env_id])) + [""]
+        lines += ["## The paper comparison's targets", "", "The default's row held against the rows above:", ""]
         lines += _target_lines(env_id, rows) + [""]
     caption = (f"{env_id}: the normalised true return per round, mean over seeds, of the rows above that have "
                "rounds; dotted: BC only; dashed: the expert (1.0).")  # fmt: skip

@@ -1,6 +1,11 @@
-"""The report's targets table: issue 5's targets for a BC + preferences method at the
-headline budget (return, the learned reward's pick, the ratio to its baselines, labels to
-0.8, the dip after PPO starts, CPU time), each measured and met or missed."""
+"""Targets, each measured and met or missed.
+
+- ``target_checks``: the paper comparison's targets for a BC + preferences method at the
+  headline budget (return, the learned reward's pick, the ratio to its baselines, labels
+  to 0.8, the dip after PPO starts, CPU time), from a grid's summary;
+- ``loop_checks``: the product loop's targets on Hopper-v5 (what `preflab up` runs, its
+  few-demo regime, a mistaken teacher, a small label budget, CPU time), from the rows of
+  ``benchmarks/headline.json`` (one value per seed)."""
 
 from __future__ import annotations
 
@@ -167,3 +172,73 @@ def _cpu_check(ours: dict[str, Any]) -> Check:
         return ("one run under 25 min of one core", measured, _verdict(cpu < 25 * 60))
     measured = f"{fmt(wall / 60 if wall else None, 1)} min wall (CPU time not recorded; the machine was shared)"
     return ("one run under 25 min of one core", measured, "not measured")
+
+
+# ----------------------------------------------------------------- the product loop's
+
+
+def _default_rows(rows: list[dict[str, Any]], **want: Any) -> list[dict[str, Any]]:
+    """The default method's rows at 1M steps matching ``want``; product path first."""
+    got = [r for r in rows if r["method"] == "default" and r["steps"] == 1_000_000
+           and all(r.get(k) == v for k, v in want.items())]  # fmt: skip
+    return sorted(got, key=lambda r: (r["path"] != "product", r.get("pace_s", 0.0) or 0.0))
+
+
+def _values(row: dict[str, Any], key: str) -> list[float]:
+    return [v for v in row.get(key, []) if v is not None]
+
+
+def _mean_check(target: str, row: dict[str, Any] | None, key: str, floor: float, each: float | None) -> Check:
+    """Mean over seeds ≥ ``floor`` (and every seed ≥ ``each``)."""
+    if row is None or not _values(row, key):
+        return (target, "not run yet", "–")
+    vals = _values(row, key)
+    mean = sum(vals) / len(vals)
+    per_seed = ", ".join(f"{s}: {fmt(v)}" for s, v in zip(row["seeds"], row[key]))
+    where = "" if row["path"] == "product" else f", path {row['path']}"
+    ok = mean >= floor and (each is None or min(vals) >= each)
+    return (target, f"{fmt(mean)} over {len(vals)} seeds ({per_seed}{where})", _verdict(ok))
+
+
+def loop_checks(rows: list[dict[str, Any]]) -> list[Check]:
+    """The product loop's targets on Hopper-v5 (oracle teacher, 500 labels, 1M steps, five
+    seeds unless said), from headline rows; a target needing five seeds is open until
+    they ran, unless the seeds so far already decide it."""
+    bundled = next(iter(_default_rows(rows, demos="bundled", teacher="oracle", labels=500, path="product")), None)
+    checks = [
+        _mean_check("final policy: mean ≥ 1.15, every seed ≥ 1.0 (product path, bundled demos)", bundled, "final",
+                    1.15, 1.0),
+        _mean_check("shipped policy: mean ≥ 1.15, every seed ≥ 1.0", bundled, "shipped", 1.15, 1.0),
+    ]  # fmt: skip
+    if bundled is not None and _values(bundled, "worst_over_bc"):
+        worst = _values(bundled, "worst_over_bc")
+        good, n = sum(w >= 0.8 for w in worst), len(worst)
+        verdict = _verdict(good >= 4) if good >= 4 or n - good > 1 else f"open ({n} of 5 seeds run)"
+        per_seed = ", ".join(fmt(w) for w in worst)
+        checks.append(("no collapse: worst round after PPO starts ≥ 0.8 × BC in 4 of 5 seeds",
+                       f"{good} of {n} seeds ({per_seed})", verdict))  # fmt: skip
+    else:
+        checks.append(("no collapse: worst round after PPO starts ≥ 0.8 × BC in 4 of 5 seeds", "not run yet", "–"))
+    few = next(iter(_default_rows(rows, demos="few", teacher="oracle", labels=500)), None)
+    few_check = _mean_check("the paper's few-demo regime: mean ≥ 1.05", few, "final", 1.05, None)
+    if few is not None and len(_values(few, "final")) > 1:
+        vals = _values(few, "final")
+        mean = sum(vals) / len(vals)
+        std = (sum((v - mean) ** 2 for v in vals) / len(vals)) ** 0.5
+        ci = mean_interval(mean, std, len(vals))
+        ok = few_check[2] == _verdict(True) and ci is not None and ci[0] >= 1.0
+        few_check = (few_check[0] + ", 95 % interval's low end ≥ 1.0",
+                     few_check[1] + (f"; interval {ci[0]:.2f} to {ci[1]:.2f}" if ci else ""), _verdict(ok))  # fmt: skip
+    checks.append(few_check)
+    mistake = next(iter(_default_rows(rows, teacher="mistake", labels=500)), None)
+    checks.append(_mean_check("a mistaken teacher (ε = 0.1): mean ≥ 1.0", mistake, "final", 1.0, None))
+    small = next(iter(_default_rows(rows, demos="few", teacher="oracle", labels=100)), None)
+    checks.append(_mean_check("100 labels, few demos: mean ≥ 0.9", small, "final", 0.9, None))
+    if bundled is not None and _values(bundled, "cpu_min_at_reference"):
+        cpu = _values(bundled, "cpu_min_at_reference")
+        mean = sum(cpu) / len(cpu)
+        measured = f"{mean:.1f} CPU-min at the reference speed ({fmt(sum(_values(bundled, 'cpu_min')) / len(cpu), 1)} as measured)"
+        checks.append(("≤ 20 CPU-min per 1M-step run", measured, _verdict(mean <= 20)))
+    else:
+        checks.append(("≤ 20 CPU-min per 1M-step run", "not measured", "–"))
+    return checks

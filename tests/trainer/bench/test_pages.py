@@ -94,8 +94,12 @@ def test_the_env_page_gives_each_compared_method_its_mean_interval_and_seeds(rep
     svg = (reported / "docs" / "results" / "hopper-v5.svg").read_text()
     assert "](hopper-v5.svg)" in page and svg.startswith("<svg")
     assert svg.count('class="point"') == 3 + 3 + 2  # the default, preferences only (3 rounds), PPO (2 rounds)
-    # Hopper's page checks the targets on these rows.
-    targets = page.split("## The issue's targets")[1].split("## ")[0]
+    # Hopper's page checks the product loop's targets on the default's seeds ...
+    loop = page.split("## The product loop's targets")[1].split("## ")[0]
+    assert "- [ ] final policy: mean ≥ 1.15, every seed ≥ 1.0 (product path, bundled demos): 1.10 over" in loop
+    assert "- the paper's few-demo regime: mean ≥ 1.05: not run yet" in loop
+    # ... and the paper comparison's targets on these rows.
+    targets = page.split("## The paper comparison's targets")[1].split("## ")[0]
     assert "- [x] normalised return ≥ 0.9 (final round; the mean over seeds): 1.10" in targets
     assert "- [x] ≥ 1.3× preferences only: 1.10 vs 0.30" in targets and "- [x] above BC only: 1.10 vs 0.90" in targets
     assert "≥ 1.3× the imitation peer: not run" in targets

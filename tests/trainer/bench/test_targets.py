@@ -9,7 +9,7 @@ import pytest
 from trainer.bench.aggregate import GridData
 from trainer.bench.grid import GridSpec
 from trainer.bench.stats import mean_interval
-from trainer.bench.targets import target_checks
+from trainer.bench.targets import loop_checks, target_checks
 
 
 def test_a_variant_is_held_against_its_baselines_same_variant_and_the_plain_ones():
@@ -78,3 +78,41 @@ def test_the_cpu_time_target_is_held_at_the_reference_machines_speed():
     checks = {t: (m, v) for t, m, v in target_checks(GridData(spec, {}, [], [unscaled], {}, {}), "bc_pref")}
     assert checks["one run under 25 min of one core"][1] == "**missed**"  # 50 CPU-min, speed unknown
 
+
+
+def _headline_row(**kw):
+    row = {"grid": "product", "env": "Hopper-v5", "path": "product", "demos": "bundled", "teacher": "oracle",
+           "labels": 500, "steps": 1_000_000, "method": "default", "seeds": [0, 1, 2], "final": [1.2, 1.18, 1.16],
+           "shipped": [1.2, 0.95, 1.16], "worst_over_bc": [0.9, 0.5, 0.6], "cpu_min": [30.0, 30.0, 30.0],
+           "cpu_min_at_reference": [18.0, 19.0, 20.0]}  # fmt: skip
+    row.update(kw)
+    return row
+
+
+def test_the_product_loops_targets_read_one_value_per_seed():
+    """Each of the product loop's targets is judged on the default's per-seed values: a mean
+    above the bar with one seed under 1.0 misses; 2 of 3 seeds under 0.8 × BC already miss
+    "4 of 5"; a regime nobody ran is "not run yet"; a mistaken teacher's row on the
+    in-process path counts and says its path."""
+    checks = {target: (measured, verdict) for target, measured, verdict in loop_checks([
+        _headline_row(),
+        _headline_row(grid="default-in-process", path="in-process", teacher="mistake", final=[1.01, 1.0]),
+        _headline_row(grid="paper", method="bc_pref", demos="few"),  # not the default: ignored
+    ])}  # fmt: skip
+    final = checks["final policy: mean ≥ 1.15, every seed ≥ 1.0 (product path, bundled demos)"]
+    assert final == ("1.18 over 3 seeds (0: 1.20, 1: 1.18, 2: 1.16)", "**met**")
+    assert checks["shipped policy: mean ≥ 1.15, every seed ≥ 1.0"][1] == "**missed**"  # 0.95 on seed 1
+    assert checks["no collapse: worst round after PPO starts ≥ 0.8 × BC in 4 of 5 seeds"] == (
+        "1 of 3 seeds (0.90, 0.50, 0.60)", "**missed**")
+    assert checks["the paper's few-demo regime: mean ≥ 1.05"] == ("not run yet", "–")
+    mistake = checks["a mistaken teacher (ε = 0.1): mean ≥ 1.0"]
+    assert mistake[1] == "**met**" and "path in-process" in mistake[0]
+    assert checks["≤ 20 CPU-min per 1M-step run"][1] == "**met**"  # 19.0 at the reference speed, 30 as measured
+
+
+def test_no_collapse_stays_open_while_the_seeds_run_so_far_cannot_decide_it():
+    [collapse] = [c for c in loop_checks([_headline_row(worst_over_bc=[0.9, 0.85, 0.6])]) if c[0].startswith("no ")]
+    assert collapse[2] == "open (3 of 5 seeds run)"
+    [done] = [c for c in loop_checks([_headline_row(seeds=[0, 1, 2, 3, 4], worst_over_bc=[0.9, 0.85, 0.6, 0.8, 0.95])])
+              if c[0].startswith("no ")]  # fmt: skip
+    assert done[1:] == ("4 of 5 seeds (0.90, 0.85, 0.60, 0.80, 0.95)", "**met**")
