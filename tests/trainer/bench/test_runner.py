@@ -7,6 +7,7 @@ from __future__ import annotations
 import fcntl
 import json
 import re
+import shutil
 
 import pytest
 
@@ -15,15 +16,27 @@ from trainer.bench.cells import cell_dir
 from trainer.bench.grid import GridSpec, load_spec
 
 
-@pytest.mark.slow
-def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
-    out = tmp_path / "grid"
-    # The report lists the commands that made it, as typed (sys.argv).
-    monkeypatch.setattr("sys.argv", ["/usr/bin/preflab", "bench", "paper", "--out", str(out)])
-    result = run_bench(out, "--methods", "bc_only,bc_pref,pref_only")
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    """A tiny grid (BC only, BC + preferences, preferences only; real runs, real MuJoCo),
+    run once for the tests below that only read it."""
+    out = tmp_path_factory.mktemp("tiny") / "grid"
+    with pytest.MonkeyPatch.context() as mp:
+        # The report lists the commands that made it, as typed (sys.argv).
+        mp.setattr("sys.argv", ["/usr/bin/preflab", "bench", "paper", "--out", str(out)])
+        result = run_bench(out, "--methods", "bc_only,bc_pref,pref_only")
     assert result.exit_code == 0, result.output
     assert "3 to run" in result.output
+    return out
 
+
+def _cell(out, method):
+    return cell_dir(out, load_spec(out), first_cell(out, method))
+
+
+@pytest.mark.slow
+def test_a_grids_rounds_are_normalised_by_its_own_reference_returns(tiny_grid):
+    out = tiny_grid
     ref = json.loads((out / "reference.json").read_text())
     assert ref["expert_return"] > 3000 and ref["random_return"] < 100
     rounds = csv_rows(out / "rounds.csv")
@@ -40,36 +53,51 @@ def test_tiny_grid_runs_resumes_and_reports(tmp_path, monkeypatch):
     # BC only and BC + preferences start from the same cloned policy (same seed, same demos).
     assert by_method["bc_only"][0]["true_return_mean"] == by_method["bc_pref"][0]["true_return_mean"]
 
+
+@pytest.mark.slow
+def test_the_summary_holds_each_runs_pick_and_its_cpu_time(tiny_grid):
+    out = tiny_grid
     summary = csv_rows(out / "summary.csv")
     assert {(s["method"], s["seeds"]) for s in summary} == {("bc_only", "1"), ("bc_pref", "1"), ("pref_only", "1")}
     # The preference runs pick a policy with the learned reward; the pick is evaluated like a round.
     for method in ("bc_pref", "pref_only"):
-        sel = json.loads((cell_dir(out, load_spec(out), first_cell(out, method)) / "selection.json").read_text())
-        assert 0 <= sel["round"] <= 2 and len(sel["scores"]) == 3 and sel["round"] == max(range(3), key=sel["scores"].__getitem__)
+        sel = json.loads((_cell(out, method) / "selection.json").read_text())
+        assert 0 <= sel["round"] <= 2 and len(sel["scores"]) == 3
+        assert sel["round"] == max(range(3), key=sel["scores"].__getitem__)
         assert [s for s in summary if s["method"] == method][0]["selected_rounds"] == str(sel["round"])
-    timing = json.loads((cell_dir(out, load_spec(out), first_cell(out, "bc_pref")) / "timing.json").read_text())
+    timing = json.loads((_cell(out, "bc_pref") / "timing.json").read_text())
     assert 0 < timing["cpu_s"] and timing["starts"] == 1  # the run's own CPU time, for "25 min of one core"
     assert [start["probe_s"] > 0 for start in timing["per_start"]] == [True]  # ... and this machine's speed
     assert all(s["ref_cpu_seeds"] == "1" and float(s["ref_cpu_time_s_mean"]) > 0 for s in summary)
     assert all(float(s["cpu_time_s_mean"]) > 0 for s in summary)
 
+
+@pytest.mark.slow
+def test_the_report_lands_beside_the_grid_with_its_targets_figures_and_ppo_table(tiny_grid):
+    out = tiny_grid
     doc = (out / "report.md").read_text()
     assert "| normalised return ≥ 0.9 (final round; the mean over seeds) | " in doc
     assert f"preflab bench paper --out {out}" in doc and "Cells finished: 3 of 3" in doc
     for link in re.findall(r"\]\(([^)]+\.svg)\)", doc):
-        svg = (out / link).read_text()
-        assert svg.startswith("<svg")
+        assert (out / link).read_text().startswith("<svg")
     # Every preference and PPO run records its update statistics, and the report tabulates them.
     ppo_section = doc.split("## How far PPO moves the policy per update")[1].split("## ")[0]
-    stats = csv_rows(cell_dir(out, load_spec(out), first_cell(out, "bc_pref")) / "ppo_stats.csv")
-    assert [r["round"] for r in stats] == ["1", "2"]
+    assert [r["round"] for r in csv_rows(_cell(out, "bc_pref") / "ppo_stats.csv")] == ["1", "2"]
     assert "| BC + preferences (SB3's PPO lr 3e-4) | few | oracle | 8 | 1 |" in ppo_section
     assert "| preferences only | none | oracle | 8 | 1 |" in ppo_section
     fig4 = (out / "figures" / "fig4_few_oracle.svg").read_text()
     assert fig4.count('class="point"') == 6  # two methods with curves × three rounds; BC only is a line
 
-    # Starting again finds everything finished and runs nothing.
-    metrics = cell_dir(out, load_spec(out), first_cell(out, "bc_pref")) / "metrics.csv"
+
+@pytest.mark.slow
+def test_a_rerun_skips_finished_cells_resumes_cut_off_ones_and_adds_new_methods(tiny_grid, tmp_path):
+    """Stop anywhere and run again: finished cells are not rerun, a cell cut off after a
+    round resumes from it, a cell whose binaries did not come back (from git) starts over,
+    and a later call may add a method to the same directory (a copy of the tiny grid: a
+    results directory may move)."""
+    out = tmp_path / "grid"
+    shutil.copytree(tiny_grid, out)
+    metrics = _cell(out, "bc_pref") / "metrics.csv"
     before = metrics.read_text()
     again = run_bench(out, "--methods", "bc_only,bc_pref,pref_only")
     assert again.exit_code == 0, again.output
