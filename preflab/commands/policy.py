@@ -41,7 +41,7 @@ def trained_rounds(root: Path) -> list[int]:
 
 
 def _read_pick(root: Path) -> dict[str, Any] | None:
-    from trainer.worker import BEST_POLICY_FILE
+    from app.contract.layout import BEST_POLICY_FILE
 
     path = root / BEST_POLICY_FILE
     try:
@@ -81,8 +81,8 @@ def export(
     OUT gets policy.zip, vecnormalize.pkl and ppo_config.json (load them with
     trainer.ppo.load_bundle) and policy.json (experiment, env, round, how it was chosen,
     env steps)."""
+    from app.contract.layout import PICK_METHOD, experiment_dir, round_policy_dir
     from preflab.commands.worker import find_experiment
-    from trainer.worker import PICK_METHOD, experiment_dir, round_policy_dir
 
     if (round_ is not None) + best + last > 1:
         fail("Give at most one of --round N, --best, --last.", code=2)

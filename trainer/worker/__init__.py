@@ -23,23 +23,18 @@ others together and runs the loop), ``lease`` (the lease and its heartbeat),
 ``progress`` (the phase, the metric rows, the stages' wall time), ``publish`` (a
 policy's segments, clips and round rows), ``pairs`` (the queue of pairs: publish, top-up
 room, retire), ``labels`` (the database label source), ``events`` (the database
-events), ``errors`` (why a worker stops) and ``paths`` (where an experiment's files go).
+events), ``errors`` (why a worker stops) and ``paths`` (writing an experiment's files where
+``app.contract.layout`` says they go).
 """
 
 from trainer.worker.errors import DiskFullError, LostLeaseError, WorkerLockedError, WorkerStopped, disk_full_cause
-from trainer.worker.events import BEST_POLICY_FILE, PICK_METHOD
 from trainer.worker.experiment import ExperimentWorker
-from trainer.worker.paths import experiment_dir, round_policy_dir
 
 __all__ = [
-    "BEST_POLICY_FILE",
-    "PICK_METHOD",
     "DiskFullError",
     "ExperimentWorker",
     "LostLeaseError",
     "WorkerLockedError",
     "WorkerStopped",
     "disk_full_cause",
-    "experiment_dir",
-    "round_policy_dir",
 ]

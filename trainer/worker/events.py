@@ -9,15 +9,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from app.contract.layout import BEST_POLICY_FILE, PICK_METHOD
 from app.contract.settings import LearningSettings
 from trainer.loop.events import RunEvents
 from trainer.loop.rundir import SELECTION_FILE
 from trainer.worker.paths import ExperimentFiles, atomic_write_json
 from trainer.worker.progress import Progress
 from trainer.worker.publish import ClipPublisher
-
-BEST_POLICY_FILE = "best_policy.json"
-PICK_METHOD = "learned reward PPO trains on, over whole deterministic episodes"
 
 
 class DatabaseEvents(RunEvents):

@@ -13,6 +13,7 @@ import time
 import uuid
 from pathlib import Path
 
+from app.contract.layout import experiment_dir
 from app.contract.settings import LearningSettings, resolve
 from app.db import Database
 from app.models import Experiment
@@ -22,7 +23,7 @@ from trainer.worker.events import DatabaseEvents
 from trainer.worker.labels import DatabaseLabels
 from trainer.worker.lease import Lease
 from trainer.worker.pairs import PairQueue
-from trainer.worker.paths import ExperimentFiles, experiment_dir
+from trainer.worker.paths import ExperimentFiles
 from trainer.worker.progress import Progress
 from trainer.worker.publish import ClipPublisher
 

@@ -13,18 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.contract.layout import STATE_FILE, clip_rel, round_policy_dir, segments_dir
 from trainer.files import atomic_write_bytes
-
-
-def experiment_dir(data_dir: Path | str, experiment_id: int) -> Path:
-    """Where the worker keeps one experiment's run directory (``<data>/experiments/<id>``);
-    ``preflab policy export`` finds policies through it."""
-    return Path(data_dir).resolve() / "experiments" / str(experiment_id)
-
-
-def round_policy_dir(root: Path, r: int) -> Path:
-    """Round r's policy directory under an experiment directory (policy 0 is the BC clone)."""
-    return root / "checkpoints" / f"round_{r:03d}"
 
 
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
@@ -59,14 +49,14 @@ class ExperimentFiles:
 
     @property
     def state_path(self) -> Path:
-        return self.root / "state.json"
+        return self.root / STATE_FILE
 
     def policy_dir(self, r: int) -> Path:
         return round_policy_dir(self.root, r)
 
     def segments_dir(self, p: int) -> Path:
         """Policy p's clip segments (its clips are labelled in round p + 1)."""
-        return self.root / "segments" / f"policy_{p:03d}"
+        return segments_dir(self.root, p)
 
     def clip_rel(self, p: int, i: int) -> str:
-        return f"clips/{self.experiment_id}/r{p:03d}_{i:03d}.mp4"
+        return clip_rel(self.experiment_id, p, i)
