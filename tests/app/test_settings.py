@@ -19,19 +19,56 @@ from preflab.cli import app
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_the_product_presets_apply_per_env_and_what_a_user_sets_wins():
-    hopper, humanoid, other = resolve("Hopper-v5"), resolve("Humanoid-v5"), resolve("Walker2d-v5")
-    for s in (hopper, humanoid, other):  # the product layer: every env
-        assert s.ppo_lr == 1e-4 and s.skip_fallen_windows and s.bc_std_scaled and s.n_demo_segments == 0
-    assert hopper.fallen_learned_reward == -3.0 and hopper.ppo_lr_anneal and humanoid.fallen_learned_reward is None
-    assert humanoid.ppo_target_kl == 0.03 and humanoid.bc_floor == 1.0 and hopper.ppo_target_kl == 0.0
-    # Round 1 on Hopper asks for 25 of 100 labels (an even split gives 10), none extra at 500.
-    assert resolve("Hopper-v5", {"labels": 100}).round_labels() == [25, 9, 9, 9, 8, 8, 8, 8, 8, 8]
-    assert hopper.round_labels() == [50] * 10 and other.round_labels() == [50] * 10
-    mine = resolve("Hopper-v5", {"ppo_lr": 3e-5, "fallen_learned_reward": "learned"})
-    assert mine.ppo_lr == 3e-5 and mine.fallen_learned_reward is None
+@pytest.fixture
+def own_presets(tmp_path, monkeypatch):
+    """presets.toml replaced by one the test writes (resolve reads it through ``presets``)."""
+    import app.contract.settings as settings
+
+    def write(text: str) -> None:
+        path = tmp_path / "presets.toml"
+        path.write_text(text)
+        monkeypatch.setattr(settings, "PRESETS_FILE", path)
+        settings.presets.cache_clear()
+
+    yield write
+    settings.presets.cache_clear()
+
+
+def test_a_setting_comes_from_the_model_then_the_product_then_the_env_then_the_user(own_presets):
+    own_presets(
+        "[product]\nppo_lr = 2e-4\nbc_floor = 0.1\n"
+        '[env."Hopper-v5"]\nbc_floor = 0.5\nppo_gamma = 0.98\n'
+        '[env."Humanoid-v5"]\nppo_target_kl = 0.03\n'
+    )
+    hopper, humanoid, walker = resolve("Hopper-v5"), resolve("Humanoid-v5"), resolve("Walker2d-v5")
+    model = LearningSettings()
+    assert [s.ppo_lr for s in (hopper, humanoid, walker)] == [2e-4] * 3  # the product layer: every env
+    assert (hopper.bc_floor, humanoid.bc_floor, walker.bc_floor) == (0.5, 0.1, 0.1)  # an env's own wins for it only
+    assert (hopper.ppo_gamma, humanoid.ppo_gamma) == (0.98, model.ppo_gamma)
+    assert (humanoid.ppo_target_kl, hopper.ppo_target_kl) == (0.03, model.ppo_target_kl)
+    assert walker.ppo_n_epochs == model.ppo_n_epochs  # nobody set it: the model's default
+    mine = resolve("Hopper-v5", {"bc_floor": 0.9, "fallen_learned_reward": "learned"})
+    assert (mine.bc_floor, mine.ppo_gamma, mine.fallen_learned_reward) == (0.9, 0.98, None)  # the user wins
     # The baseline (the grid's) is the model's own defaults, no preset.
     assert resolve("Hopper-v5", preset="baseline") == LearningSettings(env_id="Hopper-v5")
+
+
+def test_a_preset_naming_no_setting_is_refused_by_name(own_presets):
+    own_presets('[env."Hopper-v5"]\nppo_learning_rate = 1e-4\n')
+    with pytest.raises(SettingsError, match="ppo_learning_rate"):
+        resolve("Hopper-v5")
+
+
+def test_the_shipped_presets_resolve_for_every_env_preflab_trains():
+    from app.contract.envs import MUJOCO_ENV_IDS
+    from app.contract.settings import presets
+
+    assert set(presets()) - {"product"} <= set(MUJOCO_ENV_IDS)  # no preset for an env nobody can train
+    for env_id in MUJOCO_ENV_IDS:
+        resolve(env_id)  # raises SettingsError naming any bad preset value
+    # Round 1 on Hopper asks for at least 25 labels (an even split of 100 gives 10), none extra at 500.
+    assert resolve("Hopper-v5", {"labels": 100}).round_labels() == [25, 9, 9, 9, 8, 8, 8, 8, 8, 8]
+    assert resolve("Hopper-v5").round_labels() == [50] * 10
 
 
 @pytest.mark.parametrize(
