@@ -30,9 +30,10 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
-# The choices a labeller can make. trainer/labels.py holds what each means for training;
-# this tuple is the storage rule and must list the same names.
-CHOICES = ("left", "right", "equal", "cant_tell", "skip")
+from app.contract import choices
+
+# The choices a labeller can make, and what each means for training: app/contract/choices.py.
+CHOICES = choices.CHOICES
 ROLES = ("admin", "labeller")
 EXPERIMENT_STATUSES = ("active", "paused", "done")
 

@@ -15,14 +15,15 @@ from typing import Any
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
+from app.contract.choices import USABLE_CHOICES
 from app.models import Clip, Comparison, Label, Labeller, Metric, Round, WorkerState, utcnow
 
 # A worker heartbeat older than this means the worker is stuck, dead or cut off.
 STALE_AFTER_S = 60.0
 
-# Choices that state a preference (the same set trainer/labels.py trains on); agreement
-# ignores cant_tell and skip, which say nothing about which clip is better.
-PREFERENCE_CHOICES = ("left", "right", "equal")
+# Choices that state a preference (those the reward model trains on); agreement ignores
+# cant_tell and skip, which say nothing about which clip is better.
+PREFERENCE_CHOICES = tuple(sorted(USABLE_CHOICES))
 
 
 @dataclass(frozen=True)

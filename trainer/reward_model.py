@@ -287,7 +287,7 @@ class RewardModel:
         """Fit every member on its bootstrap of the training labels; log per epoch.
 
         :param prefs: ``(a, b, target)`` with indices into ``segments``; make them with
-            ``trainer.labels.preference_target``.
+            ``app.contract.choices.preference_target``.
         :param val_mask: True for labels held out for validation. Keep it stable across
             refits (decide it once per label), otherwise validation leaks into training.
         :param log_path: a CSV that gains one row per epoch (round, epoch, losses, acc).

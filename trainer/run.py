@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from app.contract.choices import CHOICES
 from app.contract.settings import LearningSettings
-from trainer.labels import CHOICES
 from trainer.loop.evaluation import EVAL_SEED, evaluate_bundle, normalized_return
 from trainer.loop.events import RunEvents
 from trainer.loop.labelled import LabelledData, round_quota

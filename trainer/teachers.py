@@ -2,7 +2,7 @@
 Preference-Based Reinforcement Learning").
 
 A teacher looks at the true per-step rewards of the two segments of a pair and answers
-with one of the choices a person can give (``trainer.labels.CHOICES``). Every teacher is
+with one of the choices a person can give (``app.contract.choices.CHOICES``). Every teacher is
 one ``Teacher`` with B-Pref's five knobs; the named presets set one knob each, to the
 values the B-Pref paper benchmarks:
 
@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.labels import EQUAL, LEFT, RIGHT, SKIP
+from app.contract.choices import EQUAL, LEFT, RIGHT, SKIP
 
 # B-Pref's published settings for its named teachers.
 PRESETS: dict[str, dict[str, float]] = {

@@ -7,8 +7,8 @@
 - the table in ``docs/labelling.md`` is written from it by ``preflab keys docs``
   (``--check`` fails when the docs are stale).
 
-Each entry is an action: a label choice the server accepts (``app.models.CHOICES``,
-``trainer.labels.CHOICES``; a test keeps them equal) or one of ``PAGE_ACTIONS``. Keys are
+Each entry is an action: a label choice (``app.contract.choices.CHOICES``; a test
+keeps the map covering each) or one of ``PAGE_ACTIONS``. Keys are
 written as ``aria-keyshortcuts`` writes them: ``KeyboardEvent.key`` names (``ArrowLeft``,
 ``Backspace``, ``?``), letters in upper case (the page takes either case), ``Space`` for
 the space bar, and ``Control+`` in front of a key held with Ctrl (or Cmd). The order is

@@ -78,7 +78,7 @@ from stable_baselines3.common.monitor import Monitor  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper  # noqa: E402
 
 from trainer.envs import TRAINING_HORIZON, segment_steps, training_env  # noqa: E402
-from trainer.labels import EQUAL, LEFT, RIGHT, SKIP  # noqa: E402
+from app.contract.choices import EQUAL, LEFT, RIGHT, SKIP  # noqa: E402
 from trainer.rollout import evaluate  # noqa: E402
 from trainer.loop.evaluation import EVAL_SEED  # noqa: E402  (preflab's evaluation seeds)
 from trainer.loop.rundir import METRIC_FIELDS, append_csv  # noqa: E402  (preflab's columns, CSV append)

@@ -11,16 +11,15 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from app.contract import keys
-from app.models import CHOICES
+from app.contract.choices import CHOICES
 from preflab.cli import app
-from trainer.labels import CHOICES as TRAINER_CHOICES
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_map_answers_with_exactly_the_choices_the_server_stores():
     answers = [s.action for s in keys.choices()]
-    assert sorted(answers) == sorted(CHOICES) == sorted(TRAINER_CHOICES)
+    assert sorted(answers) == sorted(CHOICES)
     actions = [s.action for s in keys.KEY_MAP]
     assert len(actions) == len(set(actions))
     assert set(actions) - set(CHOICES) == set(keys.PAGE_ACTIONS)

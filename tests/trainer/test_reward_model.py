@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.labels import preference_target
+from app.contract.choices import preference_target
 from trainer.reward_model import (
     RewardModel,
     RewardModelConfig,

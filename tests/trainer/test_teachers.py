@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from trainer.labels import CHOICES, preference_target
+from app.contract.choices import CHOICES, preference_target
 from trainer.teachers import PRESETS, make_teacher
 
 

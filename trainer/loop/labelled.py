@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.labels import preference_target
+from app.contract.choices import preference_target
 from trainer.loop.sources import Answer
 from trainer.types import Segment
 

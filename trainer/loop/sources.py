@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from app.contract.choices import USABLE_CHOICES
 from app.contract.settings import LearningSettings
-from trainer.labels import USABLE_CHOICES
 from trainer.types import Segment
 
 

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 from sqlalchemy import func, select
 
+from app.contract.choices import USABLE_CHOICES
 from app.contract.settings import LearningSettings
 from app.db import Database
 from app.models import Clip, Comparison, Label, utcnow
-from trainer.labels import USABLE_CHOICES
 from trainer.loop.sources import Answer, LabelSource, Preview
 from trainer.types import Segment
 from trainer.worker.pairs import PairQueue

@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 from sqlalchemy import delete, exists, func, select
 
+from app.contract.choices import SKIP
 from app.contract.settings import LearningSettings
 from app.db import Database
 from app.models import Assignment, Comparison, Label
-from trainer.labels import SKIP
 from trainer.types import Segment
 
 log = logging.getLogger("preflab.worker")

@@ -1,11 +1,11 @@
-"""Label semantics: the one place that says what a labeller's choice means for training.
+"""Label choices: the one place that names them and says what each means for training.
 
-A label is stored against clip ids (which clip was shown left, which right, and the
-choice), never as a bare "left"/"right", so the meaning survives re-randomised layouts.
-``app/`` does not import this module (the web server loads no trainer code); it mirrors
-the choice names in ``CHOICES`` and must keep them identical.
+The server stores and checks them (``app.models``, the API's schema, the labelling page's
+key map); the trainer turns them into targets (``preference_target``). A label is stored
+against clip ids (which clip was shown left, which right, and the choice), never as a
+bare "left"/"right", so the meaning survives re-randomised layouts.
 
-Kept free of numpy/torch so it stays importable anywhere.
+Part of the shared contract: it imports nothing, so either side may use it.
 """
 
 from __future__ import annotations
