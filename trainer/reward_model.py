@@ -375,7 +375,8 @@ class RewardModel:
 
     # ----------------------------------------------------------------- persistence
     def save(self, directory: str | Path) -> Path:
-        """Write ``reward_model.pt`` (weights + normalisers) and ``reward_model.json``."""
+        """Write ``reward_model.pt`` (weights + normalisers), ``reward_optimizer.pt`` (Adam's
+        state, so that a resumed run fits on as an uninterrupted one) and ``reward_model.json``."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         # Serialised in memory, then written by Python: on a full disk torch.save to a path
@@ -383,6 +384,9 @@ class RewardModel:
         weights = io.BytesIO()
         torch.save(self.net.state_dict(), weights)
         (directory / "reward_model.pt").write_bytes(weights.getvalue())
+        state = io.BytesIO()
+        torch.save(self.optimizer.state_dict(), state)
+        (directory / "reward_optimizer.pt").write_bytes(state.getvalue())
         meta = {"config": asdict(self.config), "l2": self.l2.tolist(), "n_fits": self.n_fits}
         (directory / "reward_model.json").write_text(json.dumps(meta, indent=2))
         return directory
@@ -407,6 +411,9 @@ class RewardModel:
             raise ValueError(
                 f"{w_path} does not match its reward_model.json (missing {missing}, unexpected {unexpected})"
             )
+        opt_path = directory / "reward_optimizer.pt"
+        if opt_path.exists():  # models saved before it was kept start a fresh Adam
+            model.optimizer.load_state_dict(torch.load(opt_path, weights_only=True))
         model.net.eval()
         model.l2 = np.asarray(meta["l2"], dtype=np.float64)
         model.n_fits = int(meta.get("n_fits", 0))

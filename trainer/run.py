@@ -82,8 +82,9 @@ class Run:
         self.labels = labels if labels is not None else TeacherLabels(config)
         self.events = events if events is not None else RunEvents()
 
-    def run(self) -> Path:
-        """Run (or resume) every round; returns the path of metrics.csv."""
+    def run(self, until_round: int | None = None) -> Path:
+        """Run (or resume) every round, or up to ``until_round`` (then stop as if cut off
+        there: running again resumes after it); returns the path of metrics.csv."""
         import torch
 
         torch.set_num_threads(1)
@@ -95,8 +96,13 @@ class Run:
         self.labels.restore(state)
         if cfg.method != "bc_only":
             data = self.files.load_labelled()
-            for r in range(int(state["completed_round"]) + 1, cfg.rounds + 1):
+            last = cfg.rounds if until_round is None else min(cfg.rounds, until_round)
+            for r in range(int(state["completed_round"]) + 1, last + 1):
                 bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)
+            if last < cfg.rounds:
+                bundle.close()
+                self.log(f"stopped after round {last} of {cfg.rounds}; run again without it to continue")
+                return self.out / "metrics.csv"
         bundle.close()
         if cfg.uses_labels and selection_missing(self.out, cfg):
             select_by_learned_reward(self.out, cfg, log=self.log)
@@ -346,6 +352,8 @@ class Run:
         return restored
 
 
-def run(config: LearningSettings, out: str | Path, log: Callable[[str], None] = print) -> Path:
-    """Run or resume ``config`` in ``out``; returns the metrics CSV path."""
-    return Run(config, out, log=log).run()
+def run(
+    config: LearningSettings, out: str | Path, log: Callable[[str], None] = print, *, until_round: int | None = None
+) -> Path:
+    """Run or resume ``config`` in ``out`` (up to ``until_round``); returns the metrics CSV path."""
+    return Run(config, out, log=log).run(until_round)

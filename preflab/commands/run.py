@@ -49,6 +49,15 @@ def register(app: typer.Typer) -> None:
                 "--preset", help="product: the env's product defaults; baseline: the model's own (the grid's)."
             ),
         ] = "product",
+        until_round: Annotated[
+            int | None,
+            typer.Option(
+                "--until-round",
+                min=0,
+                help="Stop after this round (a cheap look at the first rounds); "
+                "the same command without it continues the run.",
+            ),
+        ] = None,
     ) -> None:
         """Train from demos + synthetic preferences in-process; write metrics per round."""
         from app.contract.envs import env_problem
@@ -83,7 +92,7 @@ def register(app: typer.Typer) -> None:
         except (SettingsError, ValueError) as exc:
             raise typer.BadParameter(str(exc)) from None
         try:
-            metrics = run_loop(config, out, log=lambda line: typer.echo(line))
+            metrics = run_loop(config, out, log=lambda line: typer.echo(line), until_round=until_round)
         except (DemoFormatError, FileNotFoundError, RuntimeError, ValueError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=1) from None

@@ -41,3 +41,32 @@ def test_a_run_from_before_a_setting_existed_still_resumes(demos_file, tmp_path)
     assert lines[0].startswith("resuming")
     with pytest.raises(RuntimeError, match="demo_prefs"):
         run(_config(demos_file, demo_prefs=2), out)
+
+
+def test_preflab_run_until_a_round_stops_there_and_the_same_command_continues(demos_file, tmp_path):
+    """`--until-round 1`: a cheap look at the first rounds (no pick, the run is not over);
+    the same command without it continues after round 1, to the same numbers as a run
+    that never stopped."""
+    from typer.testing import CliRunner
+
+    from preflab.cli import app
+    from tests.trainer.loop.support import TINY
+
+    def preflab_run(out, *extra):
+        args = ["run", "--out", str(out), "--demos", str(demos_file), "--seed", "3", *TINY, *extra]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    early = preflab_run(tmp_path / "a", "--until-round", "1")
+    assert "stopped after round 1 of 2" in early
+    assert [r["round"] for r in _rows(tmp_path / "a" / "metrics.csv")] == ["0", "1"]
+    assert not (tmp_path / "a" / "selection.json").exists()  # nothing picked from half a run
+    assert "resuming" in preflab_run(tmp_path / "a")
+    preflab_run(tmp_path / "b")
+
+    def results(out):
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in _rows(out / "metrics.csv")]
+
+    assert results(tmp_path / "a") == results(tmp_path / "b")
+    assert (tmp_path / "a" / "selection.json").exists()
