@@ -26,21 +26,18 @@ from sqlalchemy.orm import Session
 from app import stats
 from app.api.deps import DatabaseDep
 from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
+from app.contract.metrics import BC_RETURN, EXPERT_RETURN, RETURN_CORR
+from app.contract.metrics import REWARD_TRAIN_LOSS as TRAIN_LOSS
+from app.contract.metrics import REWARD_VAL_ACC as VAL_ACC
+from app.contract.metrics import REWARD_VAL_LOSS as VAL_LOSS
+from app.contract.metrics import TRUE_RETURN_MEAN as RETURN_MEAN
+from app.contract.metrics import TRUE_RETURN_STD as RETURN_STD
 from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
 
 router = APIRouter(include_in_schema=False)
 
-# Metric names the trainer worker records (see docs/operators.md for what each means).
-RETURN_MEAN = "true_return_mean"
-RETURN_STD = "true_return_std"
-BC_RETURN = "bc_return"
-EXPERT_RETURN = "expert_return"
-VAL_ACC = "reward_val_acc"
-VAL_LOSS = "reward_val_loss"
-TRAIN_LOSS = "reward_train_loss"
-RETURN_CORR = "return_corr"
 PLOTTED = (RETURN_MEAN, RETURN_STD, BC_RETURN, EXPERT_RETURN, VAL_ACC, VAL_LOSS, TRAIN_LOSS, RETURN_CORR)
 
 DEFAULT_REFRESH_S = 15

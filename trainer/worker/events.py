@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from app.contract import metrics as M
 from app.contract.layout import BEST_POLICY_FILE, PICK_METHOD
 from app.contract.settings import LearningSettings
 from trainer.loop.events import RunEvents
@@ -45,32 +46,26 @@ class DatabaseEvents(RunEvents):
         """Mirror round r's metrics to the database for the dashboard: the fit's at the
         labelled policy's round (r − 1), the new policy's true return at r."""
         if r == 0:
-            values = {"expert_return": state.get("expert_return")}
+            values = {M.EXPERT_RETURN: state.get("expert_return")}
             if self.config.method != "pref_only":
-                values["bc_return"] = row["true_return_mean"]
+                values[M.BC_RETURN] = row["true_return_mean"]
             self.progress.put_metrics(None, values)
         else:
-            fit = {
-                "reward_val_acc": row.get("reward_val_acc"),
-                "reward_val_loss": row.get("reward_val_loss"),
-                "reward_train_loss": row.get("train_loss"),
-                "return_corr": row.get("return_corr"),
-                "labels_total": row.get("labels"),
-                "usable_labels": row.get("usable_labels"),
-            }
+            columns = ("reward_val_acc", "reward_val_loss", "train_loss", "return_corr", "labels", "usable_labels")
+            fit = {M.FROM_RUN_COLUMN.get(c, c): row.get(c) for c in columns}
             self.progress.put_metrics(r - 1, {k: _number(v) for k, v in fit.items()})
             self.clips.round_row(r - 1, status="done")
         self.clips.round_row(r, checkpoint=self.files.policy_dir(r))
         # Where the round's time went (trainer.run: bc, rollout, fit, ppo, evaluate), beside
         # the worker's own stages (render, database, query_selection, reward_preview, wait).
-        self.progress.put_metrics(r, {k: float(v) for k, v in row.items() if k.startswith("seconds_")})
+        self.progress.put_metrics(r, {k: float(v) for k, v in row.items() if k.startswith(M.SECONDS_PREFIX)})
         self.progress.put_metrics(
             r,
             {
-                "true_return_mean": row["true_return_mean"],
-                "true_return_std": row["true_return_std"],
-                "env_steps": float(row["env_steps"]),
-                "normalized_return": _number(row.get("normalized_return")),
+                M.TRUE_RETURN_MEAN: row["true_return_mean"],
+                M.TRUE_RETURN_STD: row["true_return_std"],
+                M.ENV_STEPS: float(row["env_steps"]),
+                M.NORMALIZED_RETURN: _number(row.get("normalized_return")),
             },
         )
         self.progress.set_phase(f"round {r} of {self.config.rounds} done: true return {row['true_return_mean']:.0f}")
@@ -96,7 +91,7 @@ class DatabaseEvents(RunEvents):
                 "normalized_return": chosen.get("normalized_return"),
             }
         atomic_write_json(out / BEST_POLICY_FILE, {**pick, "experiment_id": self.experiment_id, "env_id": self.env_id})
-        self.progress.put_metrics(None, {"best_round": float(shipped)})
+        self.progress.put_metrics(None, {M.BEST_ROUND: float(shipped)})
         self.finished_run = True
         self.progress.set_phase(
             f"finished: {self.config.rounds} rounds, {self.config.labels} labels; ships round {shipped}'s policy, {why}"

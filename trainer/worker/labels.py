@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import func, select
 
+from app.contract import metrics as M
 from app.contract.choices import USABLE_CHOICES
 from app.contract.settings import LearningSettings
 from app.db import Database
@@ -122,7 +123,7 @@ class DatabaseLabels(LabelSource):
             n_new, top = self.usable_labels_after(self._cursor)
             waited = time.time() - started
             if n_new >= n or (waited >= cfg.label_timeout_s and n_new >= cfg.min_labels):
-                self.progress.put_metrics(r - 1, {"seconds_wait": waited})
+                self.progress.put_metrics(r - 1, {M.seconds("wait"): waited})
                 return top
             # Shown capped at the round's target: labels past it count towards the next round.
             shown = min(n_new, n)
@@ -145,7 +146,7 @@ class DatabaseLabels(LabelSource):
             fit = preview(self._answers(self._cursor, top))
         self._fits.append((top, utcnow()))
         if fit is not None:
-            self.progress.put_metrics(r - 1, {"preview_labels": n_new, "preview_val_acc": fit.val_acc})
+            self.progress.put_metrics(r - 1, {M.PREVIEW_LABELS: n_new, M.PREVIEW_VAL_ACC: fit.val_acc})
 
     def top_up(self) -> int:
         """While a round waits: keep as many of its pairs open as its labels still need

@@ -11,6 +11,7 @@ from contextlib import contextmanager
 import numpy as np
 from sqlalchemy import delete
 
+from app.contract import metrics as M
 from app.db import Database
 from app.models import Metric
 from trainer.timing import timed
@@ -69,6 +70,6 @@ class Progress:
                 yield
         finally:
             try:
-                self.put_metrics(round_index, {f"seconds_{name}": self.timings[key]})
+                self.put_metrics(round_index, {M.seconds(name): self.timings[key]})
             except Exception as exc:  # noqa: BLE001 - timing is best effort; never fail a stage over it
                 log.warning("could not record timing %s: %s", name, exc)
