@@ -13,6 +13,9 @@ from tests.trainer.experts.support import ENV, train, train_log
 from trainer.demos import collect_demos
 from trainer.experts import IdentityObsNormalizer, load_expert
 
+# Read at import, before any fixture trains.
+SIGINT_BEFORE, SIGTERM_BEFORE = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+
 
 def test_train_expert_writes_a_loadable_expert_with_provenance(tiny_expert: Path) -> None:
     assert {p.name for p in tiny_expert.iterdir()} >= {"model.zip", "vecnormalize.pkl", "expert.json"}
@@ -42,8 +45,9 @@ def test_td3_expert_trains_and_loads(tmp_path: Path) -> None:
 
 
 def test_signals_are_handled_only_while_training(sac_run: Path) -> None:
-    """SIGINT/SIGTERM handlers are put back once training returns."""
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    """SIGINT/SIGTERM handlers are put back once training returns (to what the process had:
+    Python's default, or SIG_IGN in a job started in the background)."""
+    assert signal.getsignal(signal.SIGINT) is SIGINT_BEFORE and signal.getsignal(signal.SIGTERM) is SIGTERM_BEFORE
     meta = json.loads((sac_run / "out" / "expert.json").read_text())
     assert meta["algo"] == "sac" and meta["timesteps"] in (150, 300)
     assert [int(r["steps"]) for r in train_log(sac_run / "out")] == [150, 300]
