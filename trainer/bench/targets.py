@@ -197,7 +197,8 @@ def _mean_check(target: str, row: dict[str, Any] | None, key: str, floor: float,
     per_seed = ", ".join(f"{s}: {fmt(v)}" for s, v in zip(row["seeds"], row[key]))
     where = "" if row["path"] == "product" else f", path {row['path']}"
     ok = mean >= floor and (each is None or min(vals) >= each)
-    return (target, f"{fmt(mean)} over {len(vals)} seeds ({per_seed}{where})", _verdict(ok))
+    seeds = f"{len(vals)} seed" + ("s" if len(vals) != 1 else "")
+    return (target, f"{fmt(mean)} over {seeds} ({per_seed}{where})", _verdict(ok))
 
 
 def loop_checks(rows: list[dict[str, Any]]) -> list[Check]:
@@ -220,15 +221,19 @@ def loop_checks(rows: list[dict[str, Any]]) -> list[Check]:
     else:
         checks.append(("no collapse: worst round after PPO starts ≥ 0.8 × BC in 4 of 5 seeds", "not run yet", "–"))
     few = next(iter(_default_rows(rows, demos="few", teacher="oracle", labels=500)), None)
-    few_check = _mean_check("the paper's few-demo regime: mean ≥ 1.05", few, "final", 1.05, None)
-    if few is not None and len(_values(few, "final")) > 1:
+    few_check = _mean_check(
+        "the paper's few-demo regime: mean ≥ 1.05, 95 % interval's low end ≥ 1.0", few, "final", 1.05, None
+    )
+    if few is not None and len(_values(few, "final")) == 1:
+        few_check = (few_check[0], few_check[1], "open (one seed: no interval yet)")
+    elif few is not None and _values(few, "final"):
         vals = _values(few, "final")
         mean = sum(vals) / len(vals)
         std = (sum((v - mean) ** 2 for v in vals) / len(vals)) ** 0.5
         ci = mean_interval(mean, std, len(vals))
         ok = few_check[2] == _verdict(True) and ci is not None and ci[0] >= 1.0
-        few_check = (few_check[0] + ", 95 % interval's low end ≥ 1.0",
-                     few_check[1] + (f"; interval {ci[0]:.2f} to {ci[1]:.2f}" if ci else ""), _verdict(ok))  # fmt: skip
+        few_check = (few_check[0], few_check[1] + (f"; interval {ci[0]:.2f} to {ci[1]:.2f}" if ci else ""),
+                     _verdict(ok))  # fmt: skip
     checks.append(few_check)
     mistake = next(iter(_default_rows(rows, teacher="mistake", labels=500)), None)
     checks.append(_mean_check("a mistaken teacher (ε = 0.1): mean ≥ 1.0", mistake, "final", 1.0, None))

@@ -97,7 +97,7 @@ def test_the_env_page_gives_each_compared_method_its_mean_interval_and_seeds(rep
     # Hopper's page checks the product loop's targets on the default's seeds ...
     loop = page.split("## The product loop's targets")[1].split("## ")[0]
     assert "- [ ] final policy: mean ≥ 1.15, every seed ≥ 1.0 (product path, bundled demos): 1.10 over" in loop
-    assert "- the paper's few-demo regime: mean ≥ 1.05: not run yet" in loop
+    assert "- the paper's few-demo regime: mean ≥ 1.05, 95 % interval's low end ≥ 1.0: not run yet" in loop
     # ... and the paper comparison's targets on these rows.
     targets = page.split("## The paper comparison's targets")[1].split("## ")[0]
     assert "- [x] normalised return ≥ 0.9 (final round; the mean over seeds): 1.10" in targets

@@ -104,7 +104,7 @@ def test_the_product_loops_targets_read_one_value_per_seed():
     assert checks["shipped policy: mean ≥ 1.15, every seed ≥ 1.0"][1] == "**missed**"  # 0.95 on seed 1
     assert checks["no collapse: worst round after PPO starts ≥ 0.8 × BC in 4 of 5 seeds"] == (
         "1 of 3 seeds (0.90, 0.50, 0.60)", "**missed**")
-    assert checks["the paper's few-demo regime: mean ≥ 1.05"] == ("not run yet", "–")
+    assert checks["the paper's few-demo regime: mean ≥ 1.05, 95 % interval's low end ≥ 1.0"] == ("not run yet", "–")
     mistake = checks["a mistaken teacher (ε = 0.1): mean ≥ 1.0"]
     assert mistake[1] == "**met**" and "path in-process" in mistake[0]
     assert checks["≤ 20 CPU-min per 1M-step run"][1] == "**met**"  # 19.0 at the reference speed, 30 as measured
@@ -116,3 +116,15 @@ def test_no_collapse_stays_open_while_the_seeds_run_so_far_cannot_decide_it():
     [done] = [c for c in loop_checks([_headline_row(seeds=[0, 1, 2, 3, 4], worst_over_bc=[0.9, 0.85, 0.6, 0.8, 0.95])])
               if c[0].startswith("no ")]  # fmt: skip
     assert done[1:] == ("4 of 5 seeds (0.90, 0.85, 0.60, 0.80, 0.95)", "**met**")
+
+
+def test_the_few_demo_target_needs_an_interval_so_one_seed_leaves_it_open():
+    few = "the paper's few-demo regime: mean ≥ 1.05, 95 % interval's low end ≥ 1.0"
+
+    def verdict(finals):
+        row = _headline_row(demos="few", seeds=list(range(len(finals))), final=finals)
+        return {t: v for t, _, v in loop_checks([row])}[few]
+
+    assert verdict([1.11]) == "open (one seed: no interval yet)"
+    assert verdict([1.10, 1.12, 1.11]) == "**met**"
+    assert verdict([1.30, 0.85, 1.05]) == "**missed**"  # mean 1.07, but the interval reaches below 1.0
