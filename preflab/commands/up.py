@@ -158,7 +158,7 @@ def up(
     py = [sys.executable, "-m", "preflab"]
     procs: dict[str, subprocess.Popen] = {}
     stop = {"now": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     failed: str | None = None
     try:
         typer.echo(f"Starting the server on {base} ...")
@@ -222,6 +222,7 @@ def up(
     finally:
         _stop(procs)
         os.close(lock)
+        signal.signal(signal.SIGTERM, previous)  # a caller in the same process gets its own back
     if failed:
         fail(failed)
 

@@ -84,7 +84,7 @@ def _supervise_all(max_seconds: float | None) -> None:
 
     children: dict[str, subprocess.Popen] = {}
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     deadline = None if max_seconds is None else time.monotonic() + max_seconds
     try:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
@@ -110,6 +110,7 @@ def _supervise_all(max_seconds: float | None) -> None:
                 child.wait(30)
             except subprocess.TimeoutExpired:
                 child.kill()
+        signal.signal(signal.SIGTERM, previous)  # a caller in the same process gets its own back
 
 
 def status(

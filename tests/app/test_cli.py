@@ -322,3 +322,20 @@ def test_serve_migrates_and_answers(tmp_path):
             assert time.monotonic() - answered_at < 4
     finally:
         stop(proc, grace_s=10)
+
+
+def test_worker_all_gives_the_callers_sigterm_handler_back(cli_env):
+    """`preflab worker --all` handles SIGTERM while it supervises; run in-process (a test, a
+    program embedding the CLI) the caller's own handler is back once it returns."""
+    import signal
+
+    def mine(*_):  # type: ignore[no-untyped-def]
+        return None
+
+    before = signal.signal(signal.SIGTERM, mine)
+    try:
+        r = preflab("worker", "--all", "--max-seconds", "0.5")
+        assert r.exit_code == 0, r.output
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, before)

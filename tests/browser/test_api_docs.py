@@ -30,7 +30,8 @@ def test_swagger_ui_and_redoc_work_without_the_internet(sqlite_live_server, page
     page.wait_for_selector(".opblock-summary-path:has-text('/api/v1/labels/export')")
     assert page.locator(".opblock").count() > 20  # every route of the API, listed
     page.goto(f"{server.url}/redoc")
-    page.wait_for_function("document.querySelectorAll('li[data-item-id]').length > 20")  # its menu of operations
+    # Its menu of operations (a selector wait: the page's CSP forbids the eval a JS predicate needs).
+    page.locator("li[data-item-id]").nth(20).wait_for(state="attached")  # folded menus hide most
     assert page.get_by_text("/api/v1/labels/export").count() > 0
     assert outside == [] and page.js_errors == []
     icon = page.request.get(f"{server.url}/favicon.ico")
