@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from preflab.serverproc import start_uvicorn, stop  # noqa: E402
+from preflab.serverproc import start_uvicorn  # noqa: E402
 
 PG_ADMIN_URL = os.environ.get("PREFLAB_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 
@@ -34,10 +34,6 @@ def start_server(
     env = dict(os.environ, PREFLAB_DATABASE_URL=url, PREFLAB_DATA_DIR=str(data_dir), PREFLAB_DEV="1",
                PREFLAB_SECRET="bench-secret", **env_extra)
     return start_uvicorn(env, log, workers=workers, access_log=False, cwd=ROOT)
-
-
-def stop_server(proc: subprocess.Popen) -> None:
-    stop(proc)
 
 
 @contextmanager

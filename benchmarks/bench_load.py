@@ -64,8 +64,9 @@ from _loadgen import (  # noqa: E402
     machine,
     pct,
     start_server,
-    stop_server,
 )
+
+from preflab.serverproc import stop  # noqa: E402
 
 CHOICES = ("left", "right", "left", "right", "equal", "skip")
 SEG_STEPS = 45
@@ -478,7 +479,7 @@ def run(url: str, work: Path, cfg: LoadConfig) -> dict[str, Any]:
             failures.append(f"clip {a['left']['url']}: {media.status_code}")
     finally:
         if proc is not None:
-            stop_server(proc)
+            stop(proc)
         if inserter.poll() is None:
             (work / "worker.stop").write_text("stop\n")
             try:

@@ -46,7 +46,8 @@ def main() -> None:
     from app.db import Database, upgrade
     from app.models import Experiment, Metric
     from app.settings import Settings
-    from benchmarks._loadgen import start_server, stop_server
+    from benchmarks._loadgen import start_server
+    from preflab.serverproc import stop as stop_process
     from preflab.commands._common import parse_key_values
     from trainer.teacher_client import TeacherClient
 
@@ -88,7 +89,7 @@ def main() -> None:
     finally:
         stop.set()
         thread.join(10)
-        stop_server(server_proc)
+        stop_process(server_proc)
     wall = time.perf_counter() - started
     if worker.returncode != 0:
         print((tmp / "worker.log").read_text()[-3000:])
