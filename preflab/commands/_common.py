@@ -125,6 +125,17 @@ def fail(message: str, code: int = 1) -> NoReturn:
     raise typer.Exit(code)
 
 
+def write_generated(out: Path, text: str, *, check: bool, command: str) -> None:
+    """Write a generated doc, or with ``check`` exit 1 if ``out`` differs from ``text``
+    (saying to run ``command``)."""
+    if check:
+        if not out.exists() or out.read_text() != text:
+            fail(f"{out} is out of date; run `{command}`.")
+        return
+    out.write_text(text)
+    typer.echo(f"wrote {out}")
+
+
 def check_env(env_id: str, option: str = "--env") -> None:
     """Exit 2 naming ``option`` unless ``env_id`` is an env preflab trains
     (``app.contract.envs.env_problem``, the one check of an env id)."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from preflab.commands._common import check_env, database, fail, parse_key_values
+from preflab.commands._common import check_env, database, fail, parse_key_values, write_generated
 
 config_app = typer.Typer(help="Learning settings: what a run resolves to, and the reference.", no_args_is_help=True)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
@@ -55,10 +55,4 @@ def docs(
     """Write docs/configuration.md from the settings model and the presets."""
     from app.contract.settings import reference_markdown
 
-    text = reference_markdown() + "\n"
-    if check:
-        if not out.exists() or out.read_text() != text:
-            fail(f"{out} is out of date; run `preflab config docs`.")
-        return
-    out.write_text(text)
-    typer.echo(f"wrote {out}")
+    write_generated(out, reference_markdown() + "\n", check=check, command="preflab config docs")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from preflab.commands._common import fail
+from preflab.commands._common import fail, write_generated
 
 keys_app = typer.Typer(help="The labelling page's keyboard map.", no_args_is_help=True)
 DOC = Path(__file__).resolve().parents[2] / "docs" / "labelling.md"
@@ -25,13 +25,7 @@ def docs(
     from app.contract.keys import with_docs_table
 
     try:
-        old = out.read_text()
-        text = with_docs_table(old)
+        text = with_docs_table(out.read_text())
     except (OSError, ValueError) as exc:
         fail(f"{out}: {exc}")
-    if check:
-        if text != old:
-            fail(f"{out} is out of date; run `preflab keys docs`.")
-        return
-    out.write_text(text)
-    typer.echo(f"wrote {out}")
+    write_generated(out, text, check=check, command="preflab keys docs")
