@@ -26,19 +26,32 @@ from sqlalchemy.orm import Session
 from app import stats
 from app.api.deps import DatabaseDep
 from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
-from app.contract.metrics import BC_RETURN, EXPERT_RETURN, RETURN_CORR
-from app.contract.metrics import REWARD_TRAIN_LOSS as TRAIN_LOSS
-from app.contract.metrics import REWARD_VAL_ACC as VAL_ACC
-from app.contract.metrics import REWARD_VAL_LOSS as VAL_LOSS
-from app.contract.metrics import TRUE_RETURN_MEAN as RETURN_MEAN
-from app.contract.metrics import TRUE_RETURN_STD as RETURN_STD
+from app.contract.metrics import (
+    BC_RETURN,
+    EXPERT_RETURN,
+    RETURN_CORR,
+    REWARD_TRAIN_LOSS,
+    REWARD_VAL_ACC,
+    REWARD_VAL_LOSS,
+    TRUE_RETURN_MEAN,
+    TRUE_RETURN_STD,
+)
 from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
 
 router = APIRouter(include_in_schema=False)
 
-PLOTTED = (RETURN_MEAN, RETURN_STD, BC_RETURN, EXPERT_RETURN, VAL_ACC, VAL_LOSS, TRAIN_LOSS, RETURN_CORR)
+PLOTTED = (
+    TRUE_RETURN_MEAN,
+    TRUE_RETURN_STD,
+    BC_RETURN,
+    EXPERT_RETURN,
+    REWARD_VAL_ACC,
+    REWARD_VAL_LOSS,
+    REWARD_TRAIN_LOSS,
+    RETURN_CORR,
+)
 
 DEFAULT_REFRESH_S = 15
 
@@ -69,8 +82,8 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
     """The dashboard's plots, from the ``metric`` and ``label`` tables."""
     m = stats.latest_by_round(session, experiment_id, PLOTTED)
 
-    returns = _per_round(m[RETURN_MEAN])
-    std_by_round = m[RETURN_STD]
+    returns = _per_round(m[TRUE_RETURN_MEAN])
+    std_by_round = m[TRUE_RETURN_STD]
     spread = [std_by_round.get(int(x)) for x, _ in returns]
     refs = []
     bc, expert = _reference(m[BC_RETURN]), _reference(m[EXPERT_RETURN])
@@ -102,7 +115,7 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
         Chart(
             "reward_acc",
             line_chart(
-                [Series("validation accuracy", _per_round(m[VAL_ACC]))],
+                [Series("validation accuracy", _per_round(m[REWARD_VAL_ACC]))],
                 title="Reward model: validation accuracy",
                 x_label="round",
                 y_label="share of held-out labels predicted",
@@ -118,8 +131,8 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
             "reward_loss",
             line_chart(
                 [
-                    Series("training loss", _per_round(m[TRAIN_LOSS])),
-                    Series("validation loss", _per_round(m[VAL_LOSS])),
+                    Series("training loss", _per_round(m[REWARD_TRAIN_LOSS])),
+                    Series("validation loss", _per_round(m[REWARD_VAL_LOSS])),
                 ],
                 title="Reward model: loss",
                 x_label="round",
