@@ -4,6 +4,7 @@ mid-round and restarted."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -168,6 +169,17 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         assert "preview_val_acc" in names
         for p in (0, 1):
             assert per_round[(p, "label_to_model_mean_s")] < per_round[(p, "seconds_wait")] / 2, per_round
+        # ... and per label in the run directory, for benchmarks: every label the rounds used, once.
+        with (data_dir / "experiments" / str(exp_id) / "label_latency.csv").open() as f:
+            latency = list(csv.DictReader(f))
+        with db.read_session() as s:
+            label_ids = set(s.scalars(select(Label.id).where(Label.experiment_id == exp_id)))
+        assert {int(row["label_id"]) for row in latency} <= label_ids and len(latency) >= TINY["labels"]
+        assert len({row["label_id"] for row in latency}) == len(latency)
+        assert {row["round"] for row in latency} == {"1", "2"}
+        for p in (0, 1):
+            waits = [float(row["wait_s"]) for row in latency if row["round"] == str(p + 1)]
+            assert min(waits) >= 0 and abs(sum(waits) / len(waits) - per_round[(p, "label_to_model_mean_s")]) < 0.01
         assert sorted(rounds_with_return) == [0, 1, 2]
         # Where each round's time went, for the dashboard and benchmarks/bench_worker.py.
         assert per_round[(0, "seconds_bc")] > 0 and per_round[(0, "seconds_evaluate")] > 0

@@ -7,21 +7,28 @@ seeds (``grid``: the results directory's name, e.g. ``product``):
 run ships (the learned reward's pick by the reward PPO trained on, else its raw pick,
 else the last round), ``worst_over_bc`` the worst round after PPO starts over the
 starting policy's return, ``cpu_min`` the CPU minutes the cell used (this machine's);
-product-path rows add ``pace_s``, the teacher's seconds per answer.
+product-path rows add ``pace_s``, the teacher's seconds per answer, ``wall_min``, and
+``label_to_model_mean_s`` / ``label_to_model_p90_s``: over the cell's labels, the seconds
+from a label landing to the first reward fit that used it (the worker's
+``label_latency.csv``).
 """
 
 from __future__ import annotations
 
+import csv
 import json
 from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from app.contract.layout import LABEL_LATENCY_FILE
 from trainer.bench.aggregate import GridData, aggregate, picked_return
 from trainer.bench.grid import load_spec
 from trainer.bench.stats import to_float
-from trainer.bench.timing import cpu_seconds
+from trainer.bench.timing import cpu_seconds, wall_seconds
 from trainer.files import atomic_write_bytes
 
 
@@ -35,7 +42,7 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
     out = []
     for (method, regime, teacher, labels), cells in sorted(groups.items()):
         cells.sort(key=lambda c: c.seed)
-        finals, shipped, worst, cpu, cpu_ref = [], [], [], [], []
+        finals, shipped, worst, cpu, cpu_ref, wall, lat_mean, lat_p90 = [], [], [], [], [], [], [], []
         for cell in cells:
             rounds = sorted(
                 (r for r in data.rows if r["cell"] == str(data.cells[cell].relative_to(root))),
@@ -55,16 +62,33 @@ def headline_rows(data: GridData, root: Path) -> list[dict[str, Any]]:
             cpu.append(round(seconds / 60, 1) if seconds is not None else None)
             at_ref = cpu_seconds(data.cells[cell], at_reference_speed=True)
             cpu_ref.append(round(at_ref / 60, 1) if at_ref is not None else None)
+            wall_s = wall_seconds(data.cells[cell])
+            wall.append(round(wall_s / 60, 1) if wall_s is not None else None)
+            waits = label_waits(data.cells[cell])
+            lat_mean.append(round(float(np.mean(waits)), 2) if waits else None)
+            lat_p90.append(round(float(np.percentile(waits, 90)), 2) if waits else None)
         out.append(
             {
                 "grid": root.name, "env": spec.env_id, "path": spec.path if teacher != "none" else "in-process", "demos": regime,
                 "teacher": teacher, "labels": labels, "steps": spec.steps, "method": method,
                 "seeds": [c.seed for c in cells], "final": finals, "shipped": shipped,
                 "worst_over_bc": worst, "cpu_min": cpu, "cpu_min_at_reference": cpu_ref,
-                **({"pace_s": spec.teacher_pace} if spec.path == "product" and teacher != "none" else {}),
+                **({"pace_s": spec.teacher_pace, "wall_min": wall, "label_to_model_mean_s": lat_mean,
+                    "label_to_model_p90_s": lat_p90} if spec.path == "product" and teacher != "none" else {}),
             }
         )  # fmt: skip
     return out
+
+
+def label_waits(directory: Path) -> list[float]:
+    """Each label's seconds from landing to the first reward fit that used it, from a
+    product cell's ``label_latency.csv`` (a label of a resumed round: its last row)."""
+    try:
+        with (directory / LABEL_LATENCY_FILE).open(newline="") as f:
+            last = {row["label_id"]: float(row["wait_s"]) for row in csv.DictReader(f)}
+    except (OSError, KeyError, ValueError):
+        return []
+    return list(last.values())
 
 
 def write_headline(roots: Iterable[Path], path: Path) -> Path:

@@ -239,6 +239,7 @@ def loop_checks(rows: list[dict[str, Any]]) -> list[Check]:
     checks.append(_mean_check("a mistaken teacher (ε = 0.1): mean ≥ 1.0", mistake, "final", 1.0, None))
     small = next(iter(_default_rows(rows, demos="few", teacher="oracle", labels=100)), None)
     checks.append(_mean_check("100 labels, few demos: mean ≥ 0.9", small, "final", 0.9, None))
+    checks.append(_paced_check(rows))
     if bundled is not None and _values(bundled, "cpu_min_at_reference"):
         cpu = _values(bundled, "cpu_min_at_reference")
         mean = sum(cpu) / len(cpu)
@@ -247,3 +248,22 @@ def loop_checks(rows: list[dict[str, Any]]) -> list[Check]:
     else:
         checks.append(("≤ 20 CPU-min per 1M-step run", "not measured", "–"))
     return checks
+
+
+def _paced_check(rows: list[dict[str, Any]]) -> Check:
+    """One product-path run with the teacher at a person's pace (≥ 3 s an answer): its wall
+    time and result, and label → reward model latency mean < 15 s, p90 < 30 s."""
+    target = "at a person's pace (3 s an answer): label → reward model mean < 15 s, p90 < 30 s"
+    paced = [r for r in _default_rows(rows, demos="bundled", teacher="oracle", labels=500, path="product")
+             if (r.get("pace_s") or 0.0) >= 3.0 and _values(r, "label_to_model_mean_s")]  # fmt: skip
+    if not paced:
+        return (target, "not run yet", "–")
+    row = paced[0]
+    means, p90s = _values(row, "label_to_model_mean_s"), _values(row, "label_to_model_p90_s")
+    walls, finals = _values(row, "wall_min"), _values(row, "final")
+    measured = (
+        f"mean {max(means):.1f} s, p90 {max(p90s):.1f} s (worst seed of {len(means)}); "
+        f"final {fmt(sum(finals) / len(finals))}, {fmt(sum(walls) / len(walls), 0) if walls else '–'} min wall a run "
+        f"(grid `{row.get('grid', '?')}`)"
+    )
+    return (target, measured, _verdict(max(means) < 15 and max(p90s) < 30))

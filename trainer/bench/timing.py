@@ -148,3 +148,12 @@ def machine_description() -> str:
     except OSError:
         pass
     return f"{platform.node()}: {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}, {platform.system()}"
+
+
+def wall_seconds(directory: Path) -> float | None:
+    """The cell's wall-clock seconds over all its starts; None when unknown."""
+    try:
+        data = json.loads((directory / TIMING_FILE).read_text())
+        return None if data.get("partial") else float(data["wall_s"])
+    except (OSError, ValueError, KeyError):
+        return None

@@ -6,6 +6,7 @@ Labels are read by id after a cursor, kept in the run's state."""
 
 from __future__ import annotations
 
+import csv
 import logging
 import threading
 import time
@@ -18,6 +19,7 @@ from sqlalchemy import func, select
 
 from app.contract import metrics as M
 from app.contract.choices import USABLE_CHOICES
+from app.contract.layout import LABEL_LATENCY_FILE
 from app.contract.settings import LearningSettings
 from app.db import Database
 from app.models import Clip, Comparison, Label, utcnow
@@ -200,7 +202,9 @@ class DatabaseLabels(LabelSource):
                 )
             ).all()
         fits = [*self._fits, (upto, utcnow())]
-        waits = [(next(at for top, at in fits if top >= i) - t).total_seconds() for i, t in landed]
+        used = [(i, t, next(at for top, at in fits if top >= i)) for i, t in landed]
+        waits = [(at - t).total_seconds() for _, t, at in used]
+        self._append_latency(r + 1, used)  # r is the policy whose clips round r + 1 labelled
         if waits:
             self.progress.put_metrics(
                 r,
@@ -210,6 +214,19 @@ class DatabaseLabels(LabelSource):
                     "label_to_model_max_s": float(np.max(waits)),
                 },
             )
+
+    def _append_latency(self, r: int, used: list[tuple[int, datetime, datetime]]) -> None:
+        """Add round r's labels to the run's ``label_latency.csv`` (one row per label)."""
+        if not used:
+            return
+        path = self.files.root / LABEL_LATENCY_FILE
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            out = csv.writer(f)
+            if new:
+                out.writerow(["round", "label_id", "landed_at", "used_at", "wait_s"])
+            for i, landed, at in used:
+                out.writerow([r, i, landed.isoformat(), at.isoformat(), f"{(at - landed).total_seconds():.3f}"])
 
     def _usable_query(self, cursor: int) -> Any:
         """Count of this experiment's usable labels with id > cursor."""

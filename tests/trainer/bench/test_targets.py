@@ -9,6 +9,7 @@ import pytest
 from trainer.bench.aggregate import GridData
 from trainer.bench.grid import GridSpec
 from trainer.bench.stats import mean_interval
+from trainer.bench.headline import label_waits
 from trainer.bench.targets import loop_checks, target_checks
 
 
@@ -128,3 +129,27 @@ def test_the_few_demo_target_needs_an_interval_so_one_seed_leaves_it_open():
     assert verdict([1.11]) == "open (one seed: no interval yet)"
     assert verdict([1.10, 1.12, 1.11]) == "**met**"
     assert verdict([1.30, 0.85, 1.05]) == "**missed**"  # mean 1.07, but the interval reaches below 1.0
+
+
+def test_the_paced_target_reads_the_label_latency_of_a_run_at_a_persons_pace(tmp_path):
+    """Latency counts only from a run whose teacher took ≥ 3 s an answer; the worst seed
+    decides; the worker's per-label file gives the values (a resumed round's label: its
+    last row)."""
+    paced = "at a person's pace (3 s an answer): label → reward model mean < 15 s, p90 < 30 s"
+
+    def check(*rows):
+        return {t: (m, v) for t, m, v in loop_checks(list(rows))}[paced]
+
+    instant = _headline_row(pace_s=0.0, label_to_model_mean_s=[1.0] * 3, label_to_model_p90_s=[2.0] * 3)
+    assert check(instant) == ("not run yet", "–")
+    slow = _headline_row(grid="product-paced", pace_s=3.0, seeds=[0], final=[1.1], wall_min=[80.0],
+                         label_to_model_mean_s=[9.5], label_to_model_p90_s=[31.0])  # fmt: skip
+    measured, verdict = check(instant, slow)
+    assert verdict == "**missed**" and "p90 31.0 s" in measured and "80 min wall" in measured
+    assert check(instant, dict(slow, label_to_model_p90_s=[24.0]))[1] == "**met**"
+
+    (tmp_path / "label_latency.csv").write_text(
+        "round,label_id,landed_at,used_at,wait_s\n1,7,a,b,40.0\n1,8,a,b,2.0\n1,7,a,b,4.0\n"
+    )
+    assert sorted(label_waits(tmp_path)) == [2.0, 4.0]
+    assert label_waits(tmp_path / "missing") == []
