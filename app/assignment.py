@@ -12,6 +12,14 @@ The rule, in order:
    labeller again) nor holds a lease on it.
 3. Which clip is on the left is drawn per assignment and stored with it; the label
    copies it, so a preference is always stored against clip ids.
+4. Gold pairs (app/gold.py) are mixed in: each new pair is, with probability the
+   experiment's ``gold_rate``, the oldest gold pair the labeller has neither answered
+   (any choice) nor leased, instead of the next ordinary one. A gold pair has no slots:
+   every labeller gets it once. Gold is only mixed into ordinary work: a labeller with
+   no ordinary pair left gets nothing, gold or not, so an empty queue means the same as
+   ever and a run of gold pairs at the end never gives gold away. Step 2 never hands out
+   a gold pair, and ``queue_remaining`` counts only ordinary pairs (and the labeller's
+   own open leases).
 
 Leases expire after ``settings.lease_seconds``; an expired, unanswered lease no longer
 holds a slot. An answered lease ends at the answer (``expires_at`` is set to the answer
@@ -60,6 +68,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Session, aliased
 
+from app.gold import experiment_gold_rate
 from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
 
 
@@ -114,10 +123,19 @@ def _leased_by() -> Exists:
     return exists().where(mine.comparison_id == Comparison.id, mine.labeller_id == LABELLER, _is_live(mine))
 
 
-def available_condition() -> ColumnElement[bool]:
-    """SQL condition on ``Comparison``: a free slot that labeller :labeller_id may take at :now."""
+def available_condition(gold: bool = False) -> ColumnElement[bool]:
+    """SQL condition on ``Comparison``: an ordinary pair with a free slot (``gold``: a gold
+    pair) that labeller :labeller_id may take at :now."""
+    if gold:
+        return and_(
+            Comparison.needs_labels == True,  # noqa: E712  (index column; `IS true` defeats the index)
+            Comparison.is_gold == True,  # noqa: E712
+            ~_labelled_by(),
+            ~_leased_by(),
+        )
     return and_(
-        Comparison.needs_labels == True,  # noqa: E712  (index column; `IS true` defeats the index)
+        Comparison.needs_labels == True,  # noqa: E712
+        Comparison.is_gold == False,  # noqa: E712
         ~_labelled_by(),
         ~_leased_by(),
         Comparison.labels_done + _others_live_leases() < Comparison.labels_wanted,
@@ -125,8 +143,8 @@ def available_condition() -> ColumnElement[bool]:
 
 
 @cache
-def _free_slot_stmt() -> Select[int, int, int]:
-    return select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases()).where(
+def _free_slot_stmt() -> Select[int, int, int, bool]:
+    return select(Comparison.labels_done, Comparison.labels_wanted, _others_live_leases(), Comparison.is_gold).where(
         Comparison.id == bindparam("comparison_id")
     )
 
@@ -162,35 +180,36 @@ _RENEW_LEASE = (
 
 
 @cache
-def _candidates_stmt(lock: bool) -> Select[int, int, int, bool]:
+def _candidates_stmt(lock: bool, gold: bool = False) -> Select[int, int, int, bool]:
     # has_row: the labeller holds an old row for the pair (a lease that expired unanswered).
     old_row = aliased(Assignment)
     has_row = exists().where(old_row.comparison_id == Comparison.id, old_row.labeller_id == LABELLER)
+    order = (Comparison.id,) if gold else (Comparison.priority.desc(), Comparison.id)
     stmt = (
         select(Comparison.id, Comparison.clip_a_id, Comparison.clip_b_id, has_row.label("has_row"))
-        .where(Comparison.experiment_id == EXPERIMENT, available_condition())
-        .order_by(Comparison.priority.desc(), Comparison.id)
+        .where(Comparison.experiment_id == EXPERIMENT, available_condition(gold))
+        .order_by(*order)
         .limit(bindparam("want", type_=Integer()))
     )
     return stmt.with_for_update(of=Comparison, skip_locked=True) if lock else stmt
 
 
 @cache
-def _recheck_stmt() -> Select[int]:
-    return select(Comparison.id).where(Comparison.id.in_(bindparam("ids", expanding=True)), available_condition())
+def _recheck_stmt(gold: bool = False) -> Select[int]:
+    return select(Comparison.id).where(Comparison.id.in_(bindparam("ids", expanding=True)), available_condition(gold))
 
 
 def has_free_slot(session: Session, comparison_id: int, labeller_id: int, now: dt.datetime) -> bool:
     """Whether ``labeller_id`` could take a slot on this comparison now, ignoring their own lease.
 
     Used when an expired lease is answered late, or a skip is taken back: the answer is
-    accepted only if it would not push the pair past ``labels_wanted``. Call with the
-    comparison row locked (app/labelling.py does).
+    accepted only if it would not push the pair past ``labels_wanted``. A gold pair always
+    has a slot. Call with the comparison row locked (app/labelling.py does).
     """
-    done, wanted, others = session.execute(
+    done, wanted, others, gold = session.execute(
         _free_slot_stmt(), {"comparison_id": comparison_id, "labeller_id": labeller_id, "now": now}
     ).one()
-    return done + others < wanted
+    return bool(gold) or done + others < wanted
 
 
 def own_open_assignments(
@@ -210,11 +229,13 @@ def next_assignments(
     lease_seconds: int,
     now: dt.datetime | None = None,
     rng: random.Random | None = None,
+    gold_rate: float | None = None,
 ) -> list[Lease]:
     """Up to ``n`` open assignments for this labeller, by the rule in the module docstring.
 
     Writes the new leases (the caller commits). Returns an empty list when nothing is
-    left for this labeller, or when the experiment is not active.
+    left for this labeller, or when the experiment is not active. ``gold_rate``: the
+    experiment's setting unless given.
     """
     if not 1 <= n <= MAX_QUEUE:
         raise ValueError(f"n must be between 1 and {MAX_QUEUE}, got {n}")
@@ -222,15 +243,32 @@ def next_assignments(
         return []
     now = now or utcnow()
     rng = rng or _rng
+    rate = experiment_gold_rate(experiment) if gold_rate is None else gold_rate
     result = own_open_assignments(session, labeller_id, experiment.id, now, n)
     attempts = 0
     while len(result) < n and attempts < _CLAIM_ATTEMPTS:
         attempts += 1
-        claimed, exhausted = _claim(session, labeller_id, experiment.id, n - len(result), lease_seconds, now, rng)
+        claimed, exhausted = _claim(session, labeller_id, experiment.id, n - len(result), lease_seconds, now, rng, rate)
         result.extend(claimed)
         if exhausted:
             break
     return result
+
+
+def _available(session: Session, params: dict[str, Any], want: int, *, gold: bool) -> tuple[list[Any], bool]:
+    """Up to ``want`` pairs this labeller may take now, locked on PostgreSQL; the bool says
+    there were fewer candidates than ``want`` (none were lost to a concurrent claim)."""
+    postgres = session.get_bind().dialect.name == "postgresql"
+    candidates = session.execute(_candidates_stmt(postgres, gold), {**params, "want": want}).all()
+    if not candidates:
+        return [], True
+    if postgres:
+        # The re-check described in the module docstring: a fresh statement, rows locked.
+        still = set(session.scalars(_recheck_stmt(gold), {**params, "ids": [c.id for c in candidates]}))
+        fresh = [c for c in candidates if c.id in still]
+    else:
+        fresh = list(candidates)
+    return fresh, len(candidates) < want and len(fresh) == len(candidates)
 
 
 def _claim(
@@ -241,19 +279,22 @@ def _claim(
     lease_seconds: int,
     now: dt.datetime,
     rng: random.Random,
+    gold_rate: float = 0.0,
 ) -> tuple[list[Lease], bool]:
-    """Claim up to ``want`` new pairs; the bool says no more candidates exist right now."""
-    postgres = session.get_bind().dialect.name == "postgresql"
+    """Claim up to ``want`` new pairs, each gold with probability ``gold_rate`` (rule 4);
+    the bool says no more ordinary candidates exist right now."""
     params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now}
-    candidates = session.execute(_candidates_stmt(postgres), {**params, "want": want}).all()
-    if not candidates:
-        return [], True
-    if postgres:
-        # The re-check described in the module docstring: a fresh statement, rows locked.
-        still = set(session.scalars(_recheck_stmt(), {**params, "ids": [c.id for c in candidates]}))
-        fresh = [c for c in candidates if c.id in still]
-    else:
-        fresh = list(candidates)
+    ordinary, exhausted = _available(session, params, want, gold=False)
+    if not ordinary:  # no ordinary work: no gold either (rule 4)
+        return [], exhausted
+    slots = [rng.random() < gold_rate for _ in range(want)] if gold_rate > 0 else [False] * want
+    gold = _available(session, params, sum(slots), gold=True)[0] if any(slots) else []
+    # Each slot drawn gold takes a gold pair; where gold ran out, an ordinary pair fills in.
+    fresh = []
+    for is_gold_slot in slots:
+        source = gold if is_gold_slot and gold else ordinary
+        if source:
+            fresh.append(source.pop(0))
     expires = now + dt.timedelta(seconds=lease_seconds)
     claimed: list[Lease] = []
     for c in fresh:
@@ -277,27 +318,44 @@ def _claim(
         }
         lease_id = session.execute(_INSERT_LEASE, values).scalar_one()
         claimed.append(Lease(lease_id, c.id, experiment_id, left, right, expires))
-    return claimed, len(candidates) < want and len(fresh) == len(candidates)
+    return claimed, exhausted
 
 
 def queue_remaining() -> ColumnElement[int]:
     """Scalar SQL expression: pairs labeller :labeller_id could still be given in :experiment_id at :now.
 
-    = pairs still wanting labels − those this labeller labelled − those whose free slots
-    are all leased by others (own live leases stay counted: they are in the queue).
-    Written as three counts so each walks an index instead of testing every open pair.
+    = ordinary pairs still wanting labels − those this labeller labelled − those whose
+    free slots are all leased by others (own live leases stay counted: they are in the
+    queue), + the labeller's own open leases on gold pairs. Gold pairs are otherwise left
+    out (rule 4: they come only with ordinary work, so counting them would say there is
+    work when there is none, and give gold away). Written as counts so each walks an
+    index instead of testing every open pair.
     """
+    ordinary = (Comparison.needs_labels == True, Comparison.is_gold == False)  # noqa: E712
     open_pairs = (
         select(func.count())
         .select_from(Comparison)
-        .where(Comparison.experiment_id == EXPERIMENT, Comparison.needs_labels == True)  # noqa: E712
+        .where(Comparison.experiment_id == EXPERIMENT, *ordinary)
         .scalar_subquery()
     )
     labelled_open = (
         select(func.count())
         .select_from(Label)
         .join(Comparison, Comparison.id == Label.comparison_id)
-        .where(Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, Comparison.needs_labels == True)  # noqa: E712
+        .where(Label.labeller_id == LABELLER, Label.experiment_id == EXPERIMENT, *ordinary)
+        .scalar_subquery()
+    )
+    mine = aliased(Assignment)
+    own_gold = (
+        select(func.count())
+        .select_from(mine)
+        .join(Comparison, Comparison.id == mine.comparison_id)
+        .where(
+            mine.labeller_id == LABELLER,
+            mine.experiment_id == EXPERIMENT,
+            _is_live(mine),
+            Comparison.is_gold == True,  # noqa: E712
+        )
         .scalar_subquery()
     )
     leased = aliased(Assignment)
@@ -309,14 +367,14 @@ def queue_remaining() -> ColumnElement[int]:
         .select_from(Comparison)
         .where(
             Comparison.id.in_(leased_by_others),
-            Comparison.needs_labels == True,  # noqa: E712
+            *ordinary,
             ~_labelled_by(),
             ~_leased_by(),
             Comparison.labels_done + _others_live_leases() >= Comparison.labels_wanted,
         )
         .scalar_subquery()
     )
-    return open_pairs - labelled_open - full_for_me
+    return open_pairs - labelled_open - full_for_me + own_gold
 
 
 __all__: Sequence[str] = (

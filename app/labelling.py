@@ -3,6 +3,8 @@
 - One label per (pair, labeller). Repeating the same answer is a no-op (idempotent, so a
   retried request after a lost response is safe); a *different* second answer is refused
   (409): changing an answer is explicit (``change_label``), never a silent overwrite.
+- A gold pair (app/gold.py) takes answers like any other pair, but it never fills up:
+  ``needs_labels`` stays true, so every labeller can answer it once.
 - ``labels_done`` on the comparison counts every choice except ``skip``: left, right,
   equal and cant_tell are answers (a "can't tell" from a person is information about the
   pair, and re-asking others forever would stall it); a skip gives the slot back so
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import bindparam, insert, select, update
+from sqlalchemy import bindparam, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
@@ -65,7 +67,8 @@ _COUNT = (
     .where(_C.c.id == bindparam("comparison_id"))
     .values(
         labels_done=_C.c.labels_done + bindparam("delta"),
-        needs_labels=(_C.c.labels_done + bindparam("delta")) < _C.c.labels_wanted,
+        # A gold pair never fills up: every labeller answers it once (app/gold.py).
+        needs_labels=or_(_C.c.is_gold, (_C.c.labels_done + bindparam("delta")) < _C.c.labels_wanted),
     )
 )
 _OWN_LABEL = select(Label).where(
@@ -130,7 +133,7 @@ def _lock_comparison(session: Session, comparison_id: int) -> Comparison:
 
 def _count(comparison: Comparison, delta: int) -> None:
     comparison.labels_done += delta
-    comparison.needs_labels = comparison.labels_done < comparison.labels_wanted
+    comparison.needs_labels = comparison.is_gold or comparison.labels_done < comparison.labels_wanted
 
 
 def _own_label(session: Session, labeller_id: int, label_id: int) -> Label:

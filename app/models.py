@@ -35,6 +35,8 @@ from app.contract import choices
 # The choices a labeller can make, and what each means for training: app/contract/choices.py.
 CHOICES = choices.CHOICES
 ROLES = ("admin", "labeller")
+# A gold pair's known answer, against the comparison's own clips (never the sides shown).
+GOLD_ANSWERS = ("clip_a", "clip_b", "equal")
 EXPERIMENT_STATUSES = ("active", "paused", "done")
 
 
@@ -201,6 +203,11 @@ class Comparison(Base):
         UniqueConstraint("experiment_id", "clip_a_id", "clip_b_id"),
         CheckConstraint("clip_a_id <> clip_b_id", name="distinct_clips"),
         CheckConstraint("labels_wanted >= 1", name="labels_wanted"),
+        CheckConstraint(f"gold_answer IS NULL OR gold_answer IN {GOLD_ANSWERS}", name="gold_answer"),
+        # A gold pair has its known answer, and only a gold pair has one.
+        CheckConstraint(
+            "(is_gold AND gold_answer IS NOT NULL) OR (NOT is_gold AND gold_answer IS NULL)", name="gold_known"
+        ),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -216,7 +223,10 @@ class Comparison(Base):
     # labels_done < labels_wanted, kept by app/labelling.py: the queue index leads with it so
     # that finding the next pair never walks the (ever-growing) finished pairs.
     needs_labels: Mapped[bool] = mapped_column(Boolean, default=True)
+    # A gold pair (app/gold.py) is mixed into every labeller's queue, once each, and its
+    # known answer measures labellers (app/quality.py); it stays needs_labels forever.
     is_gold: Mapped[bool] = mapped_column(Boolean, default=False)
+    gold_answer: Mapped[str | None] = mapped_column(String(10), default=None)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     clip_a: Mapped[Clip] = relationship(foreign_keys=[clip_a_id])

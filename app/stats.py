@@ -80,8 +80,9 @@ class Counts:
     clips: int
     comparisons: int
     labels: int
-    open_pairs: int  # comparisons that still want labels
+    open_pairs: int  # ordinary comparisons that still want labels
     labellers: int  # distinct labellers who labelled this experiment
+    gold_pairs: int = 0  # gold comparisons (app/gold.py): open to every labeller, never counted as open
 
 
 def counts(session: Session, experiment_id: int) -> Counts:
@@ -97,10 +98,19 @@ def counts(session: Session, experiment_id: int) -> Counts:
         open_pairs=scalar(
             select(func.count())
             .select_from(Comparison)
-            .where(Comparison.experiment_id == experiment_id, Comparison.needs_labels.is_(True))
+            .where(
+                Comparison.experiment_id == experiment_id,
+                Comparison.needs_labels.is_(True),
+                Comparison.is_gold.is_(False),
+            )
         ),
         labellers=scalar(
             select(func.count(func.distinct(Label.labeller_id))).where(Label.experiment_id == experiment_id)
+        ),
+        gold_pairs=scalar(
+            select(func.count())
+            .select_from(Comparison)
+            .where(Comparison.experiment_id == experiment_id, Comparison.is_gold.is_(True))
         ),
     )
 

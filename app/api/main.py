@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, queue
+from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, quality, queue
 from app.api.routes import status as status_routes
 from app.api.schemas import ADMIN_ONLY, EVERY_ROUTE, Problem
 from app.input_guard import declared_length
@@ -23,6 +23,7 @@ api_router.include_router(comparisons.router, responses=_ADMIN_404)
 api_router.include_router(export.router, responses=ADMIN_ONLY)  # before labels: /labels/export is not a label id
 api_router.include_router(labels.router)
 api_router.include_router(labellers.router, responses=_ADMIN_404)
+api_router.include_router(quality.router, responses=_ADMIN_404)
 api_router.include_router(status_routes.router, responses=_ADMIN_404)
 
 

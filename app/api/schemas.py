@@ -194,18 +194,37 @@ class ClipsInserted(BaseModel):
 # --- comparisons ----------------------------------------------------------------------
 
 
+class Gold(BaseModel):
+    """A gold pair's known answer (app/gold.py): which clip is better, or that they are equal."""
+
+    better_clip_id: int | None = Field(default=None, description="The better clip; null when they are equal.")
+    equal: bool = Field(default=False, description="True: neither clip is better.")
+
+    @model_validator(mode="after")
+    def _one_answer(self) -> Gold:
+        if self.equal == (self.better_clip_id is not None):
+            raise ValueError("give the better clip (better_clip_id) or equal: true, exactly one of them")
+        return self
+
+
 class ComparisonCreate(BaseModel):
     clip_a_id: int
     clip_b_id: int
     priority: float = 0.0
     labels_wanted: int = Field(default=1, ge=1, le=100)
-    is_gold: bool = False
+    is_gold: bool = Field(default=False, description="Implied by gold; true needs gold (the known answer).")
+    gold: Gold | None = Field(default=None, description="Make the new pair a gold pair with this known answer.")
     round_index: int | None = Field(default=None, ge=0)
 
     @model_validator(mode="after")
     def _distinct(self) -> ComparisonCreate:
         if self.clip_a_id == self.clip_b_id:
             raise ValueError(f"clip_a_id and clip_b_id are both {self.clip_a_id}; a pair needs two clips")
+        if self.is_gold and self.gold is None:
+            raise ValueError("a gold pair needs its known answer: gold: {better_clip_id: ID} or gold: {equal: true}")
+        better = self.gold.better_clip_id if self.gold else None
+        if better is not None and better not in (self.clip_a_id, self.clip_b_id):
+            raise ValueError(f"gold.better_clip_id {better} is neither clip_a_id nor clip_b_id")
         return self
 
 
@@ -222,6 +241,7 @@ class ComparisonPublic(_Out):
     labels_wanted: int
     labels_done: int
     is_gold: bool
+    gold: Gold | None = Field(default=None, description="The known answer of a gold pair; null for others.")
     round_index: int | None = None
     created_at: dt.datetime
 

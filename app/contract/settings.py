@@ -175,6 +175,14 @@ class LearningSettings(BaseModel):
 
     # ---------------------------------------------------------------- labelling (experiments only)
     labels_per_pair: int = setting(1, "Labellers asked per pair (overlap).", "labelling", ge=1)
+    gold_rate: float = setting(
+        0.1,
+        "Chance that a labeller's next new pair is a gold pair (known answer) they have not answered, "
+        "while they have other pairs to label (0: no gold).",
+        "labelling",
+        ge=0.0,
+        le=1.0,
+    )
     max_backlog: int = setting(60, "Open pairs never exceed this many.", "labelling", ge=1)
     label_timeout_s: float = setting(
         900.0, "After waiting this long, a round goes on with at least min_labels labels.", "labelling", gt=0.0

@@ -154,11 +154,17 @@ def test_comparisons_bulk_idempotent_either_order_and_validated(admin):
     ids = [d["id"] for d in c.post(f"/api/v1/experiments/{exp}/clips", json={"clips": [clip(f"k{i}") for i in range(4)]}, headers=h).json()["data"]]
     foreign = c.post(f"/api/v1/experiments/{other}/clips", json={"clips": [clip("f")]}, headers=h).json()["data"][0]["id"]
     pairs = [{"clip_a_id": ids[0], "clip_b_id": ids[1], "priority": 2.5, "labels_wanted": 3, "round_index": 1},
-             {"clip_a_id": ids[2], "clip_b_id": ids[3], "is_gold": True}]
+             {"clip_a_id": ids[2], "clip_b_id": ids[3], "gold": {"better_clip_id": ids[3]}}]
+    # A gold pair needs its known answer, and the better clip must be one of the pair's.
+    for gold in ({"is_gold": True}, {"gold": {"better_clip_id": ids[0]}}, {"gold": {}},
+                 {"gold": {"better_clip_id": ids[3], "equal": True}}):
+        r = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": [{"clip_a_id": ids[2], "clip_b_id": ids[3], **gold}]}, headers=h)
+        assert r.status_code == 422, (gold, r.text)
     r = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": pairs}, headers=h)
     assert r.status_code == 201 and r.json()["created"] == 2
     first = r.json()["data"]
-    assert first[0]["labels_wanted"] == 3 and first[0]["round_index"] == 1 and first[1]["is_gold"] is True
+    assert first[0]["labels_wanted"] == 3 and first[0]["round_index"] == 1 and first[0]["gold"] is None
+    assert first[1]["is_gold"] is True and first[1]["gold"] == {"better_clip_id": ids[3], "equal": False}
     flipped = [{"clip_a_id": ids[1], "clip_b_id": ids[0]}]
     r = c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": flipped}, headers=h)
     assert r.json()["created"] == 0 and r.json()["data"][0]["id"] == first[0]["id"]

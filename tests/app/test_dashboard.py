@@ -220,7 +220,7 @@ def test_status_api_reports_worker_round_and_counts(live_server):
         assert body["round"]["index"] == 2 and body["round"]["status"] == "running"
         # 3 rounds x 6 clips + 2 outside rounds; 3 x 3 pairs + 1; 14 labels; pairs still wanting
         # labels: r1p1 (a skip frees its slot), r2p1 (one answer), r1p2 and r2p2 (none).
-        assert body["counts"] == {"clips": 20, "comparisons": 10, "labels": 14, "open_pairs": 4, "labellers": 2}
+        assert body["counts"] == {"clips": 20, "comparisons": 10, "labels": 14, "open_pairs": 4, "labellers": 2, "gold_pairs": 0}
 
         # Killed or hung: it still holds the lock but stopped beating.
         set_worker(live_server.database_url, s.experiment_id, heartbeat_age_s=125)
@@ -368,7 +368,7 @@ def test_empty_experiment_dashboard_says_nothing_happened_yet(sqlite_live_server
     assert "No evaluated round yet" in html and "No labels yet" in html and "No clip rendered yet" in html
     assert all(len(points(svg)) == 0 for svg in charts(html).values())
     assert status["worker"]["state"] == "never" and status["round"] is None
-    assert status["counts"] == {"clips": 0, "comparisons": 0, "labels": 0, "open_pairs": 0, "labellers": 0}
+    assert status["counts"] == {"clips": 0, "comparisons": 0, "labels": 0, "open_pairs": 0, "labellers": 0, "gold_pairs": 0}
 
 
 # --- the SVG charts themselves -------------------------------------------------------

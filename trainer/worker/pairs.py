@@ -35,7 +35,9 @@ class PairQueue:
     def open_pairs(self, s: Any) -> int:
         """Pairs still wanting labels that nobody has skipped: the queue the backlog bounds
         and the top-up refills. A skipped pair stays open for other labellers but is not
-        counted, or a lone labeller who skips would be left with nothing new to label."""
+        counted, or a lone labeller who skips would be left with nothing new to label.
+        Gold pairs (app/gold.py) are not counted either: they are open for every labeller
+        forever, and the round's own pairs are what its labels need."""
         return int(s.scalar(self.open_pairs_query()) or 0)
 
     def open_pairs_query(self) -> Any:
@@ -44,6 +46,7 @@ class PairQueue:
             .select_from(Comparison)
             .where(
                 Comparison.experiment_id == self.experiment_id,
+                Comparison.is_gold == False,  # noqa: E712
                 Comparison.labels_done < Comparison.labels_wanted,
                 ~exists().where(Label.comparison_id == Comparison.id, Label.choice == SKIP),
             )
@@ -151,7 +154,7 @@ class PairQueue:
         """Pairs nobody has touched (no lease, no label, not gold): safe to delete."""
         return (
             Comparison.experiment_id == self.experiment_id,
-            Comparison.is_gold == False,  # noqa: E712  (gold pairs stay until labelled)
+            Comparison.is_gold == False,  # noqa: E712  (gold pairs never retire)
             Comparison.labels_done == 0,
             ~exists().where(Assignment.comparison_id == Comparison.id),
             ~exists().where(Label.comparison_id == Comparison.id),

@@ -47,8 +47,9 @@ class CountsPublic(BaseModel):
     clips: int
     comparisons: int
     labels: int
-    open_pairs: int = Field(description="Comparisons that still want labels.")
+    open_pairs: int = Field(description="Ordinary (not gold) comparisons that still want labels.")
     labellers: int = Field(description="Distinct labellers who labelled this experiment.")
+    gold_pairs: int = Field(description="Gold comparisons: known answers, offered to every labeller once.")
 
 
 class StatusPublic(BaseModel):
