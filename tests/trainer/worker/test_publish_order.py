@@ -243,3 +243,22 @@ def test_a_stale_pair_claimed_during_the_publish_is_kept_and_the_backlog_bound_h
         n_labels = s.scalar(select(func.count()).select_from(Label).where(Label.comparison_id == claimed[0]))
     assert n_labels == 1
     assert open_pairs(st.worker) == MAX_BACKLOG - 1
+
+
+def test_a_gold_pair_is_never_retired_and_never_counts_as_open(setup: Setup):
+    """An operator marks an unstarted round-0 pair gold (app/gold.py): the next round's
+    publish retires the other unstarted pairs but not it, and it takes no room in the
+    backlog, which is the round's own pairs' (a gold pair is open for every labeller)."""
+    from app.gold import mark_gold
+
+    st = setup
+    round0, _, _, _ = publish_round(st.worker, 0)
+    with st.app_db.session() as s:
+        gold = s.scalars(select(Comparison).where(Comparison.round_id == round0).order_by(Comparison.id)).first()
+        mark_gold(s, gold, gold.clip_a_id)
+        gold_id = gold.id
+    assert open_pairs(st.worker) == MAX_BACKLOG - 1
+    round1, _, _, added = publish_round(st.worker, 1)
+    assert added == MAX_BACKLOG  # room for a full backlog: the gold pair is not in it
+    assert pairs_of_round(st.db, round0) == {gold_id}
+    assert open_pairs(st.worker) == MAX_BACKLOG
