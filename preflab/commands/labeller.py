@@ -1,4 +1,5 @@
-"""``preflab labeller``: add labellers (prints their token and sign-in link), list, rotate, deactivate."""
+"""``preflab labeller``: add labellers (prints their token and sign-in link), list, rotate,
+deactivate, and how well they label an experiment (``quality``)."""
 
 from __future__ import annotations
 
@@ -130,3 +131,33 @@ def activate(who: str = typer.Argument(..., help="Name or id.")) -> None:
         labeller.active = True
         name = labeller.name
     typer.echo(f"{name} is active again.")
+
+
+def _num(value: float | None, fmt: str = "{:.2f}") -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+@labeller_app.command("quality")
+def quality(experiment: str = typer.Option(..., "--experiment", "-e", help="Experiment name or id.")) -> None:
+    """How well each labeller labels an experiment (app/quality.py; the same numbers as
+    GET /api/v1/experiments/{id}/labellers/quality), flagged ones marked."""
+    from app.quality import RULE, experiment_quality
+    from preflab.commands.worker import find_experiment
+
+    with database() as db, db.read_session() as s:
+        exp = find_experiment(s, experiment)
+        q = experiment_quality(s, exp.id)
+    typer.echo(
+        f"{'labeller':<20} {'labels':>6} {'gold':>9} {'agree':>6} {'kappa':>6} {'median':>8} {'reliab':>6}  flag"
+    )
+    for r in q.labellers:
+        gold = f"{r.gold_correct}/{r.gold_answered}"
+        median = _num(r.median_response_ms, "{:.0f}ms")
+        typer.echo(
+            f"{r.name[:20]:<20} {r.labels:>6} {gold:>9} {_num(r.agreement):>6} {_num(r.kappa_mean):>6} "
+            f"{median:>8} {r.reliability:>6.2f}  {'FLAGGED: ' + (r.flag_reason or '') if r.flagged else ''}"
+        )
+    if not q.labellers:
+        typer.echo(f"No labels in {exp.name!r} yet.")
+    typer.echo(f"Krippendorff's alpha: {_num(q.alpha, '{:.3f}')} over {q.alpha_pairs} pairs with two or more answers")
+    typer.echo(RULE)
