@@ -2,8 +2,8 @@
 
 ``GET /experiments`` lists experiments for admins; ``GET /experiments/{id}/dashboard``
 shows the trainer worker's phase and heartbeat, the plots of what it measured (the
-``metric`` table), labelling volume and labeller agreement (the ``label`` table), and the
-newest policy's clip. Plots are server-side SVG (app/contract/charts.py); the page reloads itself
+``metric`` table), labelling volume and labeller agreement (the ``label`` table), each
+labeller's quality with flags (app/quality.py), and the newest policy's clip. Plots are server-side SVG (app/contract/charts.py); the page reloads itself
 every ``refresh`` seconds (15 by default) with a meta refresh, so it needs no script.
 
 Only admins see it: the page is signed in with the same session cookie as the labelling
@@ -23,7 +23,7 @@ from fastapi.responses import HTMLResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app import stats
+from app import quality, stats
 from app.api.deps import DatabaseDep
 from app.contract.charts import RefLine, Series, bar_chart, format_number, line_chart
 from app.contract.metrics import (
@@ -194,6 +194,27 @@ def build_charts(session: Session, experiment_id: int) -> list[Chart]:
     return charts
 
 
+def _pct(value: float | None) -> str:
+    return "–" if value is None else f"{100 * value:.0f}%"
+
+
+def labeller_rows(crowd: quality.ExperimentQuality) -> list[dict[str, Any]]:
+    """The labeller table: flagged labellers first, then by reliability, as display text."""
+    rows = sorted(crowd.labellers, key=lambda r: (not r.flagged, r.reliability, r.labeller_id))
+    return [
+        {
+            "row": r,
+            "gold": "–" if not r.gold_answered else f"{r.gold_correct}/{r.gold_answered} ({_pct(r.gold_accuracy)})",
+            "agreement": "–" if r.agreement is None else f"{_pct(r.agreement)} of {r.shared_pairs} pairs",
+            "kappa": "–" if r.kappa_mean is None else f"{r.kappa_mean:.2f}",
+            "median": "–" if r.median_response_ms is None else f"{r.median_response_ms / 1000:.1f} s",
+            "skips": f"{_pct(r.skip_share)} / {_pct(r.cant_tell_share)}",
+            "reliability": f"{r.reliability:.2f}",
+        }
+        for r in rows
+    ]
+
+
 def settings_context(env_id: str, config: dict) -> dict:
     """The resolved settings as (name, value, where it came from) rows, or the reason the
     experiment's config does not resolve."""
@@ -299,6 +320,7 @@ def dashboard(
         latest_round = stats.current_round(session, experiment_id)
         clip, clip_round = stats.newest_clip(session, experiment_id)
         agreement = stats.agreement(session, experiment_id)
+        crowd = quality.experiment_quality(session, experiment_id)
         context = {
             "labeller": labeller,
             "experiment": experiment,
@@ -311,6 +333,9 @@ def dashboard(
             "charts": build_charts(session, experiment_id),
             "agreement": agreement,
             "agreement_pct": None if agreement.share is None else f"{100 * agreement.share:.0f}%",
+            "quality": crowd,
+            "quality_rows": labeller_rows(crowd),
+            "quality_rule": quality.RULE,
             "latest_metrics": [
                 (name, r, format_number(v), c.strftime("%Y-%m-%d %H:%M:%S UTC"))
                 for name, r, v, c in stats.latest_values(session, experiment_id)

@@ -4,6 +4,7 @@ a simulated crowd of four over real HTTP (uvicorn) on both."""
 from __future__ import annotations
 
 import random
+import re
 from collections import Counter, defaultdict
 
 import httpx
@@ -176,3 +177,13 @@ def test_four_labellers_over_http_the_random_and_the_flipping_ones_are_flagged(l
     # Always opposite: p_o = 0, so kappa = -p_e / (1 - p_e), -1 only if clip_a and clip_b win equally often.
     assert kappa[frozenset((ids_by_name["olga"], ids_by_name["fred"]))] < -0.5
     assert -1.0 <= q["alpha"] < 0.5 and q["alpha_pairs"] >= N_SHARED
+    # The dashboard's labeller table says the same, flagged labellers first.
+    with httpx.Client(base_url=live_server.url, timeout=30) as browser:
+        assert browser.get(f"/t/{admin['Authorization'].split()[1]}", follow_redirects=False).status_code == 303
+        page = browser.get(f"/experiments/{exp}/dashboard", params={"refresh": 0})
+    assert page.status_code == 200
+    table = page.text[page.text.index('id="labeller-quality"'):page.text.index("</table>", page.text.index('id="labeller-quality"'))]
+    shown = re.findall(r'data-labeller="(\w+)" data-flagged="(\w+)"', table)
+    assert sorted(shown[:2]) == [("fred", "true"), ("rory", "true")] and sorted(shown[2:]) == [("nils", "false"), ("olga", "false")]
+    assert table.count("<strong>flagged</strong>: reliability") == 2
+    assert f'id="count-gold">{N_GOLD}<' in page.text and "Krippendorff" in page.text
