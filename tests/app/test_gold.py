@@ -140,3 +140,39 @@ def test_undo_and_skip_on_gold_and_unmarking_keeps_labels(migrated_url):
 def test_gold_rate_is_an_experiment_setting():
     assert experiment_gold_rate(Experiment(env_id="Hopper-v5", config={})) == 0.1
     assert experiment_gold_rate(Experiment(env_id="Hopper-v5", config={"gold_rate": 0.3})) == 0.3
+
+
+def test_concurrent_labellers_with_gold_never_share_an_ordinary_pair(migrated_url):
+    """8 threads ask at once with half their pairs drawn gold: no error, each ordinary pair
+    labelled exactly once, each gold pair at most once per labeller."""
+    import threading
+
+    seeded = seed(migrated_url, 36)
+    golds = set(seeded.comparison_ids[:6])
+    people = [add_labeller(migrated_url, f"l{i}")[0] for i in range(8)]
+    errors: list[BaseException] = []
+    start = threading.Barrier(len(people))
+    with opened(migrated_url) as db:
+        for g in golds:
+            make_gold(db, g)
+
+        def work(lid: int) -> None:
+            try:
+                start.wait()
+                while got := ask(db, lid, seeded.experiment_id, gold_rate=0.5, n=2):
+                    answer(db, lid, got[0].id)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+                errors.append(exc)
+
+        threads = [threading.Thread(target=work, args=(lid,)) for lid in people]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert not errors, errors
+        with db.read_session() as s:
+            rows = s.execute(select(Label.comparison_id, Label.labeller_id)).all()
+    ordinary = [cid for cid, _ in rows if cid not in golds]
+    assert sorted(ordinary) == sorted(set(seeded.comparison_ids) - golds)  # each exactly once
+    gold_rows = [(cid, lid) for cid, lid in rows if cid in golds]
+    assert len(gold_rows) == len(set(gold_rows)) and gold_rows  # some gold answered, none twice by one labeller

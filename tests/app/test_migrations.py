@@ -61,3 +61,35 @@ def test_a_new_sqlite_database_and_its_journal_are_readable_by_their_owner_only(
         assert [f.name for f in files] == ["preflab.db", "preflab.db-shm", "preflab.db-wal"]
         assert {f.name: stat.S_IMODE(f.stat().st_mode) for f in files} == dict.fromkeys((f.name for f in files), 0o600)
     db.dispose()
+
+
+def test_0005_unmarks_gold_pairs_without_an_answer_and_then_requires_one(db_url):
+    """A pair marked gold before 0005 had no known answer: it can measure nothing, so the
+    upgrade makes it ordinary; afterwards a gold pair without an answer is refused."""
+    import pytest
+    from sqlalchemy.exc import IntegrityError
+
+    from app.db import upgrade
+
+    upgrade(db_url, "0004")
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO experiment (name, env_id, description, config, status, created_at) "
+                          "VALUES ('e', 'Hopper-v5', '', '{}', 'active', '2026-12-20 00:00:00')"))
+        for key in ("a", "b"):
+            conn.execute(text("INSERT INTO clip (experiment_id, key, video_path, n_steps, fps, info, created_at) "
+                              f"VALUES (1, '{key}', 'clips/{key}.mp4', 45, 30, '{{}}', '2026-12-20 00:00:00')"))
+        conn.execute(text("INSERT INTO comparison (experiment_id, clip_a_id, clip_b_id, priority, labels_wanted, "
+                          "labels_done, needs_labels, is_gold, created_at) "
+                          "VALUES (1, 1, 2, 0, 1, 0, true, true, '2026-12-20 00:00:00')"))
+    upgrade(db_url)
+    with engine.begin() as conn:
+        assert conn.execute(text("SELECT is_gold, gold_answer FROM comparison")).one() == (False, None)
+    with pytest.raises(IntegrityError), engine.begin() as conn:
+        conn.execute(text("UPDATE comparison SET is_gold = true"))
+    with pytest.raises(IntegrityError), engine.begin() as conn:
+        conn.execute(text("UPDATE comparison SET gold_answer = 'clip_c', is_gold = true"))
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE comparison SET gold_answer = 'clip_b', is_gold = true"))
+        assert conn.execute(text("SELECT is_gold, gold_answer FROM comparison")).one() == (True, "clip_b")
+    engine.dispose()
