@@ -27,6 +27,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
 
     from app.api.main import api_router
     from app.dashboard import router as dashboard_router
+    from app.gold_page import router as gold_router
     from app.media import router as media_router
     from app.pages import router as pages_router
 
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     application.include_router(pages_router)
     application.include_router(media_router)
     application.include_router(dashboard_router)
+    application.include_router(gold_router)
     application.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     install_api_docs(application)
 
