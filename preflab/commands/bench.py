@@ -56,7 +56,17 @@ def paper(
         typer.Option("--env", help="Environment, e.g. Humanoid-v5 (default Hopper-v5; its demos must be bundled)."),
     ] = None,
     quick: Annotated[bool, typer.Option("--quick", help="A small grid that finishes in a few minutes.")] = False,
-    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Cells run side by side (one core each).")] = 1,
+    jobs: Annotated[
+        int, typer.Option("--jobs", min=1, help="Cells run side by side on this machine's own Ray (one core each).")
+    ] = 1,
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address",
+            envvar="RAY_ADDRESS",
+            help="Run the cells on this Ray cluster (host:port of its head) instead of a local Ray; --jobs is then unused.",
+        ),
+    ] = None,
     methods: Annotated[
         str | None,
         typer.Option(
@@ -107,6 +117,7 @@ def paper(
     from subprocess import CalledProcessError
 
     from trainer.bench.grid import GridSpec, quick_spec
+    from trainer.bench.on_ray import NoCluster, RayMissing
     from trainer.bench.report import report_path, write_report
     from trainer.bench.runner import peer_available, run_grid
     from trainer.bench.runner import setup_peer as build_peer
@@ -152,9 +163,14 @@ def paper(
             typer.secho("building the imitation peer failed; see the output above", fg="red", err=True)
             raise typer.Exit(1) from None
     try:
-        results = run_grid(spec, root, jobs=jobs, log=typer.echo, dry_run=dry_run)
+        results = run_grid(spec, root, jobs=jobs, address=address, log=typer.echo, dry_run=dry_run)
+    except NoCluster as exc:
+        raise typer.BadParameter(str(exc), param_hint="--address") from None
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--out") from None
+    except RayMissing as exc:
+        typer.secho(str(exc), fg="red", err=True)
+        raise typer.Exit(1) from None
     except KeyboardInterrupt:
         raise typer.Exit(130) from None
     if dry_run:

@@ -1,5 +1,5 @@
 """The grid's cell processes: ``python -m trainer.bench run-cell|run-product-cell|run-baseline-cell DIR``
-runs the cell described by ``DIR/cell.json`` (``trainer.bench.runner`` starts them)."""
+runs the cell described by ``DIR/cell.json`` (``trainer.bench.cell_task`` starts them)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from app.contract.settings import LearningSettings
-from trainer.bench.runner import PARENT_ENV
+from trainer.bench.cell_task import PARENT_ENV
 from trainer.bench.timing import SPEED_FILE, sample_speed
 
 

@@ -14,13 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from trainer.bench.aggregate import GridData, aggregate, row_complete
+from trainer.bench.cell_task import REPO_ROOT
 from trainer.bench.cells import describe_cell
 from trainer.bench.diagnostics import diagnostics, ppo_update_table
 from trainer.bench.figures import write_plots
 from trainer.bench.grid import Cell, GridSpec, load_spec
 from trainer.bench.markdown import fmt, table
 from trainer.bench.methods import METHOD_LABELS, METHODS, REGIMES, TEACHERS
-from trainer.bench.runner import REPO_ROOT
 from trainer.bench.stats import mean_of, to_float
 from trainer.bench.targets import target_checks
 from trainer.bench.timing import machine_description, timestamp

@@ -1,11 +1,12 @@
 """Helpers shared by the grid's tests: a tiny grid through the CLI (``preflab bench
-paper``), a grid of finished cells written without running anything, its CSV files, and
-its error messages."""
+paper``), a grid of finished cells written without running anything, its CSV files, its
+error messages, and the cell processes running under a results directory."""
 
 from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 from dataclasses import asdict
 
@@ -35,6 +36,24 @@ def run_bench(out, *args):
 def flat_text(result) -> str:
     """CLI output with typer's error box (borders, wrapping) flattened."""
     return " ".join(re.sub(r"[│╭╮╰╯─]", " ", result.output).split())
+
+
+def cell_processes(out):
+    """Pids of the `python -m trainer.bench run-cell` processes running a cell under ``out``."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if b"run-cell" in argv and any(str(out).encode() in a for a in argv) and state != "Z":
+            pids.append(int(entry))
+    return pids
 
 
 def first_cell(out, method):

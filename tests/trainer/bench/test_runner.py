@@ -11,7 +11,7 @@ import shutil
 
 import pytest
 
-from tests.trainer.bench.grid_support import TINY, csv_rows, first_cell, run_bench
+from tests.trainer.bench.grid_support import TINY, cell_processes, csv_rows, first_cell, run_bench
 from trainer.bench.cells import cell_dir
 from trainer.bench.grid import GridSpec, load_spec
 
@@ -177,26 +177,6 @@ def test_bench_papers_started_together_on_one_directory_keep_every_grid(tmp_path
     assert len(json.loads((out / "commands.json").read_text())) == 4
 
 
-def _cell_processes(out):
-    """Pids of the `python -m trainer.bench run-cell` processes running a cell under ``out``."""
-    import os
-
-    pids = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                argv = f.read().split(b"\0")
-            with open(f"/proc/{entry}/stat") as f:
-                state = f.read().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if b"run-cell" in argv and any(str(out).encode() in a for a in argv) and state != "Z":
-            pids.append(int(entry))
-    return pids
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
 def test_a_stopped_bench_paper_leaves_no_cell_running(tmp_path, how):
@@ -216,7 +196,7 @@ def test_a_stopped_bench_paper_leaves_no_cell_running(tmp_path, how):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
     deadline = time.monotonic() + 180
     # Wait until the cell is running (it has logged), not merely started.
-    while not ((cells := _cell_processes(out)) and any(p.stat().st_size for p in out.glob("runs/**/run.log"))):
+    while not ((cells := cell_processes(out)) and any(p.stat().st_size for p in out.glob("runs/**/run.log"))):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
         time.sleep(0.2)
     os.kill(proc.pid, getattr(signal, how))
@@ -224,9 +204,9 @@ def test_a_stopped_bench_paper_leaves_no_cell_running(tmp_path, how):
     if how == "SIGTERM":
         assert proc.returncode == 130 and "interrupted: run the same command again to resume" in output, output
     deadline = time.monotonic() + 30
-    while _cell_processes(out) and time.monotonic() < deadline:
+    while cell_processes(out) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert _cell_processes(out) == [], f"cell process {cells} outlived `bench paper` ({how})"
+    assert cell_processes(out) == [], f"cell process {cells} outlived `bench paper` ({how})"
     (lock,) = out.glob("runs/**/cell.lock")
     with lock.open("a") as f:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if anything still holds it
