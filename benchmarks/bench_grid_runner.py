@@ -12,7 +12,10 @@ other on a fresh results directory each, and prints per runner:
 - the scheduler's overhead per cell: ``(jobs × wall − Σ cell wall) / cells``, where a
   cell's wall is what its own ``timing.json`` recorded for its process; slot-seconds not
   spent inside a cell's process (the scheduler's start, a task's dispatch, idle slots at
-  the end) spread over the cells.
+  the end) spread over the cells;
+- the start: seconds until the scheduler runs a first cell (the old runner's first
+  ``start`` line, the Ray one's ``running N cells on``: Python's imports, the plan, and
+  for Ray its local cluster), and the overhead per cell after it.
 
     .venv/bin/python benchmarks/bench_grid_runner.py --ref 623ed9b --ref . --cells 6 --jobs 2
 
@@ -50,6 +53,12 @@ def _code_at(ref: str, scratch: Path) -> Path:
     return where
 
 
+def _compile(code: Path) -> None:
+    """Byte-compile the checkout first: a fresh worktree's cells would each compile it."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *(str(code / p) for p in ("app", "trainer", "preflab"))],
+                   check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+
+
 def _measure(code: Path, out: Path, cells: int, jobs: int) -> dict[str, Any]:
     seeds = ",".join(str(s) for s in range(cells))
     cmd = [sys.executable, "-m", "preflab", "bench", "paper", "--out", str(out), "--doc", str(out / "report.md"),
@@ -57,7 +66,7 @@ def _measure(code: Path, out: Path, cells: int, jobs: int) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(code), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     load_before = os.getloadavg()[0]
     start = time.perf_counter()
-    last_done = None
+    last_done = scheduling = None
     lines = []
     with subprocess.Popen(cmd, cwd=code, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
         assert proc.stdout is not None
@@ -65,10 +74,14 @@ def _measure(code: Path, out: Path, cells: int, jobs: int) -> dict[str, Any]:
             lines.append(line.rstrip())
             if line.startswith("done "):
                 last_done = time.perf_counter() - start
+            # The old runner says "start" as each cell starts; the Ray one "running N cells on" once Ray is up.
+            if scheduling is None and (line.startswith("start ") or line.startswith("running ")):
+                scheduling = time.perf_counter() - start
     total = time.perf_counter() - start
-    if proc.returncode != 0 or last_done is None:
+    if proc.returncode != 0 or last_done is None or scheduling is None:
         raise SystemExit(f"{code}: the grid failed (exit {proc.returncode}):\n" + "\n".join(lines[-30:]))
-    cell_walls = [json.loads(p.read_text())["wall_s"] for p in out.glob("runs/**/timing.json")]
+    timings = [json.loads(p.read_text()) for p in out.glob("runs/**/timing.json")]
+    cell_walls = [t["wall_s"] for t in timings]
     if len(cell_walls) != cells:
         raise SystemExit(f"{code}: {len(cell_walls)} cells timed, expected {cells}")
     return {
@@ -78,7 +91,10 @@ def _measure(code: Path, out: Path, cells: int, jobs: int) -> dict[str, Any]:
         "command_s": round(total, 1),
         "cells_per_hour": round(cells * 3600 / last_done),
         "cell_wall_mean_s": round(sum(cell_walls) / cells, 2),
+        "cell_cpu_mean_s": round(sum(t["cpu_s"] for t in timings) / cells, 2),
         "overhead_per_cell_s": round((jobs * last_done - sum(cell_walls)) / cells, 2),
+        "start_s": round(scheduling, 1),
+        "overhead_per_cell_after_start_s": round((jobs * (last_done - scheduling) - sum(cell_walls)) / cells, 2),
         "load_before": round(load_before, 2),
         "load_after": round(os.getloadavg()[0], 2),
     }
@@ -98,6 +114,7 @@ def main() -> None:
         try:
             for ref in refs:
                 code = _code_at(ref, scratch)
+                _compile(code)
                 results[ref] = _measure(code, scratch / f"grid-{len(results)}", args.cells, args.jobs)
                 print(ref, json.dumps(results[ref]), flush=True)
         finally:

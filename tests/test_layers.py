@@ -4,7 +4,9 @@
 - ``trainer/`` imports from ``app/`` only its contract and data layer: ``app.contract``
   (settings, presets, env ids, budgets, charts), ``app.models``, ``app.db``,
   ``app.settings``, and ``app.auth`` (labellers and their tokens);
-- ``app.contract`` imports nothing else of preflab but itself and ``app.settings``.
+- ``app.contract`` imports nothing else of preflab but itself and ``app.settings``;
+- Ray (an optional extra) is imported by ``trainer/bench/on_ray.py`` only, inside its
+  functions: the server, the worker and ``preflab up`` never load it.
 """
 
 from __future__ import annotations
@@ -48,3 +50,11 @@ def test_the_contract_stands_on_its_own():
         if _within(m, ("app", "trainer", "preflab")) and not _within(m, ("app.contract", "app.settings"))
     ]
     assert offenders == []
+
+
+def test_only_the_grids_scheduler_imports_ray_and_only_when_it_runs():
+    users = sorted({f for pkg in ("app", "trainer", "preflab") for f, m in _imports(pkg) if _within(m, ("ray",))})
+    assert users == ["trainer/bench/on_ray.py"]
+    top_level = [n for n in ast.parse((ROOT / users[0]).read_text()).body if isinstance(n, ast.Import | ast.ImportFrom)]
+    assert not [n for n in top_level if any(_within(a.name, ("ray",)) for a in n.names) or (
+        isinstance(n, ast.ImportFrom) and _within(n.module or "", ("ray",)))]  # fmt: skip

@@ -13,8 +13,11 @@ One module per job:
 - ``grid``: a :class:`~trainer.bench.grid.Cell`, a :class:`~trainer.bench.grid.GridSpec`
   (checked, its cells in the order they run), and the grid saved in a results directory;
 - ``cells``: a cell on disk: its settings and their hash, its directory, finished or not;
-- ``runner``: running the grid, cell by cell as subprocesses, resumable, stopped by
-  Ctrl-C or SIGTERM; the imitation peer;
+- ``runner``: running the grid: the cells left to run, the grid saved in its directory,
+  the imitation peer;
+- ``on_ray``: the cells as Ray tasks, on a local Ray or a cluster (``--address``),
+  stopped by Ctrl-C or SIGTERM (docs/decisions/0012-grid-on-ray.md);
+- ``cell_task``: one cell on whichever node: its lock, its process, its timing;
 - ``__main__``: a cell's process (``python -m trainer.bench run-cell DIR``);
 - ``timing``: a cell's wall and CPU seconds, and the machine's speed (``speed_probe``);
 - ``product_cell``: a cell on the product path (server, worker, teacher over REST);
