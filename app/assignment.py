@@ -70,6 +70,7 @@ from sqlalchemy.orm import Session, aliased
 
 from app.gold import experiment_gold_rate
 from app.models import Assignment, Comparison, Experiment, Label, UTCDateTime, utcnow
+from app.studies.quota import pairs_allowed
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,6 +241,10 @@ def next_assignments(
     if not 1 <= n <= MAX_QUEUE:
         raise ValueError(f"n must be between 1 and {MAX_QUEUE}, got {n}")
     if experiment.status != "active":
+        return []
+    # Study participants: nothing before consent, nothing past their quota (app/studies/quota.py).
+    n = pairs_allowed(session, labeller_id, experiment.id, n, now)
+    if n == 0:
         return []
     now = now or utcnow()
     rng = rng or _rng

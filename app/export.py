@@ -22,7 +22,7 @@ from typing import Any, Literal
 from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
-from app.models import Comparison, Label, Labeller, Round
+from app.models import Comparison, Label, Labeller, Participant, Round
 
 SCHEMA_VERSION = 1
 FORMATS = ("jsonl", "json", "csv")
@@ -47,6 +47,10 @@ FIELDS = (
     "clip_a_id",
     "clip_b_id",
     "round_index",
+    # Study links (app/studies/): the labeller's participant id on the study platform and
+    # the study; null for labellers who did not come through a study link.
+    "participant_id",
+    "study_id",
 )
 
 
@@ -100,10 +104,13 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
             Comparison.clip_a_id,
             Comparison.clip_b_id,
             rnd.index,
+            Participant.external_id,
+            Participant.study_id,
         )
         .join(Labeller, Labeller.id == Label.labeller_id)
         .join(Comparison, Comparison.id == Label.comparison_id)
         .outerjoin(rnd, rnd.id == Comparison.round_id)
+        .outerjoin(Participant, Participant.labeller_id == Label.labeller_id)
         .order_by(Label.id)
     )
     if filt.experiment_id is not None:
@@ -143,6 +150,8 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
                 "clip_a_id": r.clip_a_id,
                 "clip_b_id": r.clip_b_id,
                 "round_index": r.index,
+                "participant_id": r.external_id,
+                "study_id": r.study_id,
             }
         if len(rows) < size:
             return

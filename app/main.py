@@ -30,6 +30,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     from app.gold_page import router as gold_router
     from app.media import router as media_router
     from app.pages import router as pages_router
+    from app.studies.pages import router as study_pages_router
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -57,6 +58,7 @@ def create_app(settings: Settings | None = None, database: Database | None = Non
     install_error_handlers(application)  # 422 for out-of-range ids, 503 when the database is down
     application.include_router(api_router)
     application.include_router(pages_router)
+    application.include_router(study_pages_router)  # /s/<slug>: study links (app/studies/)
     application.include_router(media_router)
     application.include_router(dashboard_router)
     application.include_router(gold_router)

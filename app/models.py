@@ -329,3 +329,57 @@ class WorkerState(Base):
     phase: Mapped[str] = mapped_column(String(200), default="idle")
     progress: Mapped[float | None] = mapped_column(Float, default=None)
     info: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+STUDY_STATUSES = ("open", "closed")
+
+
+class Study(Base):
+    """A link an operator posts on a study platform (``/s/<slug>``, app/studies/): whoever
+    opens it with a participant id gets a labeller of their own in one experiment, and a
+    completion code once they have given ``quota`` usable labels."""
+
+    __tablename__ = "study"
+    __table_args__ = (
+        CheckConstraint(f"status IN {STUDY_STATUSES}", name="status"),
+        CheckConstraint("quota >= 1", name="quota"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiment.id", ondelete="CASCADE"), index=True)
+    # Random (secrets.token_urlsafe): the link is the only way in, so it must not be guessable.
+    slug: Mapped[str] = mapped_column(String(64), unique=True)
+    instructions: Mapped[str] = mapped_column(Text, default="")
+    consent: Mapped[str] = mapped_column(Text, default="")
+    quota: Mapped[int] = mapped_column(Integer)  # usable labels (left/right/equal) per participant
+    completion_code: Mapped[str | None] = mapped_column(String(100), default=None)
+    completion_url: Mapped[str | None] = mapped_column(String(2000), default=None)
+    # The link's query parameters the platform fills in (Prolific's by default).
+    participant_param: Mapped[str] = mapped_column(String(64), default="PROLIFIC_PID")
+    study_param: Mapped[str | None] = mapped_column(String(64), default="STUDY_ID")
+    session_param: Mapped[str | None] = mapped_column(String(64), default="SESSION_ID")
+    status: Mapped[str] = mapped_column(String(20), default="open")
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    closed_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+
+
+class Participant(Base):
+    """Someone who came through a study link: their platform id and their own labeller."""
+
+    __tablename__ = "participant"
+    __table_args__ = (UniqueConstraint("study_id", "external_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"))
+    # One labeller per participant: the quota hook (app/studies/quota.py) finds the
+    # participant by it on every queue request.
+    labeller_id: Mapped[int] = mapped_column(ForeignKey("labeller.id", ondelete="CASCADE"), unique=True)
+    external_id: Mapped[str] = mapped_column(String(64))  # e.g. PROLIFIC_PID
+    external_study_id: Mapped[str | None] = mapped_column(String(64), default=None)
+    external_session_id: Mapped[str | None] = mapped_column(String(64), default=None)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    consented_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+    # When the server first found the quota met (the page asks right after the last answer).
+    completed_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+
+    study: Mapped[Study] = relationship()

@@ -27,6 +27,7 @@ from app.auth import TokenCheck, check_token
 from app.contract import keys
 from app.db import Database
 from app.models import Experiment, Labeller
+from app.studies.participants import enrolment
 
 ROOT = Path(__file__).resolve().parent.parent
 TEMPLATES_DIR = ROOT / "templates"
@@ -232,6 +233,8 @@ def experiments_page(request: Request, database: DatabaseDep) -> Response:
     labeller = current_labeller(request, database)
     if labeller is None:
         return to_login(request)
+    if (study := enrolment(database, labeller.id)) is not None:
+        return RedirectResponse(study.path, status_code=303)  # a participant sees their study only
     experiments = _visible_experiments(database, labeller)
     if len(experiments) == 1 and experiments[0].status == "active":
         return RedirectResponse(f"/label/{experiments[0].id}", status_code=303)
@@ -243,6 +246,10 @@ def label_page(request: Request, experiment_id: int, database: DatabaseDep) -> R
     labeller = current_labeller(request, database)
     if labeller is None:
         return to_login(request)
+    study = enrolment(database, labeller.id)
+    if study is not None and (study.experiment_id != experiment_id or not study.may_label):
+        # Before consent, once done, or when closed, the study link says what to do.
+        return RedirectResponse(study.path, status_code=303)
     with database.read_session() as session:
         experiment = session.get(Experiment, experiment_id)
         session.expunge_all()
@@ -257,4 +264,5 @@ def label_page(request: Request, experiment_id: int, database: DatabaseDep) -> R
             },
             status_code=404,
         )
-    return render(request, "label.html", {"labeller": labeller, "experiment": experiment, "keys": label_page_keys()})
+    context = {"labeller": labeller, "experiment": experiment, "keys": label_page_keys()}
+    return render(request, "label.html", {**context, "study_path": study.path if study else None})

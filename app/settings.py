@@ -84,6 +84,19 @@ class Settings(BaseSettings):
         "Plain-HTTP requests to a loopback address (localhost, 127.0.0.1) get no Secure flag either way.",
     )
 
+    study_joins_per_minute_per_ip: int = Field(
+        default=10,
+        ge=1,
+        description="At most this many new participants a minute from one client address through study links "
+        "(/s/<slug>); more get 429. Counted per server process.",
+    )
+    study_joins_per_minute_per_study: int = Field(
+        default=120,
+        ge=1,
+        description="At most this many new participants a minute in one study, from all addresses together; "
+        "more get 429. Counted per server process.",
+    )
+
     @model_validator(mode="after")
     def _resolve(self) -> Settings:
         self.data_dir = Path(self.data_dir).expanduser()

@@ -28,12 +28,14 @@ const experimentId = Number(root.dataset.experimentId);
 const labellerId = Number(root.dataset.labellerId);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const api = new Api(root.dataset.apiBase, csrf);
+// A study participant's link (/s/<slug>): where the page goes once their quota is met.
+const studyUrl = root.dataset.studyUrl || null;
 
 const el = {
   stage: document.getElementById("stage"),
   stageMessage: document.getElementById("stage-message"),
   today: document.getElementById("labelled-today"),
-  remaining: document.getElementById("queue-remaining"),
+  remaining: document.getElementById("queue-remaining") || document.getElementById("quota-remaining"),
   saveState: document.getElementById("save-state"),
   notice: document.getElementById("notice"),
   toggle: document.getElementById("btn-toggle"),
@@ -107,6 +109,7 @@ function refill() {
         refillAgain = false;
         const { data } = await api.queue(experimentId, QUEUE_N);
         showProgress(data.progress);
+        if (studyDone(data.progress)) return;
         const pending = outbox.pendingIds();
         for (const a of data.assignments || []) {
           // Answered here but not yet acknowledged: the server still lists it as open.
@@ -128,6 +131,15 @@ function refill() {
     if (!current) showNext(null);
   })();
   return refilling;
+}
+
+/** A participant whose quota is met (or whose study closed), with every answer saved,
+ * goes back to the study link: it shows the completion code or redirects. */
+function studyDone(progress) {
+  if (!studyUrl || !progress || progress.quota_remaining !== 0 || outbox.pendingCount > 0) return false;
+  stats.state = "study-done";
+  window.location.assign(studyUrl);
+  return true;
 }
 
 function handleFetchError(err) {
@@ -352,7 +364,7 @@ function onOutboxChange(state) {
 function showProgress(p) {
   if (!p) return;
   el.today.textContent = String(p.labelled_today);
-  el.remaining.textContent = String(p.queue_remaining);
+  el.remaining.textContent = String(studyUrl && p.quota_remaining !== null ? p.quota_remaining : p.queue_remaining);
   // A reload after answering: nothing sent from this tab yet, but the server holds answers.
   if (el.saveState.dataset.state === "idle" && p.labelled_total > 0) {
     el.saveState.dataset.state = "saved";

@@ -10,6 +10,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.routes import clips, comparisons, experiments, export, labellers, labels, me, quality, queue
 from app.api.routes import status as status_routes
+from app.api.routes import studies as study_routes
 from app.api.schemas import ADMIN_ONLY, EVERY_ROUTE, Problem
 from app.input_guard import declared_length
 
@@ -25,6 +26,7 @@ api_router.include_router(labels.router)
 api_router.include_router(labellers.router, responses=_ADMIN_404)
 api_router.include_router(quality.router, responses=_ADMIN_404)
 api_router.include_router(status_routes.router, responses=_ADMIN_404)
+api_router.include_router(study_routes.router, responses=ADMIN_ONLY)
 
 
 class BodySizeLimitMiddleware:

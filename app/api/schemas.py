@@ -281,6 +281,11 @@ class Progress(BaseModel):
     labelled_today: int = Field(description="Your answers (not skips) in this experiment since 00:00 UTC.")
     labelled_total: int = Field(description="Your answers (not skips) in this experiment.")
     queue_remaining: int = Field(description="Pairs you could still be given (your open ones included).")
+    quota_remaining: int | None = Field(
+        default=None,
+        description="Study participants only: usable labels (left, right, equal) still to give; 0 once done or "
+        "when the study is closed (the page then goes back to the study link). Null for other labellers.",
+    )
 
 
 class NextPublic(BaseModel):
@@ -365,3 +370,123 @@ class LabelRefused(BaseModel):
 class UndoPublic(BaseModel):
     undone: int
     assignment: AssignmentPublic
+
+
+# --- studies (app/studies/) -----------------------------------------------------------
+
+_PARAM_NAME = r"^[A-Za-z_][A-Za-z0-9_]{0,63}$"
+_STUDY_TEXT = Field(default="", max_length=20_000, pattern=_NO_NUL)
+_CODE = Field(
+    default=None,
+    min_length=1,
+    max_length=100,
+    pattern=r"^[^\x00-\x20]+$",
+    description="What a participant who is done is shown (and what replaces {code} in completion_url).",
+)
+_URL = Field(
+    default=None,
+    max_length=2000,
+    description="Where a participant who is done is sent; {code} in it is replaced by the completion code.",
+    examples=["https://app.prolific.com/submissions/complete?cc={code}"],
+)
+StudyStatus = Literal["open", "closed"]
+
+
+def _check_completion_url(url: str | None) -> str | None:
+    from urllib.parse import urlsplit
+
+    if url is None:
+        return None
+    parts = urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.netloc or any(ord(c) <= 0x20 for c in url):
+        raise ValueError("must be an absolute http:// or https:// URL without spaces")
+    return url
+
+
+def check_completion(code: str | None, url: str | None) -> None:
+    """A study must say how a participant proves they finished: a code, a URL, or both."""
+    if code is None and url is None:
+        raise ValueError(
+            "give completion_code, completion_url or both: a participant needs a way to prove they finished"
+        )
+    if url is not None and "{code}" in url and code is None:
+        raise ValueError("completion_url has {code} but there is no completion_code to put there")
+
+
+class StudyCreate(BaseModel):
+    instructions: str = _STUDY_TEXT
+    consent: str = _STUDY_TEXT
+    quota: int = Field(ge=1, le=100_000, description="Usable labels (left, right, equal) each participant gives.")
+    completion_code: str | None = _CODE
+    completion_url: str | None = _URL
+    participant_param: str = Field(default="PROLIFIC_PID", pattern=_PARAM_NAME)
+    study_param: str | None = Field(default="STUDY_ID", pattern=_PARAM_NAME)
+    session_param: str | None = Field(default="SESSION_ID", pattern=_PARAM_NAME)
+
+    @field_validator("completion_url")
+    @classmethod
+    def _url(cls, url: str | None) -> str | None:
+        return _check_completion_url(url)
+
+    @model_validator(mode="after")
+    def _completion(self) -> StudyCreate:
+        check_completion(self.completion_code, self.completion_url)
+        return self
+
+
+class StudyUpdate(BaseModel):
+    status: StudyStatus | None = None
+    instructions: str | None = Field(default=None, max_length=20_000, pattern=_NO_NUL)
+    consent: str | None = Field(default=None, max_length=20_000, pattern=_NO_NUL)
+    quota: int | None = Field(default=None, ge=1, le=100_000)
+    completion_code: str | None = _CODE
+    completion_url: str | None = _URL
+
+    @field_validator("completion_url")
+    @classmethod
+    def _url(cls, url: str | None) -> str | None:
+        return _check_completion_url(url)
+
+
+class StudyPublic(_Out):
+    id: int
+    experiment_id: int
+    slug: str
+    path: str = Field(description="The link to post on the platform, relative to the server: /s/<slug>.")
+    instructions: str
+    consent: str
+    quota: int
+    completion_code: str | None
+    completion_url: str | None
+    participant_param: str
+    study_param: str | None
+    session_param: str | None
+    status: StudyStatus
+    created_at: dt.datetime
+    closed_at: dt.datetime | None
+    participants: int = Field(description="Participants who opened the link.")
+    consented: int = Field(description="Of them, those who consented.")
+    completed: int = Field(description="Of them, those who gave their quota.")
+
+
+class StudiesPublic(BaseModel):
+    data: list[StudyPublic]
+    count: int
+
+
+class ParticipantPublic(_Out):
+    id: int
+    study_id: int
+    labeller_id: int
+    external_id: str
+    external_study_id: str | None
+    external_session_id: str | None
+    created_at: dt.datetime
+    consented_at: dt.datetime | None
+    completed_at: dt.datetime | None
+    usable_labels: int = Field(description="Their usable labels (left, right, equal) in the study's experiment.")
+
+
+class ParticipantsPublic(BaseModel):
+    data: list[ParticipantPublic]
+    count: int

@@ -120,6 +120,18 @@ def _database_error(exc: Exception, url: str) -> None:
     raise typer.Exit(1) from exc
 
 
+def server_url(base_url: str | None) -> str:
+    """The server's address for links the operator sends: ``base_url``, else
+    http://PREFLAB_HOST:PREFLAB_PORT (a wildcard host read as 127.0.0.1)."""
+    if base_url:
+        return base_url.rstrip("/")
+    from app.settings import get_settings
+
+    s = get_settings()
+    host = "127.0.0.1" if s.host in ("0.0.0.0", "::", "") else s.host
+    return f"http://{host}:{s.port}"
+
+
 def fail(message: str, code: int = 1) -> NoReturn:
     typer.secho(message, fg="red", err=True)
     raise typer.Exit(code)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from preflab.commands._common import api_fields, database, fail
+from preflab.commands._common import api_fields, database, fail, server_url
 
 if TYPE_CHECKING:  # for annotations only: the commands import the server's modules when they run
     from sqlalchemy.orm import Session
@@ -20,16 +20,6 @@ labeller_app = typer.Typer(help="Labellers and their sign-in tokens.", no_args_i
 
 def register(app: typer.Typer) -> None:
     app.add_typer(labeller_app, name="labeller")
-
-
-def _base_url(base_url: str | None) -> str:
-    if base_url:
-        return base_url.rstrip("/")
-    from app.settings import get_settings
-
-    s = get_settings()
-    host = "127.0.0.1" if s.host in ("0.0.0.0", "::", "") else s.host
-    return f"http://{host}:{s.port}"
 
 
 def _find(session: Session, who: str) -> Labeller:
@@ -47,7 +37,7 @@ def _find(session: Session, who: str) -> Labeller:
 
 def _show_token(name: str, token: str, base_url: str | None, expires: dt.datetime | None) -> None:
     typer.echo(f"token for {name}: {token}")
-    typer.echo(f"sign-in link:  {_base_url(base_url)}/t/{token}")
+    typer.echo(f"sign-in link:  {server_url(base_url)}/t/{token}")
     typer.echo(f"It works until {_when(expires)}; it is shown only now (only its hash is stored).")
 
 

@@ -18,6 +18,7 @@ from app.api.schemas import AssignmentPublic, ClipView, NextPublic, Progress, Qu
 from app.assignment import EXPERIMENT, LABELLER, MAX_QUEUE, Lease, next_assignments, queue_remaining
 from app.labelling import COUNTED_CHOICES
 from app.models import Assignment, Clip, Label, UTCDateTime, utcnow
+from app.studies.quota import quota_left
 
 router = APIRouter(prefix="/experiments", tags=["labelling"])
 
@@ -75,12 +76,18 @@ def _progress_stmt() -> Select[int, int, int]:
 def progress_of(
     session: Session | Connection, labeller_id: int, experiment_id: int, *, active: bool = True
 ) -> Progress:
-    """Today's and all-time answers (skips not counted) and what is left, in one query."""
+    """Today's and all-time answers (skips not counted) and what is left, in one query
+    (and, for a study participant, one more: what their quota still needs)."""
     now = utcnow()
     midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
     params = {"labeller_id": labeller_id, "experiment_id": experiment_id, "now": now, "midnight": midnight}
     today, total, remaining = session.execute(_progress_stmt(), params).one()
-    return Progress(labelled_today=today, labelled_total=total, queue_remaining=max(0, remaining) if active else 0)
+    return Progress(
+        labelled_today=today,
+        labelled_total=total,
+        queue_remaining=max(0, remaining) if active else 0,
+        quota_remaining=quota_left(session, labeller_id, experiment_id),
+    )
 
 
 def _queue(
