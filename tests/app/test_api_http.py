@@ -44,7 +44,7 @@ def test_label_undo_change_and_export_over_http(live_server):
         changed = c.put(f"/api/v1/labels/{again['id']}", json={"choice": "right"}).json()
         assert changed["chosen_clip_id"] == a["right"]["clip_id"]
         progress = c.get(f"/api/v1/experiments/{exp}/progress").json()
-        assert progress == {"labelled_today": 1, "labelled_total": 1, "queue_remaining": 2}
+        assert progress == {"labelled_today": 1, "labelled_total": 1, "queue_remaining": 2, "quota_remaining": None}
         assert c.get("/api/v1/labels/export").status_code == 403
     with httpx.Client(base_url=live_server.url, headers=admin, timeout=30) as c:
         with c.stream("GET", "/api/v1/labels/export", params={"format": "jsonl", "experiment_id": exp}) as r:

@@ -44,7 +44,7 @@ def test_next_shows_the_top_pair_with_clip_urls_and_progress(world):
         assert a[side]["url"].startswith("/media/clips/hopper/") and a[side]["url"].endswith(".mp4")
         assert a[side]["duration_s"] == 1.5 and a[side]["n_steps"] == 45
     assert a["left"]["clip_id"] != a["right"]["clip_id"]
-    assert body["progress"] == {"labelled_today": 0, "labelled_total": 0, "queue_remaining": 3}
+    assert body["progress"] == {"labelled_today": 0, "labelled_total": 0, "queue_remaining": 3, "quota_remaining": None}
 
 
 def test_queue_prefetch_and_empty_queue(world):
@@ -53,7 +53,7 @@ def test_queue_prefetch_and_empty_queue(world):
     assert [a["comparison_id"] for a in q["assignments"]] == [world["pairs"][1], world["pairs"][2], world["pairs"][0]]
     # bob finds nothing: ann holds every (single-label) pair.
     assert c.get(f"/api/v1/experiments/{exp}/queue", headers=world["bob"]).json() == {
-        "assignments": [], "progress": {"labelled_today": 0, "labelled_total": 0, "queue_remaining": 0}}
+        "assignments": [], "progress": {"labelled_today": 0, "labelled_total": 0, "queue_remaining": 0, "quota_remaining": None}}
     assert c.get(f"/api/v1/experiments/{exp}/next", headers=world["bob"]).json()["assignment"] is None
     assert c.get(f"/api/v1/experiments/{exp}/queue?n=6", headers=world["ann"]).status_code == 422
     assert c.get(f"/api/v1/experiments/999/next", headers=world["ann"]).status_code == 404
@@ -73,7 +73,7 @@ def test_submit_repeat_conflict_change_undo(world):
     assert r.status_code == 409 and f"PUT /api/v1/labels/{label['id']}" in r.json()["detail"]
     assert stored_labels(world["url"]) == [(world["ann_id"], "right")]
     progress = c.get(f"/api/v1/experiments/{exp}/progress", headers=world["ann"]).json()
-    assert progress == {"labelled_today": 1, "labelled_total": 1, "queue_remaining": 2}
+    assert progress == {"labelled_today": 1, "labelled_total": 1, "queue_remaining": 2, "quota_remaining": None}
 
     r = c.put(f"/api/v1/labels/{label['id']}", json={"choice": "equal"}, headers=world["ann"])
     assert r.status_code == 200 and r.json()["choice"] == "equal" and r.json()["chosen_clip_id"] is None
