@@ -354,10 +354,12 @@ class Study(Base):
     quota: Mapped[int] = mapped_column(Integer)  # usable labels (left/right/equal) per participant
     completion_code: Mapped[str | None] = mapped_column(String(100), default=None)
     completion_url: Mapped[str | None] = mapped_column(String(2000), default=None)
-    # The link's query parameters the platform fills in (Prolific's by default).
-    participant_param: Mapped[str] = mapped_column(String(64), default="PROLIFIC_PID")
-    study_param: Mapped[str | None] = mapped_column(String(64), default="STUDY_ID")
-    session_param: Mapped[str | None] = mapped_column(String(64), default="SESSION_ID")
+    # The link's query parameters the platform fills in (Prolific's by default: the defaults
+    # live in app.api.schemas.StudyCreate; a column default would turn an explicit None back
+    # into the default name).
+    participant_param: Mapped[str] = mapped_column(String(64))
+    study_param: Mapped[str | None] = mapped_column(String(64))
+    session_param: Mapped[str | None] = mapped_column(String(64))
     status: Mapped[str] = mapped_column(String(20), default="open")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     closed_at: Mapped[dt.datetime | None] = mapped_column(default=None)

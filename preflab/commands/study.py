@@ -44,6 +44,10 @@ def _text(value: str | None, path: Path | None, option: str) -> str:
         fail(f"{option}-file {path}: cannot read it ({exc}).", code=2)
 
 
+def _param(name: str) -> str | None:
+    return None if name.strip().lower() in ("", "none") else name
+
+
 def _get(session: Session, who: str) -> Study:
     from sqlalchemy import select
 
@@ -89,8 +93,10 @@ def create(
     consent: str = typer.Option(None, "--consent", help="The consent text participants agree to."),
     consent_file: Path = typer.Option(None, "--consent-file", help="The consent text, from a file."),
     participant_param: str = typer.Option("PROLIFIC_PID", help="The link's query parameter with the participant id."),
-    study_param: str = typer.Option("STUDY_ID", help="The platform's study id parameter ('' : none)."),
-    session_param: str = typer.Option("SESSION_ID", help="The platform's session id parameter ('' : none)."),
+    study_param: str = typer.Option("STUDY_ID", help="The platform's study id parameter ('none': do not read one)."),
+    session_param: str = typer.Option(
+        "SESSION_ID", help="The platform's session id parameter ('none': do not read one)."
+    ),
     base_url: str = typer.Option(None, help="Server address for the link (default http://PREFLAB_HOST:PREFLAB_PORT)."),
 ) -> None:
     """Create a study link for an experiment and print it (what ``POST
@@ -106,8 +112,8 @@ def create(
         "completion_code": code,
         "completion_url": redirect,
         "participant_param": participant_param,
-        "study_param": study_param or None,
-        "session_param": session_param or None,
+        "study_param": _param(study_param),
+        "session_param": _param(session_param),
     }
     body = api_fields(StudyCreate, OPTIONS, **fields)
     with database() as db, db.session() as s:

@@ -297,6 +297,8 @@ def test_configured_parameter_names_are_read(migrated_url, tmp_path, admin):
                           session_param="assignmentId")
         assert api.get(study["path"], params={"PROLIFIC_PID": PID}).status_code == 400
         assert api.get(study["path"], params={"workerId": "A1B2C3D4E5", "assignmentId": "3XYZ"}).status_code == 200
+        assert (study["participant_param"], study["study_param"], study["session_param"]) == (
+            "workerId", None, "assignmentId")
         [p] = participants(migrated_url, study["id"])
         assert (p.external_id, p.external_study_id, p.external_session_id) == ("A1B2C3D4E5", None, "3XYZ")
 
