@@ -8,7 +8,9 @@ the five arguments), only the secret parts change:
 
 - ``/t/<token>`` (the sign-in link, at any path prefix) → ``/t/[redacted]``;
 - ``token=…``, ``access_token=…`` in a query or form → ``token=[redacted]``;
-- ``Bearer <token>`` → ``Bearer [redacted]``.
+- ``Bearer <token>`` → ``Bearer [redacted]``;
+- the query of a study link, ``/s/<slug>?PROLIFIC_PID=…`` → ``/s/<slug>?[redacted]``: with
+  the link, a platform's participant id signs in as that participant (app/studies/).
 
 ``create_app`` installs it, so it holds in every server process, ``--workers`` included.
 """
@@ -27,8 +29,9 @@ _PATTERNS = (
     (re.compile(r"(/t/)[^/?#\s\"']+"), r"\1" + REDACTED),
     (re.compile(r"((?<![A-Za-z0-9_])(?:access_)?token=)[^&#\s\"']+", re.IGNORECASE), r"\1" + REDACTED),
     (re.compile(r"(\bBearer\s+)[^\s\"',]+", re.IGNORECASE), r"\1" + REDACTED),
+    (re.compile(r"(/s/[A-Za-z0-9_-]+\?)[^#\s\"']+"), r"\1" + REDACTED),
 )
-_MAYBE = re.compile(r"/t/|token=|bearer", re.IGNORECASE)
+_MAYBE = re.compile(r"/t/|/s/|token=|bearer", re.IGNORECASE)
 
 _lock = threading.Lock()
 _installed = False

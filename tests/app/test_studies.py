@@ -359,3 +359,20 @@ def test_the_limiter_forgets_joins_older_than_a_minute():
     assert limiter.admit("b", 1) == (0.0, "")  # another address is not held back
     now[0] += 30.5
     assert limiter.admit("a", 1) == (0.0, "")
+
+
+def test_log_lines_show_a_study_links_path_but_never_the_participant_id(caplog):
+    import logging
+
+    from app.logredact import install_log_redaction
+
+    install_log_redaction()
+    line = f"/s/N1fBeqPNJ1sGiLALU219XQ?PROLIFIC_PID={PID}&STUDY_ID=st&SESSION_ID=se"
+    with caplog.at_level(logging.INFO, logger="uvicorn.access"):
+        logging.getLogger("uvicorn.access").info('%s - "%s %s HTTP/%s" %d', "127.0.0.1:1", "GET", line, "1.1", 200)
+    [record] = caplog.records
+    assert record.args[2] == "/s/N1fBeqPNJ1sGiLALU219XQ?[redacted]" and PID not in record.getMessage()
+    # Without a query there is nothing to hide; other paths are untouched.
+    with caplog.at_level(logging.INFO, logger="uvicorn.access"):
+        logging.getLogger("uvicorn.access").info("%s", "/s/N1fBeqPNJ1sGiLALU219XQ/consent /label/3?x=1")
+    assert caplog.records[-1].getMessage() == "/s/N1fBeqPNJ1sGiLALU219XQ/consent /label/3?x=1"
