@@ -8,7 +8,8 @@ when the quota is met). The steps, in order:
 
 - done (``completed_at`` set, or the quota met now): the completion code, or a redirect
   to the completion URL; every later visit shows the same;
-- study closed: a page saying so (410);
+- study closed: a page saying so (410); its experiment paused or done: a page saying
+  to come back later (503);
 - not consented: the instructions and the consent form (``POST /s/<slug>/consent``);
 - otherwise: the experiment's labelling page.
 
@@ -156,6 +157,14 @@ def _next_step(
         return _completion(request, study, labeller)
     if study.status != "open":
         return _closed(request)
+    if experiment.status != "active":
+        return _message(
+            request,
+            "The study is paused",
+            "The study is not taking answers just now. Please open the link again in a few minutes.",
+            503,
+            {"Retry-After": "120"},
+        )
     if participant.consented_at is None:
         context: dict[str, Any] = {"labeller": labeller, "study": study, "experiment": experiment, "error": error}
         return render(request, "study_consent.html", context, 400 if error else 200)

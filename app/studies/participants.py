@@ -82,6 +82,15 @@ def participant_of(session: Session, labeller_id: int) -> Participant | None:
     return session.scalar(select(Participant).where(Participant.labeller_id == labeller_id))
 
 
+def study_experiment(session: Session, labeller_id: int) -> int | None:
+    """The experiment of the study this labeller is a participant of (None: not a participant)."""
+    return session.scalar(
+        select(Study.experiment_id)
+        .join(Participant, Participant.study_id == Study.id)
+        .where(Participant.labeller_id == labeller_id)
+    )
+
+
 def _labeller_name(session: Session, study_id: int, external_id: str) -> str:
     name = f"s{study_id}-{external_id}"
     if session.scalar(select(Labeller.id).where(Labeller.name == name)) is None:

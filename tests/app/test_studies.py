@@ -253,6 +253,11 @@ def test_the_same_id_finds_the_same_labeller_and_ids_are_per_study(migrated_url,
         assert api.get(f"/api/v1/experiments/{one.experiment_id}/queue").json()["assignments"] == []
         assert api.get(f"/label/{one.experiment_id}").headers["location"] == b["path"]
         assert len(api.get(f"/api/v1/experiments/{two.experiment_id}/queue").json()["assignments"]) == 2
+        # Nor do they see other experiments at all.
+        listed = api.get("/api/v1/experiments").json()
+        assert [e["id"] for e in listed["data"]] == [two.experiment_id]
+        assert api.get(f"/api/v1/experiments/{one.experiment_id}").status_code == 404
+        assert api.get(f"/api/v1/experiments/{two.experiment_id}").status_code == 200
     [pa] = participants(migrated_url, a["id"])
     [pb] = participants(migrated_url, b["id"])
     assert pa.labeller_id != pb.labeller_id
@@ -376,3 +381,16 @@ def test_log_lines_show_a_study_links_path_but_never_the_participant_id(caplog):
     with caplog.at_level(logging.INFO, logger="uvicorn.access"):
         logging.getLogger("uvicorn.access").info("%s", "/s/N1fBeqPNJ1sGiLALU219XQ/consent /label/3?x=1")
     assert caplog.records[-1].getMessage() == "/s/N1fBeqPNJ1sGiLALU219XQ/consent /label/3?x=1"
+
+
+def test_a_paused_experiment_asks_participants_to_come_back_later(migrated_url, tmp_path, admin):
+    exp = seed(migrated_url, 2)
+    with make_client(migrated_url, tmp_path) as ops, make_client(migrated_url, tmp_path) as api:
+        study = new_study(ops, admin, exp.experiment_id)
+        api.get(study["path"], params={"PROLIFIC_PID": PID})
+        consent(api, study)
+        ops.patch(f"/api/v1/experiments/{exp.experiment_id}", json={"status": "paused"}, headers=admin)
+        r = api.get(study["path"], params={"PROLIFIC_PID": PID})
+        assert r.status_code == 503 and "The study is paused" in r.text and r.headers["retry-after"] == "120"
+        ops.patch(f"/api/v1/experiments/{exp.experiment_id}", json={"status": "active"}, headers=admin)
+        assert api.get(study["path"]).headers["location"] == f"/label/{exp.experiment_id}"

@@ -18,6 +18,7 @@ from app.api.schemas import (
 from app.contract.settings import experiment_problem
 from app.errors import unprocessable
 from app.models import Experiment
+from app.studies.participants import study_experiment
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
@@ -49,6 +50,8 @@ def list_experiments(labeller: CurrentLabeller, session: ReadSessionDep) -> Expe
     stmt = select(Experiment).order_by(Experiment.id.desc())
     if labeller.role != "admin":
         stmt = stmt.where(Experiment.status == "active")
+        if (own := study_experiment(session, labeller.id)) is not None:
+            stmt = stmt.where(Experiment.id == own)  # a study participant sees their study's only
     rows = session.scalars(stmt).all()
     return ExperimentsPublic(data=[ExperimentPublic.model_validate(e) for e in rows], count=len(rows))
 
@@ -76,6 +79,11 @@ def read_experiment(
 ) -> ExperimentDetail | ExperimentPublic:
     """One experiment (admins also see its config)."""
     experiment = get_experiment(session, experiment_id, labeller)
+    if labeller.role != "admin" and study_experiment(session, labeller.id) not in (None, experiment_id):
+        # The same 404 as a missing one: a study participant sees their study's experiment only.
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"No experiment {experiment_id}; list them with GET /api/v1/experiments."
+        )
     if labeller.role == "admin":
         return ExperimentDetail.model_validate(experiment)
     return ExperimentPublic.model_validate(experiment)
