@@ -1,7 +1,7 @@
 """study links
 
-Revision ID: 0005_studies
-Revises: 0004
+Revision ID: 0006_studies
+Revises: 0005
 Create Date: 2026-12-20 01:06:31.911442
 
 ``study``: a link an operator posts on a study platform (``/s/<slug>``), with its
@@ -16,8 +16,8 @@ import sqlalchemy as sa
 import app.models
 
 
-revision = '0005_studies'
-down_revision = '0004'
+revision = '0006_studies'
+down_revision = '0005'
 branch_labels = None
 depends_on = None
 
