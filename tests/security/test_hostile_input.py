@@ -335,7 +335,8 @@ def test_a_labeller_token_or_cookie_on_every_admin_route_is_403(world):
     assert ("POST", "/api/v1/experiments") in routes and ("POST", "/api/v1/labellers") in routes
     assert ("GET", "/api/v1/labels/export") in routes and len(routes) >= 9
     url, server = world["url"], world["server"]
-    ids = {"experiment_id": world["exp"], "labeller_id": world["lab_id"], "label_id": 1, "study_id": 1}
+    ids = {"experiment_id": world["exp"], "labeller_id": world["lab_id"], "label_id": 1, "study_id": 1,
+           "comparison_id": 1}
     bodies = {"POST": {"name": "zz", "env_id": "Hopper-v5", "clips": [], "comparisons": [], "quota": 1,
                        "completion_code": "X"},
               "PATCH": {"status": "done", "role": "admin", "active": True, "description": "pwned"}}
