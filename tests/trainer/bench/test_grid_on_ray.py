@@ -36,6 +36,9 @@ def two_node_cluster(tmp_path, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     monkeypatch.chdir(tmp_path)
     node = {"num_cpus": 1, "memory": 2 * 1024**3, "object_store_memory": 100 * 1024**2}
+    # Ray's nodes, started in this process, install their own SIGINT/SIGTERM handlers:
+    # put the test process's back, or later tests (and pytest's Ctrl-C) see Ray's.
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     cluster = Cluster(initialize_head=True, head_node_args=node, enable_token_auth=False)
     try:
         cluster.add_node(**node)
@@ -43,6 +46,8 @@ def two_node_cluster(tmp_path, monkeypatch):
         yield cluster
     finally:
         cluster.shutdown()
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def _driver(out: Path, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
