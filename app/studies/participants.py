@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 from app.auth import create_labeller
 from app.db import Database
 from app.models import Labeller, Participant, Study, utcnow
+from app.studies.quota import participant_stmt
 
 MAX_EXTERNAL_ID = 64
 # Prolific ids are 24 hex digits, MTurk worker ids upper-case letters and digits; this
@@ -174,20 +175,8 @@ class Enrolment:
 def enrolment(database: Database, labeller_id: int) -> Enrolment | None:
     """The study this labeller is a participant of, or None for every other labeller."""
     with database.read_engine.connect() as conn:
-        row = conn.execute(
-            select(
-                Participant.id,
-                Study.id,
-                Study.experiment_id,
-                Study.slug,
-                Participant.consented_at,
-                Participant.completed_at,
-                Study.status,
-            )
-            .join(Study, Study.id == Participant.study_id)
-            .where(Participant.labeller_id == labeller_id)
-        ).first()
+        row = conn.execute(participant_stmt(), {"labeller_id": labeller_id}).first()
     if row is None:
         return None
-    pid, sid, eid, slug, consented_at, completed_at, status = row
+    pid, sid, eid, slug, _quota, status, consented_at, completed_at = row
     return Enrolment(pid, sid, eid, f"/s/{slug}", consented_at is not None, completed_at is not None, status == "open")

@@ -23,11 +23,15 @@ _LABELLER = bindparam("labeller_id", type_=Integer())
 
 
 @cache
-def _participant_stmt() -> Select[int, int, int, str, dt.datetime | None, dt.datetime | None]:
+def participant_stmt() -> Select[int, int, int, str, int, str, dt.datetime | None, dt.datetime | None]:
+    """The labeller's (``:labeller_id``) participant row with its study's fields: no row
+    for a labeller who is no study's participant."""
     return (
         select(
             Participant.id,
+            Study.id.label("study_id"),
             Study.experiment_id,
+            Study.slug,
             Study.quota,
             Study.status,
             Participant.consented_at,
@@ -58,7 +62,7 @@ def usable_labels(session: Session | Connection, labeller_id: int, experiment_id
 def quota_left(session: Session | Connection, labeller_id: int, experiment_id: int) -> int | None:
     """Usable labels this participant still owes in this experiment; 0 once they are done,
     when the study is closed, or in another experiment; None: not a study participant."""
-    row = session.execute(_participant_stmt(), {"labeller_id": labeller_id}).first()
+    row = session.execute(participant_stmt(), {"labeller_id": labeller_id}).first()
     if row is None:
         return None
     if row.experiment_id != experiment_id or row.status != "open" or row.completed_at is not None:
@@ -72,7 +76,7 @@ def pairs_allowed(
     """How many of the ``n`` pairs asked for this labeller may be given (the rule above).
 
     Runs in the queue's write transaction; records the completion when it finds the quota met."""
-    row = session.execute(_participant_stmt(), {"labeller_id": labeller_id}).first()
+    row = session.execute(participant_stmt(), {"labeller_id": labeller_id}).first()
     if row is None:
         return n
     if row.experiment_id != experiment_id or row.consented_at is None or row.completed_at is not None:
