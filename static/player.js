@@ -264,6 +264,14 @@ export class PairPlayer {
       const x = this.videos[side];
       return { clipId: this.assignment[side].clip_id, currentTime: x.currentTime, paused: x.paused, readyState: x.readyState };
     };
-    return { assignmentId: this.assignment.assignment_id, comparisonId: this.assignment.comparison_id, left: v("left"), right: v("right") };
+    // bothPlaying: the page has seen both clips fire "playing" since start() (what its
+    // switch latency waits for); the media state alone can run ahead of that event.
+    return {
+      assignmentId: this.assignment.assignment_id,
+      comparisonId: this.assignment.comparison_id,
+      bothPlaying: this.bothPlayingAt !== null,
+      left: v("left"),
+      right: v("right"),
+    };
   }
 }

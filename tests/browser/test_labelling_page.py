@@ -28,7 +28,7 @@ LATENCY_BOUND_MS = 1500  # the target is 200 ms; this bound only catches a broke
 
 NEW_PAIR_JS = """(prev) => {
   const s = window.preflabSnapshot && window.preflabSnapshot();
-  if (!s || s.comparisonId === prev) return null;
+  if (!s || s.comparisonId === prev || !s.bothPlaying) return null;
   const ok = (v) => v.readyState >= 3 && !v.paused && v.currentTime > 0;
   return ok(s.left) && ok(s.right) ? s : null;
 }"""
