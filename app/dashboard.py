@@ -36,7 +36,8 @@ from app.contract.metrics import (
     TRUE_RETURN_MEAN,
     TRUE_RETURN_STD,
 )
-from app.contract.settings import RUN_ONLY, SettingsError, preset_values, resolve
+from app.contract.settings import RUN_ONLY, LearningSettings, SettingsError, preset_values, resolve
+from app.experiment_config import experiment_settings
 from app.models import Experiment, Labeller
 from app.pages import current_labeller, render, to_login
 
@@ -198,7 +199,7 @@ def _pct(value: float | None) -> str:
     return "–" if value is None else f"{100 * value:.0f}%"
 
 
-def labeller_rows(crowd: quality.ExperimentQuality) -> list[dict[str, Any]]:
+def labeller_rows(crowd: quality.ExperimentQuality, settings: LearningSettings) -> list[dict[str, Any]]:
     """The labeller table: flagged labellers first, then by reliability, as display text."""
     rows = sorted(crowd.labellers, key=lambda r: (not r.flagged, r.reliability, r.labeller_id))
     return [
@@ -210,6 +211,7 @@ def labeller_rows(crowd: quality.ExperimentQuality) -> list[dict[str, Any]]:
             "median": "–" if r.median_response_ms is None else f"{r.median_response_ms / 1000:.1f} s",
             "skips": f"{_pct(r.skip_share)} / {_pct(r.cant_tell_share)}",
             "reliability": f"{r.reliability:.2f}",
+            "weight": f"{quality.fit_weight(r, settings):.2f}",
         }
         for r in rows
     ]
@@ -334,7 +336,7 @@ def dashboard(
             "agreement": agreement,
             "agreement_pct": None if agreement.share is None else f"{100 * agreement.share:.0f}%",
             "quality": crowd,
-            "quality_rows": labeller_rows(crowd),
+            "quality_rows": labeller_rows(crowd, experiment_settings(experiment)),
             "quality_rule": quality.RULE,
             "latest_metrics": [
                 (name, r, format_number(v), c.strftime("%Y-%m-%d %H:%M:%S UTC"))

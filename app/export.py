@@ -22,7 +22,9 @@ from typing import Any, Literal
 from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
-from app.models import Comparison, Label, Labeller, Participant, Round
+from app.experiment_config import experiment_settings
+from app.models import Comparison, Experiment, Label, Labeller, Participant, Round
+from app.quality import labeller_weights
 
 SCHEMA_VERSION = 1
 FORMATS = ("jsonl", "json", "csv")
@@ -51,6 +53,10 @@ FIELDS = (
     # the study; null for labellers who did not come through a study link.
     "participant_id",
     "study_id",
+    # The reward fit's view of the label (app/quality.py): the weight its labeller's labels
+    # get under the experiment's settings now (0: left out), and whether they are flagged.
+    "weight",
+    "labeller_flagged",
 )
 
 
@@ -123,6 +129,7 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
         base = base.where(Label.updated_at >= filt.since)
     remaining = filt.limit
     last_id: int | None = None
+    weights: dict[int, dict[int, tuple[float, bool]]] = {}  # experiment -> labeller -> (weight, flagged)
     first = True
     while remaining is None or remaining > 0:
         size = batch_size if remaining is None else min(batch_size, remaining)
@@ -131,6 +138,9 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
         first = False
         rows = session.execute(stmt).all()
         for r in rows:
+            if r.experiment_id not in weights:
+                weights[r.experiment_id] = _weights(session, r.experiment_id)
+            weight, flagged = weights[r.experiment_id].get(r.labeller_id, (1.0, False))
             chosen = r.left_clip_id if r.choice == "left" else r.right_clip_id if r.choice == "right" else None
             yield {
                 "schema_version": SCHEMA_VERSION,
@@ -152,12 +162,21 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
                 "round_index": r.index,
                 "participant_id": r.external_id,
                 "study_id": r.study_id,
+                "weight": round(weight, 6),
+                "labeller_flagged": flagged,
             }
         if len(rows) < size:
             return
         last_id = rows[-1].id
         if remaining is not None:
             remaining -= len(rows)
+
+
+def _weights(session: Session, experiment_id: int) -> dict[int, tuple[float, bool]]:
+    experiment = session.get(Experiment, experiment_id)
+    if experiment is None:
+        return {}
+    return labeller_weights(session, experiment_id, experiment_settings(experiment))
 
 
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")

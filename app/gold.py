@@ -20,12 +20,9 @@ The rules, in one place (the API, ``preflab gold`` and the dashboard all call th
 
 from __future__ import annotations
 
-import json
-from functools import lru_cache
-
 from sqlalchemy.orm import Session
 
-from app.contract.settings import LearningSettings, SettingsError, resolve
+from app.experiment_config import experiment_settings
 from app.models import GOLD_ANSWERS, Comparison, Experiment
 
 EQUAL = "equal"
@@ -34,16 +31,7 @@ assert EQUAL in GOLD_ANSWERS
 
 def experiment_gold_rate(experiment: Experiment) -> float:
     """The experiment's ``gold_rate`` setting (its config over the env's preset)."""
-    return _gold_rate(experiment.env_id, json.dumps(experiment.config or {}, sort_keys=True))
-
-
-@lru_cache(maxsize=256)
-def _gold_rate(env_id: str, config: str) -> float:
-    # Cached: the queue asks on every claim, and resolving validates every setting.
-    try:
-        return resolve(env_id, json.loads(config)).gold_rate
-    except SettingsError:  # a config stored before a setting was retired: the default
-        return float(LearningSettings.model_fields["gold_rate"].default)
+    return experiment_settings(experiment).gold_rate
 
 
 class GoldError(ValueError):

@@ -23,6 +23,13 @@ An *answer* here is a label that states a preference, resolved to the pair's own
 - ``flagged``: ``reliability`` below ``FLAG_BELOW`` once the labeller has at least
   ``MIN_EVIDENCE`` gold answers and shared ordinary pairs together.
 
+The reward fit weighs each label by its labeller's ``label_weight``: ``2·reliability − 1``
+(how far their answers beat a coin) over a new labeller's (``2·0.8 − 1``), so a new
+labeller's labels weigh 1, a labeller at chance or worse 0; a flagged labeller's weigh 0
+where the experiment leaves flagged labellers out (``drop_flagged_labellers``). Weights are
+worked out afresh at every fit, so a labeller flagged late loses their earlier labels'
+weight too; nothing is deleted.
+
 For the experiment: Krippendorff's alpha over every pair with two or more answers, and
 the labeller-pair kappas. Statistics: app/interrater.py. Everything is read from the
 ``label`` and ``comparison`` tables; nothing is stored.
@@ -40,6 +47,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.contract.choices import CANT_TELL, EQUAL, LEFT, RIGHT, SKIP
+from app.contract.settings import LearningSettings
 from app.interrater import cohen_kappa, krippendorff_alpha
 from app.models import Comparison, Label, Labeller
 
@@ -55,6 +63,19 @@ RULE = (
     f"reliability: mean of Beta({PRIOR_RIGHT:g} + right, {PRIOR_WRONG:g} + wrong), a gold answer counting 1, "
     f"a shared ordinary pair {AGREEMENT_WEIGHT:g} (right in the share of others agreeing)"
 )
+
+
+PRIOR_MEAN = PRIOR_RIGHT / (PRIOR_RIGHT + PRIOR_WRONG)
+
+
+def label_weight(reliability: float, flagged: bool, *, weighted: bool = True, drop_flagged: bool = True) -> float:
+    """The weight a labeller's labels get in the reward fit (module docstring): with
+    ``weighted`` off every labeller's weigh 1, but a flagged one's still 0 under ``drop_flagged``."""
+    if flagged and drop_flagged:
+        return 0.0
+    if not weighted:
+        return 1.0
+    return max(0.0, 2.0 * reliability - 1.0) / (2.0 * PRIOR_MEAN - 1.0)
 
 
 @dataclass(frozen=True)
@@ -113,6 +134,19 @@ def outcome(choice: str, left_clip_id: int, right_clip_id: int, clip_a_id: int) 
         chosen = left_clip_id if choice == LEFT else right_clip_id
         return "clip_a" if chosen == clip_a_id else "clip_b"
     return None
+
+
+def fit_weight(q: LabellerQuality, settings: LearningSettings) -> float:
+    """``label_weight`` of this labeller under an experiment's settings."""
+    return label_weight(
+        q.reliability, q.flagged, weighted=settings.reliability_weights, drop_flagged=settings.drop_flagged_labellers
+    )
+
+
+def labeller_weights(session: Session, experiment_id: int, settings: LearningSettings) -> dict[int, tuple[float, bool]]:
+    """Per labeller of the experiment: (the weight their labels get in the reward fit, flagged)."""
+    quality = experiment_quality(session, experiment_id)
+    return {q.labeller_id: (fit_weight(q, settings), q.flagged) for q in quality.labellers}
 
 
 def load_answers(session: Session, experiment_id: int) -> list[Answer]:

@@ -3,7 +3,8 @@
 - ``app/`` (the server) never imports ``trainer/`` (torch, SB3, MuJoCo);
 - ``trainer/`` imports from ``app/`` only its contract and data layer: ``app.contract``
   (settings, presets, env ids, budgets, charts), ``app.models``, ``app.db``,
-  ``app.settings``, and ``app.auth`` (labellers and their tokens);
+  ``app.settings``, ``app.auth`` (labellers and their tokens) and ``app.quality``
+  (labellers' reliability, which weighs their labels in the reward fit);
 - ``app.contract`` imports nothing else of preflab but itself and ``app.settings``;
 - Ray (an optional extra) is imported by ``trainer/bench/on_ray.py`` only, inside its
   functions: the server, the worker and ``preflab up`` never load it.
@@ -15,7 +16,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAINER_MAY_USE = ("app.contract", "app.models", "app.db", "app.settings", "app.auth")
+TRAINER_MAY_USE = ("app.contract", "app.models", "app.db", "app.settings", "app.auth", "app.quality")
 
 
 def _imports(package: str) -> list[tuple[str, str]]:

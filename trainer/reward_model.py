@@ -280,6 +280,7 @@ class RewardModel:
         *,
         rng: np.random.Generator,
         val_mask: Sequence[bool] | np.ndarray | None = None,
+        weights: Sequence[float] | np.ndarray | None = None,
         epochs: int | None = None,
         log_path: str | Path | None = None,
         round_index: int | None = None,
@@ -307,9 +308,17 @@ class RewardModel:
         val = np.zeros(len(prefs), dtype=bool) if val_mask is None else np.asarray(val_mask, dtype=bool)
         if len(val) != len(prefs):
             raise ValueError(f"val_mask has {len(val)} entries for {len(prefs)} preferences")
-        train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
+        w = np.ones(len(prefs), dtype=np.float32) if weights is None else np.asarray(weights, dtype=np.float32)
+        if len(w) != len(prefs) or not np.all(np.isfinite(w)) or (w < 0).any():
+            raise ValueError(f"weights must be {len(prefs)} finite numbers >= 0")
+        kept = w > 0
+        if not kept.any():
+            raise ValueError("every preference weighs 0: all of their labellers are left out (flagged?)")
+        train_idx, val_idx = np.flatnonzero(~val & kept), np.flatnonzero(val & kept)
         if len(train_idx) == 0:
             raise ValueError("every preference is in the validation split; nothing left to train on")
+        # Equal weights (the usual case: one labeller, or a synthetic teacher) take the plain mean.
+        w_t = None if np.all(w[kept] == w[kept][0]) else torch.as_tensor(w)
         m, bs = self.net.n_members, self.config.batch_size
         boot = rng.integers(0, len(train_idx), size=(m, len(train_idx)))
         member_pairs = train_idx[boot]  # (M, n_train): each member's bootstrap resample
@@ -325,7 +334,12 @@ class RewardModel:
                 idx = torch.as_tensor(shuffled[:, start : start + bs])  # (M, B)
                 ra = self._returns(x[pa_t[idx]], mask[pa_t[idx]])
                 rb = self._returns(x[pb_t[idx]], mask[pb_t[idx]])
-                ce = self._ce(self.preference_probs(ra, rb), y_t[idx]).mean(dim=1)  # (M,)
+                ce_each = self._ce(self.preference_probs(ra, rb), y_t[idx])  # (M, B)
+                if w_t is None:
+                    ce = ce_each.mean(dim=1)  # (M,)
+                else:
+                    wb = w_t[idx]
+                    ce = (ce_each * wb).sum(dim=1) / wb.sum(dim=1)
                 l2 = torch.as_tensor(self.l2, dtype=torch.float32) * self.net.weight_sq_norms()
                 loss = (ce + l2).sum()
                 self.optimizer.zero_grad(set_to_none=True)
@@ -334,7 +348,9 @@ class RewardModel:
                 sums += ce.detach() * idx.shape[1]
                 count += idx.shape[1]
             train_ce = (sums / max(count, 1)).numpy()
-            val_ce, val_acc = self._validate(x, mask, pa[val_idx], pb[val_idx], y[val_idx])
+            val_ce, val_acc = self._validate(
+                x, mask, pa[val_idx], pb[val_idx], y[val_idx], None if w_t is None else w[val_idx]
+            )
             if val_ce is not None:
                 ratio = val_ce / np.maximum(train_ce, 1e-8)
                 self.l2 = np.where(ratio > _VAL_TRAIN_HIGH, self.l2 * _L2_FACTOR, self.l2)
@@ -357,20 +373,32 @@ class RewardModel:
 
     @torch.no_grad()
     def _validate(
-        self, x: torch.Tensor, mask: torch.Tensor, pa: np.ndarray, pb: np.ndarray, y: np.ndarray
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor,
+        pa: np.ndarray,
+        pb: np.ndarray,
+        y: np.ndarray,
+        w: np.ndarray | None = None,
     ) -> tuple[np.ndarray | None, float]:
-        """Per-member validation CE (M,) and the ensemble's accuracy on non-equal labels."""
+        """Per-member validation CE (M,) and the ensemble's accuracy on non-equal labels,
+        both weighted by ``w`` where given."""
         if len(pa) == 0:
             return None, float("nan")
         ra = self._returns(x[torch.as_tensor(pa)], mask[torch.as_tensor(pa)])
         rb = self._returns(x[torch.as_tensor(pb)], mask[torch.as_tensor(pb)])
         probs = self.preference_probs(ra, rb)
-        ce = self._ce(probs, torch.as_tensor(y)).mean(dim=1).numpy()
+        ce_each = self._ce(probs, torch.as_tensor(y))
+        if w is None:
+            ce = ce_each.mean(dim=1).numpy()
+        else:
+            ce = ((ce_each * torch.as_tensor(w)).sum(dim=1) / float(w.sum())).numpy()
         decided = y != 0.5
         if not decided.any():
             return ce, float("nan")
         p_mean = probs.mean(dim=0).numpy()
-        acc = float(np.mean((p_mean[decided] > 0.5) == (y[decided] > 0.5)))
+        right = (p_mean[decided] > 0.5) == (y[decided] > 0.5)
+        acc = float(np.mean(right)) if w is None else float(np.average(right, weights=w[decided]))
         return ce, acc
 
     # ----------------------------------------------------------------- persistence

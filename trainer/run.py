@@ -192,7 +192,8 @@ class Run:
 
         def preview(answers: Sequence[Answer]) -> Any:
             segs = self.labels.round_segments(r, round_segs)
-            return preview_fit(cfg, self.segments_dir, r, answers, reward_model, data, rng, segs)
+            weights = self.labels.labeller_weights()
+            return preview_fit(cfg, self.segments_dir, r, answers, reward_model, data, rng, segs, weights)
 
         answers = self.labels.collect(r, round_segs, n_pairs, reward_model, rng, preview)
         choices = [a.choice for a in answers]
@@ -225,6 +226,7 @@ class Run:
                 data.prefs,
                 rng=rng,
                 val_mask=val,
+                weights=data.weights(self.labels.labeller_weights()),
                 recent_segments=round_segs,
                 ensemble_size=cfg.ensemble_size,
                 epochs=cfg.reward_epochs,

@@ -183,6 +183,15 @@ class LearningSettings(BaseModel):
         ge=0.0,
         le=1.0,
     )
+    reliability_weights: Flag = setting(
+        True,
+        "Weight each label in the reward fit by its labeller's reliability (gold answers and agreement; "
+        "a new labeller 1, one at chance 0).",
+        "labelling",
+    )
+    drop_flagged_labellers: Flag = setting(
+        True, "Leave flagged labellers' labels out of the reward fit (they stay stored and exported).", "labelling"
+    )
     max_backlog: int = setting(60, "Open pairs never exceed this many.", "labelling", ge=1)
     label_timeout_s: float = setting(
         900.0, "After waiting this long, a round goes on with at least min_labels labels.", "labelling", gt=0.0

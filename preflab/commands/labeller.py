@@ -131,21 +131,24 @@ def _num(value: float | None, fmt: str = "{:.2f}") -> str:
 def quality(experiment: str = typer.Option(..., "--experiment", "-e", help="Experiment name or id.")) -> None:
     """How well each labeller labels an experiment (app/quality.py; the same numbers as
     GET /api/v1/experiments/{id}/labellers/quality), flagged ones marked."""
-    from app.quality import RULE, experiment_quality
+    from app.experiment_config import experiment_settings
+    from app.quality import RULE, experiment_quality, fit_weight
     from preflab.commands.worker import find_experiment
 
     with database() as db, db.read_session() as s:
         exp = find_experiment(s, experiment)
         q = experiment_quality(s, exp.id)
+        settings = experiment_settings(exp)
     typer.echo(
-        f"{'labeller':<20} {'labels':>6} {'gold':>9} {'agree':>6} {'kappa':>6} {'median':>8} {'reliab':>6}  flag"
+        f"{'labeller':<20} {'labels':>6} {'gold':>9} {'agree':>6} {'kappa':>6} {'median':>8} {'reliab':>6} "
+        f"{'weight':>6}  flag"
     )
     for r in q.labellers:
         gold = f"{r.gold_correct}/{r.gold_answered}"
         median = _num(r.median_response_ms, "{:.0f}ms")
         typer.echo(
             f"{r.name[:20]:<20} {r.labels:>6} {gold:>9} {_num(r.agreement):>6} {_num(r.kappa_mean):>6} "
-            f"{median:>8} {r.reliability:>6.2f}  {'FLAGGED: ' + (r.flag_reason or '') if r.flagged else ''}"
+            f"{median:>8} {r.reliability:>6.2f} {fit_weight(r, settings):>6.2f}  {'FLAGGED: ' + (r.flag_reason or '') if r.flagged else ''}"
         )
     if not q.labellers:
         typer.echo(f"No labels in {exp.name!r} yet.")

@@ -177,6 +177,19 @@ def test_four_labellers_over_http_the_random_and_the_flipping_ones_are_flagged(l
     # Always opposite: p_o = 0, so kappa = -p_e / (1 - p_e), -1 only if clip_a and clip_b win equally often.
     assert kappa[frozenset((ids_by_name["olga"], ids_by_name["fred"]))] < -0.5
     assert -1.0 <= q["alpha"] < 0.5 and q["alpha_pairs"] >= N_SHARED
+    # The export says what the reward fit makes of each label: the flagged labellers' weigh 0
+    # (left out by default), the good ones' by their reliability; every label is still there.
+    with httpx.Client(base_url=live_server.url, headers=admin, timeout=30) as c:
+        exported = c.get("/api/v1/labels/export", params={"experiment_id": exp, "format": "json"}).raise_for_status().json()
+    assert len(exported) == sum(len(h) for h in handed.values())
+    weight = {n: {r["weight"] for r in exported if r["labeller"] == n} for n in kinds}
+    flagged = {n: {r["labeller_flagged"] for r in exported if r["labeller"] == n} for n in kinds}
+    assert weight["rory"] == weight["fred"] == {0.0} and flagged["rory"] == flagged["fred"] == {True}
+    assert flagged["olga"] == flagged["nils"] == {False}
+    assert all(len(w) == 1 and 0.0 < next(iter(w)) for w in (weight["olga"], weight["nils"]))
+    assert next(iter(weight["olga"])) == pytest.approx((2 * rows["olga"]["reliability"] - 1) / 0.6, abs=1e-5)
+    assert rows["rory"]["weight"] == rows["fred"]["weight"] == 0.0
+    assert rows["olga"]["weight"] == pytest.approx(next(iter(weight["olga"])), abs=1e-5)
     # The dashboard's labeller table says the same, flagged labellers first.
     with httpx.Client(base_url=live_server.url, timeout=30) as browser:
         assert browser.get(f"/t/{admin['Authorization'].split()[1]}", follow_redirects=False).status_code == 303
@@ -186,4 +199,5 @@ def test_four_labellers_over_http_the_random_and_the_flipping_ones_are_flagged(l
     shown = re.findall(r'data-labeller="(\w+)" data-flagged="(\w+)"', table)
     assert sorted(shown[:2]) == [("fred", "true"), ("rory", "true")] and sorted(shown[2:]) == [("nils", "false"), ("olga", "false")]
     assert table.count("<strong>flagged</strong>: reliability") == 2
+    assert "weight in fit" in table
     assert f'id="count-gold">{N_GOLD}<' in page.text and "Krippendorff" in page.text

@@ -54,4 +54,6 @@ def test_labeller_quality_prints_each_labeller_and_the_rule(cli_env):  # noqa: F
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if x.startswith("ann"))
     assert line.split()[:3] == ["ann", "2", "1/1"] and "1200ms" in line and "FLAGGED" not in line
+    # Reliability (4 + 1) / (5 + 1) after one right gold answer; weight (2 * 5/6 - 1) / 0.6.
+    assert line.split()[6:8] == ["0.83", "1.11"]
     assert "Krippendorff's alpha: - over 0 pairs" in r.output and "flagged: reliability below 0.6" in r.output

@@ -69,3 +69,17 @@ def test_flag_needs_enough_evidence_and_a_low_reliability():
     assert [(k.labeller_a_id, k.labeller_b_id, k.shared) for k in q.kappas] == [(1, 2, 10)]
     assert q.kappas[0].kappa == pytest.approx(-1.0) and good.kappa_mean == pytest.approx(-1.0)
     assert short.kappa_mean is None
+
+
+def test_label_weight_is_the_margin_over_a_coin_relative_to_a_new_labeller():
+    from app.quality import PRIOR_MEAN, label_weight
+
+    assert label_weight(PRIOR_MEAN, False) == pytest.approx(1.0)  # a new labeller: the prior's mean
+    assert label_weight(0.9, False) == pytest.approx(0.8 / 0.6)
+    assert label_weight(0.5, False) == 0.0 and label_weight(0.2, False) == 0.0  # chance or worse
+    # A flagged labeller weighs 0 while flagged labellers are left out; else as their reliability says.
+    assert label_weight(0.55, True) == 0.0
+    assert label_weight(0.55, True, drop_flagged=False) == pytest.approx(0.1 / 0.6)
+    # Weighting off: every labeller 1, but a flagged one still left out unless that is off too.
+    assert label_weight(0.55, False, weighted=False) == 1.0 and label_weight(0.55, True, weighted=False) == 0.0
+    assert label_weight(0.55, True, weighted=False, drop_flagged=False) == 1.0

@@ -177,6 +177,11 @@ def test_worker_and_server_train_rounds_from_http_labels(db_url, tmp_path, tiny_
         assert {int(row["label_id"]) for row in latency} <= label_ids and len(latency) >= TINY["labels"]
         assert len({row["label_id"] for row in latency}) == len(latency)
         assert {row["round"] for row in latency} == {"1", "2"}
+        # The run's labels say who gave each (the reward fit weighs them by that labeller).
+        with db.read_session() as s:
+            labellers = {str(v) for v in s.scalars(select(Label.labeller_id).where(Label.experiment_id == exp_id))}
+        with (data_dir / "experiments" / str(exp_id) / "labels.csv").open() as f:
+            assert {row["labeller_id"] for row in csv.DictReader(f)} == labellers
         for p in (0, 1):
             waits = [float(row["wait_s"]) for row in latency if row["round"] == str(p + 1)]
             assert min(waits) >= 0 and abs(sum(waits) / len(waits) - per_round[(p, "label_to_model_mean_s")]) < 0.01

@@ -171,3 +171,49 @@ def test_a_model_saved_before_the_member_statistics_still_loads(tmp_path, fitted
 def test_fit_refuses_no_usable_labels(make_segments):
     with pytest.raises(ValueError, match="cant_tell"):
         _model().fit(make_segments(4, seed=0), [], rng=np.random.default_rng(0))
+
+
+def test_weights_leave_a_flipping_labellers_labels_out_of_the_fit(make_segments):
+    """Half the labels come from a labeller who flips every answer: fitted on all of them
+    alike, the model learns little; with that labeller's weight at 0 it learns the reward."""
+    rng = np.random.default_rng(3)
+    segs = make_segments(200, seed=5)
+    good = _oracle_prefs(segs, 150, rng)
+    flipped = [(a, b, 1.0 - y) for a, b, y in _oracle_prefs(segs, 150, rng)]
+    prefs = good + flipped
+    fresh = make_segments(100, seed=98)
+    plain = _model(seed=1)
+    plain.fit(segs, prefs, rng=np.random.default_rng(0), epochs=30)
+    weighted = _model(seed=1)
+    weights = [1.0] * len(good) + [0.0] * len(flipped)
+    weighted.fit(segs, prefs, rng=np.random.default_rng(0), weights=weights, epochs=30)
+    assert return_correlation(weighted, fresh) > 0.8
+    assert return_correlation(weighted, fresh) > return_correlation(plain, fresh) + 0.3
+
+
+def test_a_down_weighted_labeller_counts_less_in_validation_too(make_segments):
+    rng = np.random.default_rng(4)
+    segs = make_segments(120, seed=6)
+    good = _oracle_prefs(segs, 100, rng)
+    flipped = [(a, b, 1.0 - y) for a, b, y in _oracle_prefs(segs, 100, rng)]
+    prefs = good + flipped
+    val = [i % 4 == 0 for i in range(len(prefs))]
+    weights = [1.0] * 100 + [0.05] * 100
+    report = _model(seed=2).fit(segs, prefs, rng=np.random.default_rng(0), val_mask=val, weights=weights, epochs=30)
+    plain = _model(seed=2).fit(segs, prefs, rng=np.random.default_rng(0), val_mask=val, epochs=30)
+    # Validation is scored mostly on the good labeller's answers, which the weighted model
+    # agrees with; scored alike, half of the held-out answers are flipped.
+    assert plain.val_acc < 0.6
+    assert report.val_acc > plain.val_acc + 0.15
+    assert report.n_train == 150 and report.n_val == 50
+
+
+def test_fit_refuses_bad_weights(make_segments):
+    segs = make_segments(20, seed=0)
+    prefs = _oracle_prefs(segs, 10, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="finite numbers >= 0"):
+        _model().fit(segs, prefs, rng=np.random.default_rng(0), weights=[1.0] * (len(prefs) - 1))
+    with pytest.raises(ValueError, match="finite numbers >= 0"):
+        _model().fit(segs, prefs, rng=np.random.default_rng(0), weights=[-1.0] * len(prefs))
+    with pytest.raises(ValueError, match="weighs 0"):
+        _model().fit(segs, prefs, rng=np.random.default_rng(0), weights=[0.0] * len(prefs))

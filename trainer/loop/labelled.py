@@ -31,16 +31,25 @@ class LabelledData:
     index: dict[str, int] = field(default_factory=dict)  # segment file name → position
     prefs: list[tuple[int, int, float]] = field(default_factory=list)
     val_mask: list[bool] = field(default_factory=list)
+    labellers: list[int | None] = field(default_factory=list)  # who gave each preference (None: a teacher)
     n_labels: int = 0
     n_usable: int = 0  # usable labels (left, right, equal) counted against the budget
 
     def copy(self) -> LabelledData:
         """A copy that can take more labels without changing this one (segments shared)."""
         return LabelledData(
-            list(self.segments), dict(self.index), list(self.prefs), list(self.val_mask), self.n_labels, self.n_usable
+            list(self.segments),
+            dict(self.index),
+            list(self.prefs),
+            list(self.val_mask),
+            list(self.labellers),
+            self.n_labels,
+            self.n_usable,
         )
 
-    def _add_label(self, left: str, right: str, choice: str, is_val: bool, counted: bool = True) -> float | None:
+    def _add_label(
+        self, left: str, right: str, choice: str, is_val: bool, counted: bool = True, labeller_id: int | None = None
+    ) -> float | None:
         self.n_labels += int(counted)
         target = preference_target(choice, self.index[left], self.index[right])
         if target is None:
@@ -48,7 +57,16 @@ class LabelledData:
         self.n_usable += int(counted)
         self.prefs.append(target)
         self.val_mask.append(is_val)
+        self.labellers.append(labeller_id)
         return target[2]
+
+    def weights(self, by_labeller: dict[int, float]) -> list[float] | None:
+        """Each preference's weight in the fit (its labeller's; 1 for those not listed),
+        or None where every preference weighs the same (the fit is then unweighted)."""
+        if not by_labeller:
+            return None
+        w = [1.0 if who is None else float(by_labeller.get(who, 1.0)) for who in self.labellers]
+        return None if len(set(w)) <= 1 and (not w or w[0] > 0) else w
 
     def round_segments(self, r: int) -> list[Segment]:
         """The labelled policy segments of round ``r`` (automatic demo pairs left out)."""
@@ -65,7 +83,10 @@ class LabelledData:
             if name not in self.index:
                 self.index[name] = len(self.segments)
                 self.segments.append(Segment.load(segments_dir / name))
-        self._add_label(row["left"], row["right"], row["choice"], row["is_val"] == "1", counted)
+        who = row.get("labeller_id") or None  # absent from files of older versions
+        self._add_label(
+            row["left"], row["right"], row["choice"], row["is_val"] == "1", counted, int(who) if who else None
+        )
 
     def add_round(
         self,
@@ -119,7 +140,7 @@ class LabelledData:
                     self.segments.append(seg)
                 segs.append(self.segments[self.index[name]])
             is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
-            target = self._add_label(answer.left, answer.right, answer.choice, is_val, counted)
+            target = self._add_label(answer.left, answer.right, answer.choice, is_val, counted, answer.labeller_id)
             rows.append(
                 {
                     "round": r,
@@ -130,6 +151,7 @@ class LabelledData:
                     "is_val": int(is_val),
                     "left_true_return": segs[0].true_return,
                     "right_true_return": segs[1].true_return,
+                    "labeller_id": "" if answer.labeller_id is None else answer.labeller_id,
                 }
             )
         return rows

@@ -22,6 +22,7 @@ def fit_reward(
     *,
     rng: np.random.Generator,
     val_mask: Sequence[bool] | None = None,
+    weights: Sequence[float] | None = None,
     recent_segments: Sequence[Segment] | None = None,
     ensemble_size: int = 3,
     epochs: int | None = None,
@@ -44,7 +45,14 @@ def fit_reward(
             seed=seed,
         )
     report = reward_model.fit(
-        segments, prefs, rng=rng, val_mask=val_mask, epochs=epochs, log_path=log_path, round_index=round_index
+        segments,
+        prefs,
+        rng=rng,
+        val_mask=val_mask,
+        weights=weights,
+        epochs=epochs,
+        log_path=log_path,
+        round_index=round_index,
     )
     reward_model.update_normalization(recent_segments if recent_segments else segments)
     return reward_model, report
@@ -59,6 +67,7 @@ def preview_fit(
     data: LabelledData,
     rng: np.random.Generator,
     round_segs: list[Segment],
+    labeller_weights: dict[int, float] | None = None,
 ) -> Any:
     """A quick version of the fit round ``r`` will make with ``answers`` (a quarter of
     its epochs, from the same start), on copies: the run's labels, generator, reward
@@ -82,6 +91,7 @@ def preview_fit(
             trial.prefs,
             rng=trial_rng,
             val_mask=val,
+            weights=trial.weights(labeller_weights or {}),
             recent_segments=round_segs,
             ensemble_size=cfg.ensemble_size,
             epochs=max(1, cfg.reward_epochs // 4),

@@ -45,7 +45,9 @@ PPO_STAT_FIELDS = [
     "bc_weight",
     "bc_loss",
 ]
-LABEL_FIELDS = ["round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return"]
+LABEL_FIELDS = [
+    "round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return", "labeller_id",
+]  # fmt: skip
 SELECTION_FILE = "selection.json"
 # Settings added after results were recorded, with the value that reproduces the runs
 # made before them: a config holding that value is the same run as one without the key
@@ -92,8 +94,13 @@ def config_identity(config: dict[str, Any]) -> dict[str, Any]:
 
 def append_csv(path: Path, fields: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
     """Append ``rows`` to a CSV, writing the header first when the file is new; missing
-    keys are written empty."""
-    new = not path.exists()
+    keys are written empty. A file begun by an older version keeps its own columns (a
+    field it lacks is not written), so its rows stay readable."""
+    new = not path.exists() or path.stat().st_size == 0
+    if not new:
+        with path.open(newline="") as f:
+            header: list[str] = next(csv.reader(f), [])
+        fields = header or list(fields)
     with path.open("a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(fields))
         if new:

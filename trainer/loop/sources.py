@@ -44,13 +44,15 @@ def label_pairs(
 @dataclass
 class Answer:
     """One label as the loop sees it: the two segments by name (relative to the run's
-    ``segments/``), the left one first, and the choice. A segment not given is loaded."""
+    ``segments/``), the left one first, the choice, and who gave it (a labeller's id; None
+    for a synthetic teacher). A segment not given is loaded."""
 
     left: str
     right: str
     choice: str
     left_segment: Segment | None = None
     right_segment: Segment | None = None
+    labeller_id: int | None = None
 
 
 Preview = Callable[[Sequence["Answer"]], Any]
@@ -81,6 +83,11 @@ class LabelSource:
     def round_segments(self, r: int, rolled: list[Segment]) -> list[Segment]:
         """The segments round ``r``'s labels are about (what ``collect`` was given)."""
         return rolled
+
+    def labeller_weights(self) -> dict[int, float]:
+        """The weight in the reward fit of each labeller's labels, asked afresh before
+        every fit; a labeller not listed weighs 1 (a synthetic teacher has no id)."""
+        return {}
 
     def state(self) -> dict[str, Any]:
         return {}

@@ -23,6 +23,7 @@ from app.contract.layout import LABEL_LATENCY_FILE
 from app.contract.settings import LearningSettings
 from app.db import Database
 from app.models import Clip, Comparison, Label, utcnow
+from app.quality import labeller_weights
 from trainer.loop.sources import Answer, LabelSource, Preview
 from trainer.types import Segment
 from trainer.worker.pairs import PairQueue
@@ -179,7 +180,7 @@ class DatabaseLabels(LabelSource):
         label on a clip without a segment file, inserted by hand, cannot be trained on)."""
         with self.db.read_session() as s:
             rows = s.execute(
-                select(Label.left_clip_id, Label.right_clip_id, Label.choice)
+                select(Label.left_clip_id, Label.right_clip_id, Label.choice, Label.labeller_id)
                 .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto)
                 .order_by(Label.id)
             ).all()
@@ -190,7 +191,18 @@ class DatabaseLabels(LabelSource):
         for cid, rel in paths.items():
             if rel and (self.files.data_dir / rel).is_file() and (self.files.data_dir / rel).is_relative_to(base):
                 names[cid] = str((self.files.data_dir / rel).relative_to(base))
-        return [Answer(names[a], names[b], choice) for a, b, choice in rows if a in names and b in names]
+        return [
+            Answer(names[a], names[b], choice, labeller_id=who)
+            for a, b, choice, who in rows
+            if a in names and b in names
+        ]
+
+    def labeller_weights(self) -> dict[int, float]:
+        """Each labeller's weight in the reward fit now (app/quality.py: reliability from
+        gold answers and agreement; 0 for a flagged labeller under ``drop_flagged_labellers``)."""
+        with self.db.read_session() as s:
+            found = labeller_weights(s, self.experiment_id, self.config)
+        return {lid: weight for lid, (weight, _flagged) in found.items()}
 
     def _record_latency(self, r: int, cursor: int, upto: int) -> None:
         """Seconds from each label in (cursor, upto] landing to the first reward fit that

@@ -8,6 +8,7 @@ from pydantic import BaseModel, Field
 from app import quality
 from app.api.deps import AdminUser, ReadSessionDep
 from app.api.routes.experiments import get_experiment
+from app.experiment_config import experiment_settings
 
 router = APIRouter(prefix="/experiments", tags=["quality"])
 
@@ -33,6 +34,10 @@ class LabellerQualityPublic(BaseModel):
     reliability: float = Field(description="Estimated chance an answer is right (Beta posterior mean; see rule).")
     flagged: bool
     flag_reason: str | None
+    weight: float = Field(
+        description="The weight of their labels in the reward fit under the experiment's settings "
+        "(reliability_weights, drop_flagged_labellers); 0: left out."
+    )
 
 
 class PairKappaPublic(BaseModel):
@@ -58,10 +63,10 @@ class QualityPublic(BaseModel):
 @router.get("/{experiment_id}/labellers/quality")
 def labeller_quality(experiment_id: int, _admin: AdminUser, session: ReadSessionDep) -> QualityPublic:
     """Per labeller: labels, gold accuracy, agreement, answer time, reliability and flag; the experiment's alpha."""
-    get_experiment(session, experiment_id)
+    settings = experiment_settings(get_experiment(session, experiment_id))
     q = quality.experiment_quality(session, experiment_id)
     return QualityPublic(
-        data=[LabellerQualityPublic(**row.__dict__) for row in q.labellers],
+        data=[LabellerQualityPublic(**row.__dict__, weight=quality.fit_weight(row, settings)) for row in q.labellers],
         count=len(q.labellers),
         alpha=q.alpha,
         alpha_pairs=q.alpha_pairs,
