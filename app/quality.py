@@ -15,11 +15,18 @@ An *answer* here is a label that states a preference, resolved to the pair's own
 - ``median_response_ms``: the median time to answer the page reported (``response_ms``).
 - ``reliability``: the estimated chance that their answer is right, the mean of a
   Beta posterior: a Beta(``PRIOR_RIGHT``, ``PRIOR_WRONG``) prior (mean 0.8, as much
-  weight as 5 answers: a new labeller is trusted as a typical one), then each gold
-  answer counts one right or one wrong, and each shared ordinary pair counts
-  ``AGREEMENT_WEIGHT`` answers, right in the share of the others' answers that agree.
-  Agreement counts less than a known answer: the others may be wrong too. Gold pairs
-  count only by their known answer, not again by agreement.
+  weight as 5 answers: a new labeller is trusted as a typical one), then each answer on a
+  gold pair or a shared ordinary pair counts as one answer, right by its ``score``
+  against the truth (1 the same, 0.5 where one of the two is ``equal``, as an equal label
+  is a 0.5 target in the fit, 0 the opposite). On a gold pair the truth is the known
+  answer. On a shared ordinary pair it is not known: the answer is right in its expected
+  score under the truth the *others'* answers point to, each of theirs trusted by their
+  gold-only reliability (the same Beta, from gold answers alone): a one-coin model in
+  which a labeller of reliability r gives the true outcome with probability r and each
+  of the other two with (1 − r)/2, the three outcomes equally likely beforehand. So
+  agreeing with a trusted labeller counts nearly in full, agreeing with a careless one
+  little, and disagreeing with one who answers backwards counts for you. Gold pairs count
+  only by their known answer, not again by agreement.
 - ``flagged``: ``reliability`` below ``FLAG_BELOW`` once the labeller has at least
   ``MIN_EVIDENCE`` gold answers and shared ordinary pairs together.
 
@@ -53,15 +60,16 @@ from app.models import Comparison, Label, Labeller
 
 PRIOR_RIGHT = 4.0
 PRIOR_WRONG = 1.0
-AGREEMENT_WEIGHT = 0.5
-FLAG_BELOW = 0.6
+OUTCOMES = ("clip_a", "clip_b", "equal")
+FLAG_BELOW = 0.63
 MIN_EVIDENCE = 10
 MIN_SHARED_FOR_KAPPA = 10
 
 RULE = (
     f"flagged: reliability below {FLAG_BELOW} with at least {MIN_EVIDENCE} gold answers and shared pairs; "
-    f"reliability: mean of Beta({PRIOR_RIGHT:g} + right, {PRIOR_WRONG:g} + wrong), a gold answer counting 1, "
-    f"a shared ordinary pair {AGREEMENT_WEIGHT:g} (right in the share of others agreeing)"
+    f"reliability: mean of Beta({PRIOR_RIGHT:g} + right, {PRIOR_WRONG:g} + wrong), each gold answer right by the "
+    "known answer, each answer on a shared pair right as far as the others' answers (trusted by their gold "
+    "accuracy) say it is; equal against a better clip counts half"
 )
 
 
@@ -124,6 +132,32 @@ class ExperimentQuality:
     alpha: float | None  # Krippendorff's alpha over every pair with two or more answers
     alpha_pairs: int  # the pairs it is computed over
     kappas: list[PairKappa]
+
+
+def score(answer: str, truth: str) -> float:
+    """How right ``answer`` is if ``truth`` is the pair's outcome: 1, ½ where exactly one of
+    them is ``equal`` (an equal label is the fit's 0.5 target), 0 for the opposite clip."""
+    if answer == truth:
+        return 1.0
+    return 0.5 if EQUAL in (answer, truth) else 0.0
+
+
+def beta_mean(right: float, trials: float) -> float:
+    """The reliability prior updated with ``right`` out of ``trials`` answers."""
+    return (PRIOR_RIGHT + right) / (PRIOR_RIGHT + PRIOR_WRONG + trials)
+
+
+def expected_score(mine: str, others: Sequence[tuple[str, float]]) -> float:
+    """The expected ``score`` of ``mine`` under the truth that ``others`` (each an answer
+    and its labeller's reliability r) point to: the one-coin model of the module docstring."""
+    post = {}
+    for truth in OUTCOMES:
+        likelihood = 1.0
+        for theirs, r in others:
+            likelihood *= r if theirs == truth else (1.0 - r) / 2.0
+        post[truth] = likelihood
+    total = sum(post.values())
+    return sum(p * score(mine, truth) for truth, p in post.items()) / total
 
 
 def outcome(choice: str, left_clip_id: int, right_clip_id: int, clip_a_id: int) -> str | None:
@@ -189,7 +223,11 @@ def assess(answers: Sequence[Answer], names: dict[int, str]) -> ExperimentQualit
     per_labeller: dict[int, list[Answer]] = defaultdict(list)
     for a in answers:
         per_labeller[a.labeller_id].append(a)
-    rows = [_labeller(lid, names.get(lid, str(lid)), own, by_pair, kappas) for lid, own in sorted(per_labeller.items())]
+    gold_only = {lid: _gold_reliability(own) for lid, own in per_labeller.items()}
+    rows = [
+        _labeller(lid, names.get(lid, str(lid)), own, by_pair, kappas, gold_only)
+        for lid, own in sorted(per_labeller.items())
+    ]
     pairable = [list(v.values()) for v in by_pair.values() if len(v) >= 2]
     return ExperimentQuality(rows, krippendorff_alpha(pairable), len(pairable), kappas)
 
@@ -206,30 +244,41 @@ def _kappas(pairs: Iterable[dict[int, str]]) -> list[PairKappa]:
     ]
 
 
+def _gold_reliability(own: Sequence[Answer]) -> float:
+    gold = [score(a.outcome, a.gold_answer) for a in own if a.outcome is not None and a.gold_answer is not None]
+    return beta_mean(sum(gold), len(gold))
+
+
 def _share(part: float, whole: float) -> float | None:
     return part / whole if whole else None
 
 
 def _labeller(
-    lid: int, name: str, own: list[Answer], by_pair: dict[int, dict[int, str]], kappas: list[PairKappa]
+    lid: int,
+    name: str,
+    own: list[Answer],
+    by_pair: dict[int, dict[int, str]],
+    kappas: list[PairKappa],
+    gold_only: dict[int, float],
 ) -> LabellerQuality:
     answered = [a for a in own if a.outcome is not None]
     gold = [a for a in answered if a.gold_answer is not None]
     gold_correct = sum(a.outcome == a.gold_answer for a in gold)
     agree = couples = 0
     shared = shared_ordinary = 0
-    right, trials = float(gold_correct), float(len(gold))
+    right = sum(score(a.outcome, a.gold_answer) for a in gold if a.outcome and a.gold_answer)
+    trials = float(len(gold))
     for a in answered:
-        others = [o for who, o in by_pair[a.comparison_id].items() if who != lid]
-        if not others:
+        others = [(o, who) for who, o in by_pair[a.comparison_id].items() if who != lid]
+        if not others or a.outcome is None:
             continue
-        same = sum(o == a.outcome for o in others)
+        same = sum(o == a.outcome for o, _ in others)
         agree, couples, shared = agree + same, couples + len(others), shared + 1
         if a.gold_answer is None:
             shared_ordinary += 1
-            right += AGREEMENT_WEIGHT * same / len(others)
-            trials += AGREEMENT_WEIGHT
-    reliability = (PRIOR_RIGHT + right) / (PRIOR_RIGHT + PRIOR_WRONG + trials)
+            right += expected_score(a.outcome, [(o, gold_only[who]) for o, who in others])
+            trials += 1.0
+    reliability = beta_mean(right, trials)
     evidence = len(gold) + shared_ordinary
     flagged = evidence >= MIN_EVIDENCE and reliability < FLAG_BELOW
     mine = [k.kappa for k in kappas if lid in (k.labeller_a_id, k.labeller_b_id) and k.kappa is not None]

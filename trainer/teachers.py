@@ -17,6 +17,10 @@ myopic      γ = 0.9                            step t weighs γ^(H−1−t): th
 equal       ε_equal = 0.1                      equal if |R_left − R_right| < ε_equal·margin
 ==========  =================================  ==========================================
 
+Three careless labellers, not B-Pref's, for crowd benchmarks (app/quality.py should flag
+them): ``random`` (left or right at random, ``p_left`` = 0.5), ``left`` (always the
+left clip, ``p_left`` = 1) and ``flipper`` (every answer the wrong way, ε = 1).
+
 ``margin`` follows B-Pref: the expected return of one segment under the current policy
 (B-Pref uses mean episode return × segment length / episode length). Teachers with a
 relative threshold need it set (``set_margin``) before labelling — the run loop sets it
@@ -46,6 +50,10 @@ PRESETS: dict[str, dict[str, float]] = {
     "skip": {"eps_skip": 0.1},
     "myopic": {"gamma": 0.9},
     "equal": {"eps_equal": 0.1},
+    # Careless labellers (not B-Pref's): they do not look at the clips, or answer backwards.
+    "random": {"p_left": 0.5},
+    "left": {"p_left": 1.0},
+    "flipper": {"eps_mistake": 1.0},
 }
 
 
@@ -60,6 +68,8 @@ class Teacher:
     :param eps_equal: "equal" threshold as a fraction of ``margin``.
     :param thres_skip: absolute skip threshold (overrides ``eps_skip``).
     :param thres_equal: absolute "equal" threshold (overrides ``eps_equal``).
+    :param p_left: answer left with this probability whatever the clips (a labeller who
+        does not look); None: look.
     """
 
     name: str = "oracle"
@@ -70,6 +80,7 @@ class Teacher:
     eps_equal: float = 0.0
     thres_skip: float | None = None
     thres_equal: float | None = None
+    p_left: float | None = None
     margin: float | None = field(default=None)
 
     def __post_init__(self) -> None:
@@ -80,6 +91,8 @@ class Teacher:
                 raise ValueError(f"{knob} must be ≥ 0, got {getattr(self, knob)}")
         if self.eps_mistake > 1:
             raise ValueError(f"eps_mistake is a probability, got {self.eps_mistake}")
+        if self.p_left is not None and not 0.0 <= self.p_left <= 1.0:
+            raise ValueError(f"p_left is a probability, got {self.p_left}")
 
     def set_margin(self, margin: float) -> None:
         """Set the expected segment return the relative thresholds scale with."""
@@ -121,6 +134,8 @@ class Teacher:
         skip = self.skip_threshold()
         if skip is not None and max(ret_l, ret_r) <= skip:
             return SKIP
+        if self.p_left is not None:
+            return LEFT if rng.random() < self.p_left else RIGHT
         p_left = self.prob_left(left_rewards, right_rewards)
         if self.beta is not None and self.beta > 0:
             choice = LEFT if rng.random() < p_left else RIGHT
@@ -156,7 +171,7 @@ def make_teacher(name: str, **params: Any) -> Teacher:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown teacher {name!r}; choose one of {', '.join(PRESETS)}")
-    allowed = {"beta", "gamma", "eps_mistake", "eps_skip", "eps_equal", "thres_skip", "thres_equal", "margin"}
+    allowed = {"beta", "gamma", "eps_mistake", "eps_skip", "eps_equal", "thres_skip", "thres_equal", "p_left", "margin"}
     unknown = set(params) - allowed
     if unknown:
         raise ValueError(f"unknown teacher parameter(s) {sorted(unknown)}; valid: {sorted(allowed)}")

@@ -104,7 +104,7 @@ def test_a_labeller_cannot_tell_a_gold_pair_and_quality_scores_it(api):
 
 # --- a simulated crowd over HTTP --------------------------------------------------------
 
-N_GOLD, N_SHARED = 20, 30
+N_GOLD, N_SHARED = 20, 60
 
 
 def answer_as(kind: str, assignment: dict, returns: dict[int, float], rng: random.Random, n: int) -> str:
@@ -167,7 +167,8 @@ def test_four_labellers_over_http_the_random_and_the_flipping_ones_are_flagged(l
     rows = {row["name"]: row for row in q["data"]}
     assert {n for n, row in rows.items() if row["flagged"]} == {"rory", "fred"}, rows
     assert rows["olga"]["gold_accuracy"] == 1.0 and rows["fred"]["gold_accuracy"] == 0.0
-    # Seen: olga and nils about 0.7, rory 0.35-0.45, fred about 0.16 (the flag is below 0.6).
+    # Seen: olga and nils about 0.9, rory 0.5-0.6 (a coin scores 0.5: an equal answer against
+    # a better clip counts half), fred about 0.1; the flag is below 0.63.
     assert min(rows["olga"]["reliability"], rows["nils"]["reliability"]) > rows["rory"]["reliability"] > rows["fred"]["reliability"]
     assert all(row["shared_pairs"] >= N_SHARED and row["median_response_ms"] is not None for row in rows.values())
     ids_by_name = {n: row["labeller_id"] for n, row in rows.items()}

@@ -25,7 +25,8 @@ def test_presets_have_b_prefs_defaults():
     assert make_teacher("skip").eps_skip == 0.1
     assert make_teacher("equal").eps_equal == 0.1
     assert make_teacher("myopic").gamma == 0.9
-    assert set(PRESETS) == {"oracle", "stoc", "mistake", "skip", "myopic", "equal"}
+    b_pref = {"oracle", "stoc", "mistake", "skip", "myopic", "equal"}
+    assert set(PRESETS) - b_pref == {"random", "left", "flipper"}  # the careless ones, below
 
 
 def test_oracle_picks_the_higher_return():
@@ -88,3 +89,17 @@ def test_unknown_teacher_or_knob_is_refused():
         make_teacher("perfect")
     with pytest.raises(ValueError, match="eps_mistake"):
         make_teacher("mistake", epsilon=0.2)
+
+
+def test_careless_labellers_for_crowd_benchmarks():
+    """random answers left about half the time whatever the clips, left always left,
+    flipper always the worse clip."""
+    rng = np.random.default_rng(0)
+    better, worse = np.ones(10), np.zeros(10)
+    answers = [make_teacher("random").label(better, worse, rng) for _ in range(400)]
+    assert set(answers) == {"left", "right"} and 0.4 < answers.count("left") / 400 < 0.6
+    assert {make_teacher("left").label(worse, better, rng) for _ in range(50)} == {"left"}
+    assert {make_teacher("flipper").label(better, worse, rng) for _ in range(50)} == {"right"}
+    assert {make_teacher("flipper").label(worse, better, rng) for _ in range(50)} == {"left"}
+    with pytest.raises(ValueError, match="p_left is a probability"):
+        make_teacher("random", p_left=1.5)
