@@ -22,8 +22,9 @@ from typing import Any, Literal
 from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
+from app.contract.choices import preference_target
 from app.experiment_config import experiment_settings
-from app.models import Comparison, Experiment, Label, Labeller, Participant, Round
+from app.models import Clip, Comparison, Experiment, Label, Labeller, Participant, Round
 from app.quality import labeller_weights
 
 SCHEMA_VERSION = 1
@@ -231,3 +232,46 @@ def _pieces(session: Session, fmt: Format, filt: ExportFilter, batch_size: int) 
             buf.seek(0)
             buf.truncate()
         yield buf.getvalue()
+
+
+def preference_rows(session: Session, filt: ExportFilter) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The labels of ``filt`` for a dataset of preferences (``preflab export --format
+    minari``), and the clips they name, by clip id.
+
+    Each label is its export row (``iter_rows``) plus ``target``, the probability that the
+    left clip is the better one (``app.contract.choices.preference_target``: 1, 0, 0.5, or
+    None for cant_tell and skip), and ``is_gold``. Each clip: ``clip_id``, ``key``,
+    ``segment_path`` (relative to the data dir, or None), ``n_steps``, ``true_return`` and
+    ``round_index`` (its round; None if none). Both are lists in memory: a dataset's files
+    are written whole anyway.
+    """
+    labels = list(iter_rows(session, filt))
+    gold: set[int] = set()
+    comparison_ids = sorted({r["comparison_id"] for r in labels})
+    clip_ids = sorted({c for r in labels for c in (r["left_clip_id"], r["right_clip_id"])})
+    for chunk in _chunks(comparison_ids):
+        gold.update(session.scalars(select(Comparison.id).where(Comparison.id.in_(chunk), Comparison.is_gold)))
+    for r in labels:
+        found = preference_target(r["choice"], r["left_clip_id"], r["right_clip_id"])
+        r["target"] = None if found is None else found[2]
+        r["is_gold"] = r["comparison_id"] in gold
+    rnd = aliased(Round)
+    clips: list[dict[str, Any]] = []
+    for chunk in _chunks(clip_ids):
+        rows = session.execute(
+            select(Clip.id, Clip.key, Clip.segment_path, Clip.n_steps, Clip.true_return, rnd.index)
+            .outerjoin(rnd, rnd.id == Clip.round_id)
+            .where(Clip.id.in_(chunk))
+            .order_by(Clip.id)
+        ).all()
+        clips += [
+            {"clip_id": cid, "key": key, "segment_path": path, "n_steps": n, "true_return": ret, "round_index": idx}
+            for cid, key, path, n, ret, idx in rows
+        ]
+    return labels, clips
+
+
+def _chunks(ids: list[int], size: int = 500) -> Iterator[list[int]]:
+    """``ids`` in pieces small enough for one ``IN (...)`` on every backend."""
+    for start in range(0, len(ids), size):
+        yield ids[start : start + size]

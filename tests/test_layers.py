@@ -7,13 +7,16 @@
   (labellers' reliability, which weighs their labels in the reward fit);
 - ``app.contract`` imports nothing else of preflab but itself and ``app.settings``;
 - Ray (an optional extra) is imported by ``trainer/bench/on_ray.py`` only, inside its
-  functions: the server, the worker and ``preflab up`` never load it.
+  functions: the server, the worker and ``preflab up`` never load it; likewise Minari (the
+  optional extra ``preflab[minari]``), by ``trainer/minari_export.py`` only.
 """
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAINER_MAY_USE = ("app.contract", "app.models", "app.db", "app.settings", "app.auth", "app.quality")
@@ -53,9 +56,12 @@ def test_the_contract_stands_on_its_own():
     assert offenders == []
 
 
-def test_only_the_grids_scheduler_imports_ray_and_only_when_it_runs():
-    users = sorted({f for pkg in ("app", "trainer", "preflab") for f, m in _imports(pkg) if _within(m, ("ray",))})
-    assert users == ["trainer/bench/on_ray.py"]
+@pytest.mark.parametrize(
+    ("package", "user"), [("ray", "trainer/bench/on_ray.py"), ("minari", "trainer/minari_export.py")]
+)
+def test_an_optional_extra_is_imported_by_its_one_module_and_only_when_it_runs(package, user):
+    users = sorted({f for pkg in ("app", "trainer", "preflab") for f, m in _imports(pkg) if _within(m, (package,))})
+    assert users == [user]
     top_level = [n for n in ast.parse((ROOT / users[0]).read_text()).body if isinstance(n, ast.Import | ast.ImportFrom)]
-    assert not [n for n in top_level if any(_within(a.name, ("ray",)) for a in n.names) or (
-        isinstance(n, ast.ImportFrom) and _within(n.module or "", ("ray",)))]  # fmt: skip
+    assert not [n for n in top_level if any(_within(a.name, (package,)) for a in n.names) or (
+        isinstance(n, ast.ImportFrom) and _within(n.module or "", (package,)))]  # fmt: skip
