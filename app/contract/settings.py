@@ -127,6 +127,15 @@ class LearningSettings(BaseModel):
         0.2, "Share of labels held out to validate the reward model.", "reward", ge=0.0, lt=1.0
     )
     ensemble_size: int = setting(3, "Reward ensemble members.", "reward", ge=1)
+    reliability_weights: Flag = setting(
+        True,
+        "Weight each label in the reward fit by its labeller's reliability (gold answers and agreement; "
+        "a new labeller 1, one at chance 0).",
+        "reward",
+    )
+    drop_flagged_labellers: Flag = setting(
+        True, "Leave flagged labellers' labels out of the reward fit (they stay stored and exported).", "reward"
+    )
     reward_epochs: int = setting(40, "Reward fit epochs per round.", "reward", ge=1)
     reward_disagreement: float = setting(
         0.0, "PPO's reward is the ensemble mean less this many times the members' disagreement.", "reward", ge=0.0
@@ -182,15 +191,6 @@ class LearningSettings(BaseModel):
         "labelling",
         ge=0.0,
         le=1.0,
-    )
-    reliability_weights: Flag = setting(
-        True,
-        "Weight each label in the reward fit by its labeller's reliability (gold answers and agreement; "
-        "a new labeller 1, one at chance 0).",
-        "labelling",
-    )
-    drop_flagged_labellers: Flag = setting(
-        True, "Leave flagged labellers' labels out of the reward fit (they stay stored and exported).", "labelling"
     )
     max_backlog: int = setting(60, "Open pairs never exceed this many.", "labelling", ge=1)
     label_timeout_s: float = setting(

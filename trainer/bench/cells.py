@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from app.contract.settings import LearningSettings
+from trainer.bench.crowd import CROWDS
 from trainer.bench.grid import Cell, GridSpec
 from trainer.bench.methods import BASELINES, METHODS, REGIMES, TEACHERS, uses_labels
 from trainer.bench.timing import TIMING_FILE
@@ -40,7 +41,10 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
         return {"kind": "sb3_ppo", "config": asdict(baseline_config(spec, cell))}
     config = config_identity(spec.run_config(cell).dump())
     if spec.path == "product" and uses_labels(cell.method):
-        return {"kind": "product", "config": config, "pace": spec.teacher_pace}
+        product = {"kind": "product", "config": config, "pace": spec.teacher_pace}
+        if cell.teacher in CROWDS:
+            product["crowd"] = cell.teacher
+        return product
     return {"kind": "run", "config": config}
 
 

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from app.contract.budget import first_round_share_for
 from app.contract.settings import LearningSettings, describe, preset_values
+from trainer.bench.crowd import CROWDS
 from trainer.bench.methods import ARCHIVED, METHODS, ON_PRESET, PATHS, REGIMES, TEACHERS, uses_demos, uses_labels
 
 
@@ -70,6 +71,11 @@ class GridSpec:
             raise ValueError("the grid needs at least one seed")
         if self.path not in PATHS:
             raise ValueError(f"unknown path {self.path!r}; choose one of {', '.join(PATHS)}")
+        crowds = [t for t in self.teachers if t in CROWDS]
+        if crowds and self.path != "product":
+            raise ValueError(
+                f"{', '.join(crowds)}: a crowd labels over REST, on the product path only (--path product)"
+            )
         if self.teacher_pace < 0 or (self.teacher_pace > 0 and self.path != "product"):
             raise ValueError("--pace is seconds per answer (0 or more), on the product path only")
         names = set(LearningSettings.model_fields)

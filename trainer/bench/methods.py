@@ -7,6 +7,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from trainer.bench.crowd import CROWDS
+
 METHODS_FILE = Path(__file__).with_name("grid_methods.toml")
 
 
@@ -37,6 +39,9 @@ PATHS = ("in-process", "product")
 TEACHERS: dict[str, tuple[str, dict[str, float]]] = {
     "oracle": ("oracle", {}),
     "mistake": ("mistake", {"eps_mistake": 0.1}),
+    # Crowds (trainer/bench/crowd.py), product path only: each member its own teacher; the
+    # pair is what an in-process run would take (the experiment ignores it).
+    **{name: ("oracle", {}) for name in CROWDS},
 }
 BASELINES = ("sb3_ppo", "sb3_ppo_bc")  # plain SB3 PPO on the true reward (trainer.bench.baseline_ppo)
 

@@ -1,6 +1,7 @@
 """A benchmark cell on the product path: the real labelling server (uvicorn, a SQLite file),
-the trainer worker, and a B-Pref teacher labelling through the REST API at a chosen pace,
-all on the cell's directory. The worker's run directory is the cell directory itself, so
+the trainer worker, and a B-Pref teacher labelling through the REST API at a chosen pace
+(or a crowd of them with an operator marking gold pairs: ``trainer.bench.crowd``), all on
+the cell's directory. The worker's run directory is the cell directory itself, so
 the grid reads it as it reads an in-process run (``metrics.csv``, ``state.json``,
 ``selection.json``) and a stopped cell resumes where its worker stopped.
 
@@ -23,6 +24,7 @@ from typing import Any
 import httpx
 
 from app.contract.settings import RUN_ONLY, LearningSettings
+from trainer.bench.crowd import CROWDS, Crowd, GoldOperator, member_names, write_report
 
 EXPERIMENT = "cell"
 
@@ -33,7 +35,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _setup(directory: Path, config: LearningSettings) -> tuple[str, int, dict[str, str]]:
+def _setup(directory: Path, config: LearningSettings, crowd: Crowd | None = None) -> tuple[str, int, dict[str, Any]]:
     """Database, experiment and tokens in ``directory`` (kept across restarts)."""
     from sqlalchemy import select
 
@@ -56,7 +58,8 @@ def _setup(directory: Path, config: LearningSettings) -> tuple[str, int, dict[st
                 s.flush()
                 _, admin = create_labeller(s, "bench-admin", role="admin")
                 _, teacher = create_labeller(s, f"teacher-{config.teacher}")
-                tokens_path.write_text(json.dumps({"admin": admin, "teacher": teacher}))
+                members = [create_labeller(s, name)[1] for name in member_names(crowd)] if crowd else []
+                tokens_path.write_text(json.dumps({"admin": admin, "teacher": teacher, "crowd": members}))
             exp_id = exp.id
     finally:
         db.dispose()
@@ -105,30 +108,51 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
     logging.getLogger("httpx").setLevel(logging.WARNING)  # the teacher's every poll
     directory = directory.resolve()
     config = LearningSettings(**settings["config"])
-    url, exp_id, tokens = _setup(directory, config)
+    crowd = CROWDS[settings["crowd"]] if settings.get("crowd") else None
+    if crowd is not None:  # the crowd's overlap: agreement is measured on shared pairs
+        config = config.changed(labels_per_pair=crowd.labels_per_pair)
+    url, exp_id, tokens = _setup(directory, config, crowd)
     port = _free_port()
     server = _start_server(directory, url, port)
-    client = TeacherClient(
-        f"http://127.0.0.1:{port}",
-        exp_id,
-        labeller_token=tokens["teacher"],
-        admin_token=tokens["admin"],
-        teacher=make_teacher(config.teacher, **config.teacher_params),
-        data_dir=directory,
-        seed=config.seed,
-        think_seconds=float(settings.get("pace", 0.0)),
-    )
+    base = f"http://127.0.0.1:{port}"
+    pace = float(settings.get("pace", 0.0))
+
+    def labeller(token: str, teacher: Any, seed: int) -> TeacherClient:
+        return TeacherClient(base, exp_id, labeller_token=token, admin_token=tokens["admin"], teacher=teacher,
+                             data_dir=directory, seed=seed, think_seconds=pace)  # fmt: skip
+
+    if crowd is None:
+        clients = [labeller(tokens["teacher"], make_teacher(config.teacher, **config.teacher_params), config.seed)]
+    else:  # each member its own labeller, teacher and stream of random numbers
+        clients = [
+            labeller(token, make_teacher(kind), config.seed * 1000 + i)
+            for i, (kind, token) in enumerate(zip(crowd.labellers, tokens["crowd"], strict=True))
+        ]
     stop = threading.Event()
-    teacher = threading.Thread(target=client.run, args=(stop,), kwargs={"poll_seconds": 0.5}, daemon=True)
-    teacher.start()
+    threads = [threading.Thread(target=c.run, args=(stop,), kwargs={"poll_seconds": 0.5}, daemon=True) for c in clients]
+    operator = None
+    if crowd is not None:
+        reader = labeller(tokens["admin"], "oracle", 0)  # its own client: reads clips' true rewards, labels nothing
+        clients.append(reader)
+        operator = GoldOperator(base, exp_id, tokens["admin"], reader.rewards, crowd.gold_share, config.seed)
+        threads.append(threading.Thread(target=operator.run, args=(stop,), daemon=True))
+    for t in threads:
+        t.start()
     db = Database(Settings(data_dir=directory), url=url)
     try:
         worker = ExperimentWorker(db, exp_id, data_dir=directory, root=directory)
         worker.run()
+        if crowd is not None and worker.finished_run:
+            write_report(directory, base, exp_id, tokens["admin"], crowd)
         return 0 if worker.finished_run else 1
     finally:
         stop.set()
-        teacher.join(30)
+        for t in threads:
+            t.join(30)
+        for c in clients:
+            c.close()
+        if operator is not None:
+            operator.close()
         server.terminate()
         try:
             server.wait(30)

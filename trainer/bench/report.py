@@ -16,6 +16,7 @@ from typing import Any
 from trainer.bench.aggregate import GridData, aggregate, row_complete
 from trainer.bench.cell_task import REPO_ROOT
 from trainer.bench.cells import describe_cell
+from trainer.bench.crowd import CROWDS
 from trainer.bench.diagnostics import diagnostics, ppo_update_table
 from trainer.bench.figures import write_plots
 from trainer.bench.grid import Cell, GridSpec, load_spec
@@ -211,6 +212,10 @@ def _regime_text(regime: str) -> str:
 
 
 def _teacher_text(teacher: str) -> str:
+    if teacher in CROWDS:
+        kinds = CROWDS[teacher].labellers
+        members = ", ".join(f"{kinds.count(k)} {k}" for k in dict.fromkeys(kinds))
+        return f"a crowd over REST: {members}; {CROWDS[teacher].labels_per_pair} labellers a pair"
     name, params = TEACHERS[teacher]
     return name + (
         f" ({', '.join(f'{k}={v}' for k, v in params.items())})" if params else " (prefers the higher true return)"

@@ -73,6 +73,8 @@ LATER_SETTINGS: dict[str, Any] = {
     "first_round_min_labels": 0,
     "bc_batch_size": 10_000,
     "segment_seconds": 1.5,
+    "reliability_weights": True,
+    "drop_flagged_labellers": True,
 }
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).
