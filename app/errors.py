@@ -31,7 +31,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
-from app.labelling import LabelError
+from app.labelling import LabelError, Unprocessable
 
 log = logging.getLogger("preflab.errors")
 
@@ -115,6 +115,11 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _label(_request: Request, exc: LabelError) -> JSONResponse:
         # A refused answer, change or undo (app/labelling.py): its status, its message and,
         # where set, a code a client acts on (e.g. keep an answer while paused).
+        if isinstance(exc, Unprocessable):
+            return JSONResponse(
+                {"detail": [{"loc": list(exc.loc), "msg": exc.message, "type": "value_error"}]},
+                status_code=exc.status_code,
+            )
         body: dict[str, str] = {"detail": exc.message}
         if exc.code:
             body["code"] = exc.code

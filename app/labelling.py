@@ -14,6 +14,12 @@
   has a free slot; otherwise the pair would get more answers than it wants.
 - An answer to an expired lease is accepted if the pair still has a free slot for the
   labeller; otherwise it is refused with 410 (the pair went to others meanwhile).
+- A left/right answer may say how much better (``strength``: ``much`` or ``slightly``)
+  where the experiment asks (its ``preference_strength`` setting); other choices never
+  have one, and an experiment that does not ask refuses one (422). An answer without a
+  strength is always taken (a REST client that does not know of strengths): it trains
+  as a plain left/right. The strength is part of the answer: the same choice with
+  another strength is a different answer.
 - Only an active experiment takes answers, changes and undos; a paused or finished one
   refuses them (409, code ``experiment_paused`` / ``experiment_done``) and nothing is
   stored or changed. The labelling page keeps an answer refused for a pause and sends it
@@ -27,11 +33,16 @@ lease counts are read and written under one lock (see app/assignment.py).
 from __future__ import annotations
 
 import datetime as dt
+import json
+from functools import lru_cache
+from typing import Any
 
 from sqlalchemy import bindparam, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
+from app.contract.choices import check_strength
+from app.contract.settings import SettingsError, resolve
 from app.models import CHOICES, Assignment, Comparison, Experiment, Label, utcnow
 
 # Choices that use up one of the comparison's labels_wanted slots.
@@ -49,6 +60,8 @@ _ASSIGNMENT_AND_LOCK = (
         _A.c.completed_at,
         _C.c.experiment_id,
         _E.c.status,
+        _E.c.env_id,
+        _E.c.config,
     )
     .join(_C, _C.c.id == _A.c.comparison_id)
     .join(_E, _E.c.id == _C.c.experiment_id)
@@ -100,6 +113,16 @@ class Gone(LabelError):
     status_code = 410
 
 
+class Unprocessable(LabelError):
+    """Answered in FastAPI's own 422 shape (a list of ``{loc, msg, type}``), as every 422 is."""
+
+    status_code = 422
+
+    def __init__(self, message: str, loc: tuple[str, ...] = ("body",)) -> None:
+        super().__init__(message)
+        self.loc = loc
+
+
 # Experiment status -> (code, what the labeller is told).
 _CLOSED = {
     "paused": ("experiment_paused", "is paused: it takes no answers until an admin resumes it"),
@@ -114,14 +137,44 @@ def check_open(experiment_id: int, experiment_status: str) -> None:
         raise Conflict(f"experiment {experiment_id} {why}; nothing was stored or changed", code)
 
 
-def _check_open_for(session: Session, comparison: Comparison) -> None:
-    experiment_status = session.scalar(select(Experiment.status).where(Experiment.id == comparison.experiment_id))
-    check_open(comparison.experiment_id, experiment_status or "")
+def _check_open_for(session: Session, comparison: Comparison) -> Experiment:
+    experiment = session.get(Experiment, comparison.experiment_id)
+    if experiment is None:  # deleted under the label (cascade race)
+        raise NotFound(f"experiment {comparison.experiment_id} no longer exists")
+    check_open(experiment.id, experiment.status)
+    return experiment
 
 
-def _check_choice(choice: str) -> None:
+def _check_choice(choice: str, strength: str | None = None) -> None:
     if choice not in CHOICES:
         raise LabelError(f"unknown choice {choice!r}; expected one of {', '.join(CHOICES)}")
+    try:
+        check_strength(choice, strength)
+    except ValueError as exc:
+        raise Unprocessable(f"{exc}; nothing was stored or changed", ("body", "strength")) from None
+
+
+def asks_strength(env_id: str, config: dict[str, Any] | None) -> bool:
+    """Whether the experiment asks how much better (its ``preference_strength`` setting)."""
+    return _asks_strength(env_id, json.dumps(config or {}, sort_keys=True))
+
+
+@lru_cache(maxsize=256)
+def _asks_strength(env_id: str, config: str) -> bool:
+    # Cached: resolving validates every setting, and strength answers ask on each one.
+    try:
+        return resolve(env_id, json.loads(config)).preference_strength
+    except SettingsError:  # a config stored before a setting was retired: the default
+        return False
+
+
+def _check_strength_asked(experiment_id: int, env_id: str, config: dict[str, Any] | None, strength: str | None) -> None:
+    if strength is not None and not asks_strength(env_id, config):
+        raise Unprocessable(
+            f"experiment {experiment_id} does not ask how much better (its preference_strength setting is off): "
+            "send the answer without strength; nothing was stored or changed",
+            ("body", "strength"),
+        )
 
 
 def _lock_comparison(session: Session, comparison_id: int) -> Comparison:
@@ -151,12 +204,13 @@ def submit_label(
     choice: str,
     response_ms: int | None = None,
     *,
+    strength: str | None = None,
     now: dt.datetime | None = None,
     answered_at: dt.datetime | None = None,
 ) -> tuple[Label, bool]:
     """Answer an assignment. Returns ``(label, created)``; ``created`` is False for a repeat.
     ``answered_at`` is when the labeller answered by their client's clock, kept as given."""
-    _check_choice(choice)
+    _check_choice(choice, strength)
     now = now or utcnow()
     # One query finds the assignment and locks its comparison row. This is the hot path
     # (every answer), so it reads columns and writes with prebuilt Core statements
@@ -168,14 +222,16 @@ def submit_label(
         raise NotFound(f"you have no assignment {assignment_id}; ask GET /api/v1/experiments/<id>/next for a pair")
     existing = session.scalar(_OWN_LABEL, {"comparison_id": row.comparison_id, "labeller_id": labeller_id})
     if existing is not None:
-        if existing.choice == choice:
+        if existing.choice == choice and existing.strength == strength:
             return existing, False
+        said = existing.choice if existing.strength is None else f"{existing.choice} ({existing.strength})"
         raise Conflict(
-            f"you already answered this pair with {existing.choice!r} (label {existing.id}); "
+            f"you already answered this pair with {said!r} (label {existing.id}); "
             f"change it with PUT /api/v1/labels/{existing.id} or undo it with DELETE /api/v1/labels/{existing.id}"
         )
     # After the repeat check: a retried answer that was stored before a pause is still a 200.
     check_open(row.experiment_id, row.status)
+    _check_strength_asked(row.experiment_id, row.env_id, row.config, strength)
     expired = row.completed_at is None and row.expires_at <= now
     if expired and choice in COUNTED_CHOICES and not has_free_slot(session, row.comparison_id, labeller_id, now):
         raise Gone(
@@ -189,6 +245,7 @@ def submit_label(
         "left_clip_id": row.left_clip_id,
         "right_clip_id": row.right_clip_id,
         "choice": choice,
+        "strength": strength,
         "response_ms": response_ms,
         "created_at": now,
         "updated_at": now,
@@ -208,23 +265,27 @@ def change_label(
     choice: str,
     response_ms: int | None = None,
     *,
+    strength: str | None = None,
     now: dt.datetime | None = None,
 ) -> Label:
-    """Change one's own answer (the label keeps its id and sides; ``updated_at`` moves)."""
-    _check_choice(choice)
+    """Change one's own answer (the label keeps its id and sides; ``updated_at`` moves).
+    The new answer is ``choice`` with ``strength`` (none: the label's strength is cleared)."""
+    _check_choice(choice, strength)
     now = now or utcnow()
     label = _own_label(session, labeller_id, label_id)
     comparison = _lock_comparison(session, label.comparison_id)
-    _check_open_for(session, comparison)
+    experiment = _check_open_for(session, comparison)
+    _check_strength_asked(experiment.id, experiment.env_id, experiment.config, strength)
     session.refresh(label)
     was, will = label.choice in COUNTED_CHOICES, choice in COUNTED_CHOICES
     if will and not was and not has_free_slot(session, comparison.id, labeller_id, now):
         raise Conflict(
             f"label {label_id} is a skip and the pair has since got all the answers it wants; your skip stays"
         )
-    if label.choice == choice and response_ms is None:
+    if label.choice == choice and label.strength == strength and response_ms is None:
         return label
     label.choice = choice
+    label.strength = strength
     if response_ms is not None:
         label.response_ms = response_ms
     label.updated_at = now

@@ -34,6 +34,8 @@ from app.contract import choices
 
 # The choices a labeller can make, and what each means for training: app/contract/choices.py.
 CHOICES = choices.CHOICES
+# How much better, where the experiment asks (only on left/right answers; null: not said).
+STRENGTHS = choices.STRENGTHS
 ROLES = ("admin", "labeller")
 # A gold pair's known answer, against the comparison's own clips (never the sides shown).
 GOLD_ANSWERS = ("clip_a", "clip_b", "equal")
@@ -96,6 +98,13 @@ class Experiment(Base):
     config: Mapped[dict[str, Any]] = mapped_column(default=dict)
     status: Mapped[str] = mapped_column(String(20), default="active")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    @property
+    def preference_strength(self) -> bool:
+        """Whether its labellers say how much better (its resolved ``preference_strength`` setting)."""
+        from app.labelling import asks_strength
+
+        return asks_strength(self.env_id, self.config)
 
 
 class Labeller(Base):
@@ -275,6 +284,9 @@ class Label(Base):
     __table_args__ = (
         UniqueConstraint("comparison_id", "labeller_id"),
         CheckConstraint(f"choice IN {CHOICES}", name="choice"),
+        CheckConstraint(
+            f"strength IS NULL OR (strength IN {STRENGTHS} AND choice IN {choices.STRENGTH_CHOICES})", name="strength"
+        ),
         Index("ix_label_experiment_id", "experiment_id", "id"),
         Index("ix_label_labeller", "labeller_id", "experiment_id", "created_at"),
         # Never reuse the id of an undone label: exports page with since_id.
@@ -288,6 +300,9 @@ class Label(Base):
     left_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
     right_clip_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
     choice: Mapped[str] = mapped_column(String(20))
+    # "much" or "slightly" better, on a left/right answer where the experiment asks
+    # (its preference_strength setting); null otherwise (app/contract/choices.py).
+    strength: Mapped[str | None] = mapped_column(String(10), default=None)
     response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)  # when the server stored it
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -13,13 +13,16 @@ from typing import Any, Literal, get_args
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from app.contract.choices import check_strength
 from app.contract.envs import env_problem
-from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES
+from app.models import CHOICES, EXPERIMENT_STATUSES, ROLES, STRENGTHS
 
 Choice = Literal["left", "right", "equal", "cant_tell", "skip"]
+Strength = Literal["much", "slightly"]
 Role = Literal["admin", "labeller"]
 Status = Literal["active", "paused", "done"]
 assert set(get_args(Choice)) == set(CHOICES)
+assert set(get_args(Strength)) == set(STRENGTHS)
 assert set(get_args(Role)) == set(ROLES)
 assert set(get_args(Status)) == set(EXPERIMENT_STATUSES)
 
@@ -108,6 +111,10 @@ class ExperimentPublic(_Out):
     description: str
     status: str
     created_at: dt.datetime
+    preference_strength: bool = Field(
+        default=False,
+        description="Whether a left/right answer may say how much better (a label's strength: much or slightly).",
+    )
 
 
 class ExperimentDetail(ExperimentPublic):
@@ -298,9 +305,25 @@ class QueuePublic(BaseModel):
     progress: Progress
 
 
-class LabelCreate(BaseModel):
-    assignment_id: int
+_STRENGTH = Field(
+    default=None,
+    description="Left or right only, where the experiment asks how much better (its preference_strength "
+    "setting): much (a hard target) or slightly (the soft target slight_preference_target). Null: not said.",
+)
+
+
+class _Answer(BaseModel):
     choice: Choice
+    strength: Strength | None = _STRENGTH
+
+    @model_validator(mode="after")
+    def _strength_fits(self) -> _Answer:
+        check_strength(self.choice, self.strength)  # a ValueError is FastAPI's 422
+        return self
+
+
+class LabelCreate(_Answer):
+    assignment_id: int
     response_ms: int | None = Field(default=None, ge=0, le=86_400_000)
     answered_at: AwareDatetime | None = Field(
         default=None,
@@ -309,8 +332,7 @@ class LabelCreate(BaseModel):
     )
 
 
-class LabelUpdate(BaseModel):
-    choice: Choice
+class LabelUpdate(_Answer):
     response_ms: int | None = Field(default=None, ge=0, le=86_400_000)
 
 
@@ -322,6 +344,7 @@ class LabelPublic(_Out):
     right_clip_id: int
     chosen_clip_id: int | None
     choice: str
+    strength: str | None = None
     response_ms: int | None
     created_at: dt.datetime
     updated_at: dt.datetime

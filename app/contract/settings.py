@@ -23,6 +23,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
+from app.contract.choices import SLIGHT_TARGET
+
 PRESETS_FILE = Path(__file__).with_name("presets.toml")
 PRODUCT = "product"
 """The preset every env starts from in the product (``[product]`` in presets.toml)."""
@@ -140,6 +142,13 @@ class LearningSettings(BaseModel):
     reward_disagreement: float = setting(
         0.0, "PPO's reward is the ensemble mean less this many times the members' disagreement.", "reward", ge=0.0
     )
+    slight_preference_target: float = setting(
+        SLIGHT_TARGET,
+        "What a 'slightly better' answer teaches: P(chosen clip better), a soft target (much better: 1).",
+        "reward",
+        gt=0.5,
+        lt=1.0,
+    )
 
     # ---------------------------------------------------------------- PPO
     n_envs: int = setting(8, "Envs stepped together in PPO.", "ppo", ge=1)
@@ -191,6 +200,11 @@ class LearningSettings(BaseModel):
         "labelling",
         ge=0.0,
         le=1.0,
+    )
+    preference_strength: Flag = setting(
+        False,
+        "Ask how much better: much or slightly (slightly gives the soft target slight_preference_target).",
+        "labelling",
     )
     max_backlog: int = setting(60, "Open pairs never exceed this many.", "labelling", ge=1)
     label_timeout_s: float = setting(

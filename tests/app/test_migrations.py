@@ -93,3 +93,56 @@ def test_0005_unmarks_gold_pairs_without_an_answer_and_then_requires_one(db_url)
         conn.execute(text("UPDATE comparison SET gold_answer = 'clip_b', is_gold = true"))
         assert conn.execute(text("SELECT is_gold, gold_answer FROM comparison")).one() == (True, "clip_b")
     engine.dispose()
+
+
+def test_0007_adds_label_strength_null_for_old_labels_only_on_left_right_and_keeps_ids_unique(db_url):
+    """Labels stored before 0007 have no strength; afterwards only a left/right label may
+    have one, much or slightly; and on SQLite the label ids still never come back (the
+    column is added in place, the table's AUTOINCREMENT kept)."""
+    import pytest
+    from sqlalchemy.exc import IntegrityError
+
+    from app.db import upgrade
+
+    upgrade(db_url, "0006_studies")
+    engine = create_engine(db_url)
+    now = "'2026-12-20 00:00:00'"
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO experiment (name, env_id, description, config, status, created_at) "
+                          f"VALUES ('e', 'Hopper-v5', '', '{{}}', 'active', {now})"))
+        conn.execute(text("INSERT INTO labeller (name, role, token_hash, token_issued_at, active, created_at) "
+                          f"VALUES ('ann', 'labeller', 'h', {now}, true, {now})"))
+        for key in ("a", "b", "c", "d"):
+            conn.execute(text("INSERT INTO clip (experiment_id, key, video_path, n_steps, fps, info, created_at) "
+                              f"VALUES (1, '{key}', 'clips/{key}.mp4', 45, 30, '{{}}', {now})"))
+        for a, b in ((1, 2), (3, 4)):
+            conn.execute(text("INSERT INTO comparison (experiment_id, clip_a_id, clip_b_id, priority, labels_wanted, "
+                              f"labels_done, needs_labels, is_gold, created_at) VALUES (1, {a}, {b}, 0, 1, 1, false, false, {now})"))
+        for comparison, choice in ((1, "left"), (2, "equal")):
+            conn.execute(text("INSERT INTO label (experiment_id, comparison_id, labeller_id, left_clip_id, right_clip_id, "
+                              f"choice, created_at, updated_at) VALUES (1, {comparison}, 1, 1, 2, '{choice}', {now}, {now})"))
+        conn.execute(text("DELETE FROM label WHERE id = 2"))  # undone: its id must not come back
+    upgrade(db_url)
+    with engine.begin() as conn:
+        assert conn.execute(text("SELECT id, choice, strength FROM label")).all() == [(1, "left", None)]
+        conn.execute(text("INSERT INTO label (experiment_id, comparison_id, labeller_id, left_clip_id, right_clip_id, "
+                          f"choice, created_at, updated_at) VALUES (1, 2, 1, 3, 4, 'equal', {now}, {now})"))
+        assert conn.execute(text("SELECT max(id) FROM label")).scalar() == 3
+    for bad in ("UPDATE label SET strength = 'much' WHERE choice = 'equal'",
+                "UPDATE label SET strength = 'very' WHERE choice = 'left'"):
+        with pytest.raises(IntegrityError), engine.begin() as conn:
+            conn.execute(text(bad))
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE label SET strength = 'slightly' WHERE choice = 'left'"))
+        assert conn.execute(text("SELECT choice, strength FROM label ORDER BY id")).all() == [
+            ("left", "slightly"), ("equal", None)]
+    engine.dispose()
+    from alembic import command
+
+    from app.db import alembic_config
+
+    command.downgrade(alembic_config(db_url), "0006_studies")  # and back: the column goes, the labels stay
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        assert conn.execute(text("SELECT id, choice FROM label ORDER BY id")).all() == [(1, "left"), (3, "equal")]
+    engine.dispose()

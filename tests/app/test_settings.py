@@ -81,6 +81,9 @@ def test_the_shipped_presets_resolve_for_every_env_preflab_trains():
         ({"labels": 5, "rounds": 10}, "fewer than one per round"),
         ({"labels": 10, "first_round_labels": 0.5}, "later rounds"),
         ({"teacher": "oracle"}, "cannot be set on an experiment"),
+        ({"preference_strength": "yes"}, "preference_strength"),
+        ({"slight_preference_target": 0.5}, "slight_preference_target"),
+        ({"slight_preference_target": 1.0}, "slight_preference_target"),
         ("not an object", "must be an object"),
     ],
 )

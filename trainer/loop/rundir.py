@@ -75,6 +75,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "segment_seconds": 1.5,
     "reliability_weights": True,
     "drop_flagged_labellers": True,
+    "slight_preference_target": 0.75,
 }
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).

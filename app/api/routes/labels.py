@@ -40,7 +40,13 @@ async def create_label(
     def work() -> tuple[LabelPublic, bool]:
         with db.session() as session:
             label, created = submit_label(
-                session, labeller.id, body.assignment_id, body.choice, body.response_ms, answered_at=body.answered_at
+                session,
+                labeller.id,
+                body.assignment_id,
+                body.choice,
+                body.response_ms,
+                strength=body.strength,
+                answered_at=body.answered_at,
             )
             return LabelPublic.model_validate(label), created
 
@@ -81,7 +87,7 @@ def my_labels(
 def update_label(label_id: int, body: LabelUpdate, labeller: CurrentLabeller, db: DatabaseDep) -> LabelPublic:
     """Change your answer to a pair (same label id and sides)."""
     with db.session() as session:
-        label = change_label(session, labeller.id, label_id, body.choice, body.response_ms)
+        label = change_label(session, labeller.id, label_id, body.choice, body.response_ms, strength=body.strength)
         return LabelPublic.model_validate(label)
 
 
