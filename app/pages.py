@@ -80,6 +80,7 @@ def _text(s: str) -> Markup:
 def _key_view(s: keys.Shortcut) -> dict[str, Any]:
     return {
         "action": s.action,
+        "strength": s.strength,
         "aria": s.aria,
         "hint": s.hint,
         "label": _text(s.label),
@@ -88,15 +89,19 @@ def _key_view(s: keys.Shortcut) -> dict[str, Any]:
     }
 
 
-def label_page_keys() -> dict[str, Any]:
-    """``keys`` for ``label.html``, all from ``app.contract.keys.KEY_MAP``: ``help`` (the
-    help table, in map order), ``answers`` (the answer buttons, left to right), ``by``
-    (an action's entry, for the playback buttons) and ``script`` (label.js's JSON)."""
+def label_page_keys(strength: bool = False) -> dict[str, Any]:
+    """``keys`` for ``label.html``, all from ``app.contract.keys.key_map(strength)``: ``help``
+    (the help table, in map order), ``answers`` (the answer buttons, left to right), ``by``
+    (an entry by its answer or action, for the playback buttons), ``script`` (label.js's
+    JSON), ``rates`` (the playback speeds) and ``strength`` (whether the page asks how much)."""
     return {
-        "help": [_key_view(s) for s in keys.KEY_MAP],
-        "answers": [_key_view(s) for s in keys.answer_row()],
-        "by": {s.action: _key_view(s) for s in keys.KEY_MAP},
-        "script": keys.for_script(),
+        "help": [_key_view(s) for s in keys.key_map(strength)],
+        "answers": [_key_view(s) for s in keys.answer_row(strength)],
+        "by": {answer: _key_view(s) for answer, s in keys.by_action(strength).items()},
+        "script": keys.for_script(strength),
+        "rates": {"speeds": list(keys.PLAYBACK_RATES), "normal": keys.NORMAL_RATE},
+        "normal_rate": keys.rate_text(keys.NORMAL_RATE),
+        "strength": strength,
     }
 
 
@@ -264,5 +269,5 @@ def label_page(request: Request, experiment_id: int, database: DatabaseDep) -> R
             },
             status_code=404,
         )
-    context = {"labeller": labeller, "experiment": experiment, "keys": label_page_keys()}
+    context = {"labeller": labeller, "experiment": experiment, "keys": label_page_keys(experiment.preference_strength)}
     return render(request, "label.html", {**context, "study_path": study.path if study else None})

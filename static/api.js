@@ -83,14 +83,18 @@ export class Api {
     return this.request("GET", `/experiments/${experimentId}/queue?n=${n}`);
   }
 
-  postLabel(assignmentId, choice, responseMs, answeredAt = null) {
+  // strength: "much" or "slightly" where the experiment asks how much better; else left out.
+  postLabel(assignmentId, choice, responseMs, answeredAt = null, strength = null) {
     const body = { assignment_id: assignmentId, choice, response_ms: responseMs };
     if (answeredAt) body.answered_at = answeredAt;
+    if (strength) body.strength = strength;
     return this.request("POST", "/labels", body);
   }
 
-  putLabel(labelId, choice, responseMs) {
-    return this.request("PUT", `/labels/${labelId}`, { choice, response_ms: responseMs });
+  putLabel(labelId, choice, responseMs, strength = null) {
+    const body = { choice, response_ms: responseMs };
+    if (strength) body.strength = strength;
+    return this.request("PUT", `/labels/${labelId}`, body);
   }
 
   deleteLabel(labelId) {

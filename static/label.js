@@ -5,6 +5,11 @@
 // window.preflabStats exposes what the page measured (the browser test reads it):
 // switchMs is, per answer, the time from the keypress (event timestamp) to both clips
 // of the next pair firing "playing".
+//
+// Where the experiment asks how much better, the key map's left/right entries carry a
+// strength ("much", "slightly") that goes with the answer. The playback speed is one
+// rate for both clips of every pair, kept in localStorage (per labeller) across pairs
+// and reloads.
 
 import { Api, ApiError } from "./api.js";
 import { Outbox } from "./outbox.js";
@@ -16,18 +21,23 @@ const CLOSED_POLL_MS = 15000; // how often a paused (or unknown) experiment asks
 const KEEP_HISTORY = 20;    // answers that can be undone, newest last
 
 const CHOICE_TEXT = { left: "Left is better", right: "Right is better", equal: "Equal", cant_tell: "Can't tell", skip: "Skipped" };
+const STRENGTH_TEXT = { much: "much better", slightly: "slightly better" };
 
 const root = document.getElementById("label-app");
 // The key map (app/contract/keys.py), rendered into the page by label.html: per action
 // (a choice, or a PAGE_ACTIONS name) its keys as aria-keyshortcuts writes them
-// ("ArrowUp", "E", "Space", "Control+Z"), the key shown on its button and its label.
+// ("ArrowUp", "E", "Space", "Control+Z", "Shift+ArrowLeft"), the key shown on its
+// button, its label and, for an answer where the experiment asks, its strength.
 const KEY_MAP = JSON.parse(root.dataset.keys);
 const KEY_ACTIONS = keyLookup(KEY_MAP);
 const SKIP = KEY_MAP.find((k) => k.action === "skip");
+// The playback speeds the slower/faster keys step through, and the normal one.
+const RATES = JSON.parse(root.dataset.rates);
 const experimentId = Number(root.dataset.experimentId);
 const labellerId = Number(root.dataset.labellerId);
 const csrf = document.querySelector('meta[name="csrf-token"]').content;
 const api = new Api(root.dataset.apiBase, csrf);
+const RATE_KEY = `preflab:rate:v1:${labellerId}`;
 // A study participant's link (/s/<slug>): where the page goes once their quota is met.
 const studyUrl = root.dataset.studyUrl || null;
 
@@ -41,6 +51,9 @@ const el = {
   toggle: document.getElementById("btn-toggle"),
   replay: document.getElementById("btn-replay"),
   undo: document.getElementById("btn-undo"),
+  slower: document.getElementById("btn-slower"),
+  faster: document.getElementById("btn-faster"),
+  speed: document.getElementById("speed"),
   help: document.getElementById("help"),
   helpButton: document.getElementById("btn-help"),
   answers: Array.from(document.querySelectorAll("button[data-choice]")),
@@ -55,6 +68,7 @@ const stats = {
   driftCorrections: 0,  // seeks that pulled the right clip back in step with the left
   answers: 0,
   undos: 0,
+  rate: 1,              // the playback rate of both clips
   state: "loading",     // loading | playing | empty | error | offline
   current: null,        // snapshot of the pair on screen
   outbox: null,
@@ -76,6 +90,7 @@ let refillAgain = false;
 let signedOut = false;
 let lastRefillFailed = false;
 let closedDetail = null; // why the server hands out nothing (experiment paused or gone), while it does
+let rate = savedRate();   // both clips of every pair play at this rate
 
 const outbox = new Outbox(api, experimentId, `preflab:outbox:v1:${labellerId}:${experimentId}`, onOutboxChange);
 // Answers left unsent by an earlier visit count as answered here too.
@@ -94,7 +109,7 @@ function makePlayer(assignment) {
     onError: onClipError,
     onSlow: onClipSlow,
     onDrift: () => (stats.driftCorrections += 1),
-  });
+  }, rate);
 }
 
 /** Ask the server for the head of the queue and start loading what is not loaded yet. */
@@ -274,7 +289,13 @@ function onClipSlow(player) {
 
 // ---------------------------------------------------------------- answers
 
-function answer(choice, t0) {
+/** What the page says an answer was: "Left is better", "Left is slightly better". */
+function answerText(choice, strength) {
+  if (!strength) return CHOICE_TEXT[choice];
+  return `${choice === "left" ? "Left" : "Right"} is ${STRENGTH_TEXT[strength]}`;
+}
+
+function answer(choice, strength, t0) {
   if (!current || signedOut) return;
   const player = current;
   const a = player.assignment;
@@ -284,15 +305,16 @@ function answer(choice, t0) {
     assignmentId: a.assignment_id,
     comparisonId: a.comparison_id,
     choice,
+    strength,
     responseMs,
     restoreOf: a.restoreOf || null,
   });
-  history.push({ ref, assignment: a, choice });
+  history.push({ ref, assignment: a, choice, strength });
   answered.add(a.comparison_id);
   if (history.length > KEEP_HISTORY) history.shift();
   stats.answers += 1;
-  notice(`${CHOICE_TEXT[choice]} — saving…`);
-  flash(choice);
+  notice(`${answerText(choice, strength)} — saving…`);
+  flash(choice, strength);
   showNext(t0);
 }
 
@@ -324,7 +346,7 @@ function undo() {
   }
   ahead.unshift(player);
   showNext(performance.now(), "undo");
-  notice(`Undone: ${CHOICE_TEXT[last.choice]}. Answer this pair again.`);
+  notice(`Undone: ${answerText(last.choice, last.strength)}. Answer this pair again.`);
 }
 
 function onOutboxChange(state) {
@@ -353,7 +375,7 @@ function onOutboxChange(state) {
     notice(`An answer was not saved: ${state.refused.message}.`, "warn");
     stats.errors.push({ refused: state.refused.status, op });
   } else if (state.done && state.done.kind === "post") {
-    notice(`${CHOICE_TEXT[state.done.choice]} — saved.`);
+    notice(`${answerText(state.done.choice, state.done.strength)} — saved.`);
   }
   if (state.done) refill(); // the server's queue has moved on; top up the look-ahead
   updateButtons();
@@ -395,8 +417,8 @@ function notice(text, kind = "info") {
   el.notice.dataset.kind = kind;
 }
 
-function flash(choice) {
-  const b = el.answers.find((x) => x.dataset.choice === choice);
+function flash(choice, strength) {
+  const b = el.answers.find((x) => x.dataset.choice === choice && (x.dataset.strength || null) === (strength || null));
   if (!b) return;
   b.classList.remove("flash");
   void b.offsetWidth; // restart the animation
@@ -408,6 +430,8 @@ function updateButtons() {
   for (const b of el.answers) b.disabled = !has;
   el.toggle.disabled = !has;
   el.replay.disabled = !has;
+  el.slower.disabled = rate <= RATES.speeds[0];
+  el.faster.disabled = rate >= RATES.speeds[RATES.speeds.length - 1];
   el.undo.disabled = history.length === 0 || signedOut;
   el.toggle.querySelector(".btn-label").textContent = current && current.paused ? "Play" : "Pause";
 }
@@ -424,6 +448,47 @@ function replay() {
   updateButtons();
 }
 
+// ---------------------------------------------------------------- playback speed
+
+function savedRate() {
+  let saved = NaN;
+  try {
+    saved = Number(localStorage.getItem(RATE_KEY));
+  } catch {
+    // Storage disabled: every visit starts at the normal speed.
+  }
+  return RATES.speeds.includes(saved) ? saved : RATES.normal;
+}
+
+/** Both clips of every pair (on screen, loading ahead, kept for undo) at ``next``. */
+function setRate(next) {
+  rate = next;
+  try {
+    if (rate === RATES.normal) localStorage.removeItem(RATE_KEY);
+    else localStorage.setItem(RATE_KEY, String(rate));
+  } catch {
+    // Storage full or disabled: the rate still holds in this tab.
+  }
+  for (const p of [current, previous, ...ahead]) if (p) p.setRate(rate);
+  showRate();
+  updateButtons();
+}
+
+function showRate() {
+  stats.rate = rate;
+  el.speed.textContent = `${rate}×`;
+  if (rate === RATES.normal) delete el.speed.dataset.changed;
+  else el.speed.dataset.changed = "";
+}
+
+function stepRate(step) {
+  const speeds = RATES.speeds;
+  const i = speeds.indexOf(rate);
+  const next = speeds[Math.min(speeds.length - 1, Math.max(0, (i < 0 ? speeds.indexOf(RATES.normal) : i) + step))];
+  if (next !== rate) setRate(next);
+  notice(`Speed ${next}×`);
+}
+
 function toggleHelp() {
   if (el.help.open) el.help.close();
   else el.help.showModal();
@@ -437,23 +502,26 @@ function toggleHelp() {
 const PAGE_ACTIONS = {
   toggle: { run: togglePlay, repeat: false },
   replay: { run: replay, repeat: true },
+  slower: { run: () => stepRate(-1), repeat: false },
+  faster: { run: () => stepRate(+1), repeat: false },
   undo: { run: undo, repeat: false },
   help: { run: toggleHelp, repeat: true },
 };
 
-/** The name a keydown is looked up by: "E" -> "e", "Space" -> " ", "Control+Z" -> "Control+z". */
-function keyName(key, control) {
+/** The name a keydown is looked up by: "E" -> "e", "Space" -> " ", "Control+Z" -> "Control+z",
+ * "Shift+ArrowLeft" as written. */
+function keyName(key, modifier = "") {
   const k = key === "Space" ? " " : key.length === 1 ? key.toLowerCase() : key;
-  return control ? `Control+${k}` : k;
+  return modifier ? `${modifier}+${k}` : k;
 }
 
-/** Key name -> action, from the key map. */
+/** Key name -> {action, strength}, from the key map. */
 function keyLookup(map) {
   const lookup = new Map();
-  for (const { action, keys } of map) {
+  for (const { action, strength, keys } of map) {
     for (const key of keys) {
-      const [, control, name] = /^(Control\+)?(.+)$/.exec(key);
-      lookup.set(keyName(name, Boolean(control)), action);
+      const [, modifier, name] = /^(?:(Control|Shift)\+)?(.+)$/.exec(key);
+      lookup.set(keyName(name, modifier), { action, strength: strength || null });
     }
   }
   return lookup;
@@ -463,25 +531,31 @@ function onKeyDown(e) {
   if (e.defaultPrevented || e.isComposing) return;
   const t = e.target;
   if (t && (t.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(t.tagName))) return;
-  const plain = KEY_ACTIONS.get(keyName(e.key, false));
+  const plain = KEY_ACTIONS.get(keyName(e.key));
   if (el.help.open) {
-    if (plain === "help") {
+    if (plain && plain.action === "help") {
       e.preventDefault();
       el.help.close();
     }
     return; // Esc and Tab belong to the dialog
   }
   const t0 = e.timeStamp > 0 ? e.timeStamp : performance.now();
-  let action;
-  if (e.ctrlKey || e.metaKey) action = KEY_ACTIONS.get(keyName(e.key, true)); // Cmd counts as Ctrl
-  else if (!e.altKey) action = plain;
-  if (!action) return; // not ours: browser shortcuts (Ctrl, Cmd or Alt with other keys) stay the browser's
+  let entry;
+  if (e.ctrlKey || e.metaKey) entry = KEY_ACTIONS.get(keyName(e.key, "Control")); // Cmd counts as Ctrl
+  else if (!e.altKey) {
+    // Shift with a named key (an arrow) may mean more ("slightly"); a character such as
+    // "?" already says whether Shift was held. Where the map has no Shift entry, Shift
+    // changes nothing.
+    if (e.shiftKey && e.key.length > 1) entry = KEY_ACTIONS.get(keyName(e.key, "Shift"));
+    entry = entry || plain;
+  }
+  if (!entry) return; // not ours: browser shortcuts (Ctrl, Cmd or Alt with other keys) stay the browser's
   // No page scroll (arrows, Space), and no "click" of a focused button (Space).
   e.preventDefault();
-  const page = PAGE_ACTIONS[action];
+  const page = PAGE_ACTIONS[entry.action];
   if (e.repeat && !(page && page.repeat)) return;
   if (page) page.run();
-  else answer(action, t0);
+  else answer(entry.action, entry.strength, t0);
 }
 
 // Space on a focused button would click it on keyup; Space means pause/play here.
@@ -492,10 +566,13 @@ function onKeyUp(e) {
 document.addEventListener("keydown", onKeyDown);
 document.addEventListener("keyup", onKeyUp);
 for (const b of el.answers) {
-  b.addEventListener("click", (e) => answer(b.dataset.choice, e.timeStamp > 0 ? e.timeStamp : performance.now()));
+  const t = (e) => (e.timeStamp > 0 ? e.timeStamp : performance.now());
+  b.addEventListener("click", (e) => answer(b.dataset.choice, b.dataset.strength || null, t(e)));
 }
 el.toggle.addEventListener("click", togglePlay);
 el.replay.addEventListener("click", replay);
+el.slower.addEventListener("click", () => stepRate(-1));
+el.faster.addEventListener("click", () => stepRate(+1));
 el.undo.addEventListener("click", undo);
 el.helpButton.addEventListener("click", toggleHelp);
 window.addEventListener("beforeunload", (e) => {
@@ -516,6 +593,7 @@ setInterval(() => {
 
 window.preflabSnapshot = () => (current ? current.snapshot() : null);
 
+showRate();
 updateButtons();
 onOutboxChange(outbox.state());
 outbox.flushNow(); // answers left unsent by an earlier visit go first

@@ -2,7 +2,7 @@
 // has them: a dropped connection or a closed tab never loses a label.
 //
 // The log holds two kinds of operation, sent one at a time in the order made:
-//   {kind: "post", ref, assignmentId, comparisonId, choice, responseMs, answeredAt, restoreOf?}
+//   {kind: "post", ref, assignmentId, comparisonId, choice, strength, responseMs, answeredAt, restoreOf?}
 //   {kind: "undo", ref}            (delete the label the post with this ref created)
 // Sending twice is safe: the server answers an identical repeated POST with the label
 // it already holds. An answer given after an undo belongs to the assignment the
@@ -115,12 +115,12 @@ export class Outbox {
     };
   }
 
-  post({ assignmentId, comparisonId, choice, responseMs, restoreOf = null }) {
+  post({ assignmentId, comparisonId, choice, strength = null, responseMs, restoreOf = null }) {
     const ref = this.newRef();
     // answeredAt: this browser's clock when the answer was given; the server keeps it
     // beside the time it stored the label (they differ when the answer waited here).
     const answeredAt = new Date().toISOString();
-    this.ops.push({ kind: "post", ref, assignmentId, comparisonId, choice, responseMs, answeredAt, restoreOf, tries: 0 });
+    this.ops.push({ kind: "post", ref, assignmentId, comparisonId, choice, strength, responseMs, answeredAt, restoreOf, tries: 0 });
     this._changed();
     return ref;
   }
@@ -227,7 +227,7 @@ export class Outbox {
       assignmentId = this.results[op.restoreOf].reassignedId;
     }
     try {
-      const { data } = await this.api.postLabel(assignmentId, op.choice, op.responseMs, op.answeredAt);
+      const { data } = await this.api.postLabel(assignmentId, op.choice, op.responseMs, op.answeredAt, op.strength);
       this.results[op.ref] = { labelId: data.id };
       return { ok: true, label: data };
     } catch (err) {
@@ -243,7 +243,7 @@ export class Outbox {
     const rows = Array.isArray(data) ? data : data.data || [];
     const mine = rows.find((l) => l.comparison_id === op.comparisonId);
     if (!mine) return { refused: true, status: 409, message: "the server holds a different answer for this pair" };
-    const { data: label } = await this.api.putLabel(mine.id, op.choice, op.responseMs);
+    const { data: label } = await this.api.putLabel(mine.id, op.choice, op.responseMs, op.strength);
     this.results[op.ref] = { labelId: label.id };
     return { ok: true, label };
   }

@@ -1,11 +1,12 @@
-// Two clips that play as one: started together, looped together, kept within 50 ms.
+// Two clips that play as one: started together, looped together, kept within 50 ms,
+// always at one playback rate (setRate sets both).
 //
 // Each pair of <video> elements is created as soon as its assignment is known (up to
 // two pairs ahead of the one on screen) with preload="auto", hidden. Showing the next
 // pair is then only "unhide and play": no network request sits between an answer and
 // the next clips playing.
 
-const DRIFT_LIMIT_S = 0.05;   // seek the right clip when the two differ by more
+const DRIFT_LIMIT_S = 0.05;   // seek the right clip when the two differ by more (clip time)
 const DRIFT_COOLDOWN_MS = 300; // let a correcting seek land before judging again
 const SLOW_LOAD_MS = 8000;    // say so when clips have not started after this long
 
@@ -23,10 +24,12 @@ export class PairPlayer {
    * @param {object} assignment the server's Assignment (left/right clip with url)
    * @param {HTMLElement} stage where the pair's element goes
    * @param {{onBothPlaying?: Function, onError?: Function, onSlow?: Function, onDrift?: Function}} hooks
+   * @param {number} rate the playback rate of both clips (1: normal speed)
    */
-  constructor(assignment, stage, hooks = {}) {
+  constructor(assignment, stage, hooks = {}, rate = 1) {
     this.assignment = assignment;
     this.hooks = hooks;
+    this.rate = rate;
     this.errors = {};            // side -> message
     this.active = false;
     this.userPaused = false;
@@ -37,6 +40,8 @@ export class PairPlayer {
     this._playingSeen = new Set();
     this._framesSeen = new Set();
     this._lastCorrection = 0;
+    this._seekLag = 0;           // clip seconds a correcting seek aims ahead of the left clip (learned)
+    this._corrected = false;     // the last look at the drift corrected it
     this._raf = 0;
     this._slowTimer = 0;
 
@@ -67,6 +72,9 @@ export class PairPlayer {
       error.className = "clip-error";
       error.hidden = true;
       error.setAttribute("role", "alert");
+      // Both rates before the source: loading resets playbackRate to defaultPlaybackRate.
+      video.defaultPlaybackRate = rate;
+      video.playbackRate = rate;
       video.addEventListener("playing", () => this._onPlaying(side));
       video.addEventListener("ended", () => this._onEnded());
       video.addEventListener("error", () => this._onError(side, video));
@@ -148,6 +156,18 @@ export class PairPlayer {
     this._restart();
   }
 
+  /** Play both clips at ``rate`` (1: normal speed), from where they are. */
+  setRate(rate) {
+    this.rate = rate;
+    for (const v of Object.values(this.videos)) {
+      v.defaultPlaybackRate = rate;
+      v.playbackRate = rate;
+    }
+    // The two rates change a moment apart: judge the drift afresh at the new rate.
+    this._seekLag = 0;
+    this._lastCorrection = performance.now();
+  }
+
   _restart() {
     for (const v of Object.values(this.videos)) {
       if (v.currentTime !== 0) v.currentTime = 0;
@@ -208,6 +228,10 @@ export class PairPlayer {
     this._raf = requestAnimationFrame(tick);
   }
 
+  // A seek takes a while to land, and the left clip plays on meanwhile (twice as far at
+  // 2×): a seek to the left clip's time would land behind it, by more the faster they
+  // play, and at 2× past the limit, so that every correction called for the next. So a
+  // correcting seek aims ahead by how far the last one landed behind (at this rate).
   _correctDrift() {
     if (this.userPaused || this.failed) return;
     const a = this.videos.left;
@@ -220,11 +244,18 @@ export class PairPlayer {
     const t = a.currentTime;
     // Past the shorter clip's end the two are meant to differ (it holds its last frame).
     if (!(shorter > 0) || t >= shorter - 0.1 || b.currentTime >= shorter - 0.1) return;
-    if (Math.abs(t - b.currentTime) > DRIFT_LIMIT_S) {
-      b.currentTime = t;
+    const drift = t - b.currentTime; // > 0: the right clip is behind
+    if (Math.abs(drift) > DRIFT_LIMIT_S) {
+      // Behind again right after a correction: that seek landed short by about this much.
+      const lag = this._corrected && now - this._lastCorrection < 2 * DRIFT_COOLDOWN_MS + 200 ? drift : 0;
+      this._seekLag = Math.min(0.5, Math.max(0, this._seekLag + lag));
+      b.currentTime = Math.min(t + this._seekLag, shorter - 0.1);
       this._lastCorrection = now;
+      this._corrected = true;
       this.driftCorrections += 1;
       if (this.hooks.onDrift) this.hooks.onDrift(this);
+    } else {
+      this._corrected = false;
     }
   }
 
@@ -262,7 +293,13 @@ export class PairPlayer {
   snapshot() {
     const v = (side) => {
       const x = this.videos[side];
-      return { clipId: this.assignment[side].clip_id, currentTime: x.currentTime, paused: x.paused, readyState: x.readyState };
+      return {
+        clipId: this.assignment[side].clip_id,
+        currentTime: x.currentTime,
+        paused: x.paused,
+        readyState: x.readyState,
+        playbackRate: x.playbackRate,
+      };
     };
     // bothPlaying: the page has seen both clips fire "playing" since start() (what its
     // switch latency waits for); the media state alone can run ahead of that event.
@@ -270,6 +307,8 @@ export class PairPlayer {
       assignmentId: this.assignment.assignment_id,
       comparisonId: this.assignment.comparison_id,
       bothPlaying: this.bothPlayingAt !== null,
+      rate: this.rate,
+      driftCorrections: this.driftCorrections,
       left: v("left"),
       right: v("right"),
     };

@@ -143,8 +143,9 @@ def seed(
     description: str = "Hop forward as fast as possible.",
     missing: tuple[int, ...] = (),
     name: str = "hopper-test",
+    config: dict | None = None,
 ) -> Seeded:
-    """An experiment, a labeller and pairs of ``clip_files`` (by index), via the admin API.
+    """An experiment (with ``config``), a labeller and pairs of ``clip_files`` (by index), via the admin API.
 
     Clip files are copied into ``<data_dir>/clips/``; the indices in ``missing`` are
     registered but their file is not copied (a clip that fails to load).
@@ -156,7 +157,8 @@ def seed(
     clips_dir = server.data_dir / "clips"
     clips_dir.mkdir(parents=True, exist_ok=True)
     with httpx.Client(base_url=server.url + "/api/v1", headers=headers, timeout=30) as api:
-        exp = api.post("/experiments", json={"name": name, "env_id": "Hopper-v5", "description": description})
+        body = {"name": name, "env_id": "Hopper-v5", "description": description, "config": config or {}}
+        exp = api.post("/experiments", json=body)
         exp.raise_for_status()
         exp_id = exp.json()["id"]
         lab = api.post("/labellers", json={"name": f"labeller-{name}"})

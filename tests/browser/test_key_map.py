@@ -16,22 +16,27 @@ from .test_labelling_page import labels_in_db, wait_all_saved, wait_new_pair
 
 pytestmark = pytest.mark.browser
 
-PLAYBACK_IDS = {"toggle": "btn-toggle", "replay": "btn-replay", "undo": "btn-undo", "help": "btn-help"}
+PLAYBACK_IDS = {"toggle": "btn-toggle", "replay": "btn-replay", "slower": "btn-slower", "faster": "btn-faster",
+                "undo": "btn-undo", "help": "btn-help"}
 # Every answer key in the map, in map order: (key, choice).
 ANSWER_KEYS = [(key, s.action) for s in keys.choices() for key in s.keys]
 
 
-def test_the_buttons_and_the_help_show_the_key_map(sqlite_live_server, clip_files, page):
+@pytest.mark.parametrize("strength", [False, True], ids=["plain", "strength"])
+def test_the_buttons_and_the_help_show_the_key_map(sqlite_live_server, clip_files, page, strength):
+    """On an experiment that asks how much better (preference_strength) too: its map."""
     server = sqlite_live_server
-    s = seed(server, clip_files, [], name="keymap-show")
+    s = seed(server, clip_files, [], name="keymap-show", config={"preference_strength": strength})
     page.goto(f"{server.url}/t/{s.token}")
     page.locator("#stage-message").wait_for()
+    key_map = keys.key_map(strength)
 
     buttons = page.locator("button[data-choice]")
-    assert buttons.count() == len(keys.answer_row())
-    for i, entry in enumerate(keys.answer_row()):
+    assert buttons.count() == len(keys.answer_row(strength))
+    for i, entry in enumerate(keys.answer_row(strength)):
         b = buttons.nth(i)
         assert b.get_attribute("data-choice") == entry.action
+        assert b.get_attribute("data-strength") == entry.strength
         assert b.get_attribute("aria-keyshortcuts") == entry.aria
         assert b.locator("kbd").inner_text() == entry.hint
         assert " ".join(b.inner_text().split()) in (f"{entry.hint} {entry.label}", f"{entry.label} {entry.hint}")
@@ -44,15 +49,15 @@ def test_the_buttons_and_the_help_show_the_key_map(sqlite_live_server, clip_file
 
     page.keyboard.press(keys.by_action()["help"].keys[0])
     rows = page.locator("#help table.keys tr")
-    assert rows.count() == len(keys.KEY_MAP)
-    for i, entry in enumerate(keys.KEY_MAP):
+    assert rows.count() == len(key_map)
+    for i, entry in enumerate(key_map):
         shown, does = rows.nth(i).locator("td").all_inner_texts()
         assert shown == entry.key_list(lambda part: part), (i, shown)
         assert does == entry.help
     page.keyboard.press("Escape")
     page.wait_for_selector("#help", state="hidden")
     # label.js is handed the same map, and nothing else decides its keys.
-    assert json.loads(page.locator("#label-app").get_attribute("data-keys")) == keys.for_script()
+    assert json.loads(page.locator("#label-app").get_attribute("data-keys")) == keys.for_script(strength)
     assert page.js_errors == []
 
 
@@ -70,6 +75,18 @@ def _check_playback(page, action: str, key: str) -> None:
         page.wait_for_timeout(100)
         replayed = page.evaluate(f"() => {snap}")  # without the replay: >= 0.7 s
         assert replayed["left"]["currentTime"] < 0.4 and replayed["right"]["currentTime"] < 0.4, (key, replayed)
+    elif action in ("slower", "faster"):
+        # One step from 1× and back with the other action's first key; both clips follow.
+        rates = list(keys.PLAYBACK_RATES)
+        step, back = (-1, "faster") if action == "slower" else (+1, "slower")
+        expected = rates[rates.index(keys.NORMAL_RATE) + step]
+        page.keyboard.press(key)
+        page.wait_for_function(
+            f"(r) => {{ const s = {snap}; return s.left.playbackRate === r && s.right.playbackRate === r; }}", arg=expected
+        )
+        assert page.locator("#speed").inner_text() == keys.rate_text(expected), key
+        page.keyboard.press(keys.by_action()[back].keys[0])
+        page.wait_for_function(f"() => {snap}.left.playbackRate === 1 && {snap}.right.playbackRate === 1")
     elif action == "help":
         page.keyboard.press(key)
         page.wait_for_selector("#help", state="visible")
