@@ -43,8 +43,6 @@ FIELDS = (
     "right_clip_id",
     "chosen_clip_id",
     "choice",
-    # How much better (much, slightly) where the experiment asks; null otherwise.
-    "strength",
     "response_ms",
     "created_at",
     "updated_at",
@@ -60,6 +58,9 @@ FIELDS = (
     # get under the experiment's settings now (0: left out), and whether they are flagged.
     "weight",
     "labeller_flagged",
+    # How much better (much, slightly), on left/right labels where the experiment asks;
+    # null otherwise. New columns go last: a reader by position keeps working.
+    "strength",
 )
 
 
@@ -157,7 +158,6 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
                 "right_clip_id": r.right_clip_id,
                 "chosen_clip_id": chosen,
                 "choice": r.choice,
-                "strength": r.strength,
                 "response_ms": r.response_ms,
                 "created_at": _iso(r.created_at),
                 "updated_at": _iso(r.updated_at),
@@ -169,6 +169,7 @@ def iter_rows(session: Session, filt: ExportFilter, batch_size: int = 1000) -> I
                 "study_id": r.study_id,
                 "weight": round(weight, 6),
                 "labeller_flagged": flagged,
+                "strength": r.strength,
             }
         if len(rows) < size:
             return

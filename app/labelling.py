@@ -33,8 +33,6 @@ lease counts are read and written under one lock (see app/assignment.py).
 from __future__ import annotations
 
 import datetime as dt
-import json
-from functools import lru_cache
 from typing import Any
 
 from sqlalchemy import bindparam, insert, or_, select, update
@@ -42,7 +40,7 @@ from sqlalchemy.orm import Session
 
 from app.assignment import has_free_slot
 from app.contract.choices import check_strength
-from app.contract.settings import SettingsError, resolve
+from app.experiment_config import settings_for
 from app.models import CHOICES, Assignment, Comparison, Experiment, Label, utcnow
 
 # Choices that use up one of the comparison's labels_wanted slots.
@@ -156,16 +154,7 @@ def _check_choice(choice: str, strength: str | None = None) -> None:
 
 def asks_strength(env_id: str, config: dict[str, Any] | None) -> bool:
     """Whether the experiment asks how much better (its ``preference_strength`` setting)."""
-    return _asks_strength(env_id, json.dumps(config or {}, sort_keys=True))
-
-
-@lru_cache(maxsize=256)
-def _asks_strength(env_id: str, config: str) -> bool:
-    # Cached: resolving validates every setting, and strength answers ask on each one.
-    try:
-        return resolve(env_id, json.loads(config)).preference_strength
-    except SettingsError:  # a config stored before a setting was retired: the default
-        return False
+    return settings_for(env_id, config).preference_strength
 
 
 def _check_strength_asked(experiment_id: int, env_id: str, config: dict[str, Any] | None, strength: str | None) -> None:

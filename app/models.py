@@ -102,9 +102,9 @@ class Experiment(Base):
     @property
     def preference_strength(self) -> bool:
         """Whether its labellers say how much better (its resolved ``preference_strength`` setting)."""
-        from app.labelling import asks_strength
+        from app.experiment_config import experiment_settings
 
-        return asks_strength(self.env_id, self.config)
+        return experiment_settings(self).preference_strength
 
 
 class Labeller(Base):
