@@ -95,7 +95,7 @@ class Run:
         bundle, reward_model, bc_demos, state = self._start(state)
         self.labels.restore(state)
         if cfg.method != "bc_only":
-            data = self.files.load_labelled()
+            data = self.files.load_labelled(cfg.slight_preference_target)
             last = cfg.rounds if until_round is None else min(cfg.rounds, until_round)
             for r in range(int(state["completed_round"]) + 1, last + 1):
                 bundle, reward_model = self._round(r, bundle, reward_model, bc_demos, data, state)

@@ -19,6 +19,18 @@ def test_label_semantics_are_pinned_to_the_left_clip():
         preference_target("dunno", 1, 2)
 
 
+def test_slightly_better_is_a_soft_target_and_only_left_or_right_has_a_strength():
+    assert preference_target("left", 7, 9, "slightly") == (7, 9, 0.75)
+    assert preference_target("right", 7, 9, "slightly") == (7, 9, 0.25)
+    assert preference_target("left", 7, 9, "much") == (7, 9, 1.0)
+    assert preference_target("right", 7, 9, "much") == (7, 9, 0.0)
+    assert preference_target("left", 7, 9, "slightly", slight_target=0.6) == (7, 9, 0.6)
+    with pytest.raises(ValueError, match="'equal' answers have no strength"):
+        preference_target("equal", 7, 9, "slightly")
+    with pytest.raises(ValueError, match="unknown strength 'very'"):
+        preference_target("left", 7, 9, "very")
+
+
 def test_presets_have_b_prefs_defaults():
     assert make_teacher("stoc").beta == 1.0
     assert make_teacher("mistake").eps_mistake == 0.1

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from app.contract.choices import preference_target
+from app.contract.choices import SLIGHT_TARGET, preference_target
 from trainer.loop.sources import Answer
 from trainer.types import Segment
 
@@ -34,6 +34,7 @@ class LabelledData:
     labellers: list[int | None] = field(default_factory=list)  # who gave each preference (None: a teacher)
     n_labels: int = 0
     n_usable: int = 0  # usable labels (left, right, equal) counted against the budget
+    slight_target: float = SLIGHT_TARGET  # what a "slightly better" label teaches (slight_preference_target)
 
     def copy(self) -> LabelledData:
         """A copy that can take more labels without changing this one (segments shared)."""
@@ -45,15 +46,29 @@ class LabelledData:
             list(self.labellers),
             self.n_labels,
             self.n_usable,
+            self.slight_target,
         )
 
     def _add_label(
-        self, left: str, right: str, choice: str, is_val: bool, counted: bool = True, labeller_id: int | None = None
+        self,
+        left: str,
+        right: str,
+        choice: str,
+        is_val: bool,
+        counted: bool = True,
+        labeller_id: int | None = None,
+        strength: str | None = None,
+        stored: float | None = None,
     ) -> float | None:
+        """``stored``: the target a saved label trained on (labels.csv), kept as it was."""
         self.n_labels += int(counted)
-        target = preference_target(choice, self.index[left], self.index[right])
+        target = preference_target(
+            choice, self.index[left], self.index[right], strength, slight_target=self.slight_target
+        )
         if target is None:
             return None
+        if stored is not None:
+            target = (target[0], target[1], stored)
         self.n_usable += int(counted)
         self.prefs.append(target)
         self.val_mask.append(is_val)
@@ -78,14 +93,24 @@ class LabelledData:
         ]
 
     def add_row(self, row: dict[str, str], segments_dir: Path, counted: bool = True) -> None:
-        """Re-add one saved ``labels.csv`` row (on resume)."""
+        """Re-add one saved ``labels.csv`` row (on resume), with the target it trained on as
+        written (a "slightly" label's soft one too, in a file begun before strengths were
+        recorded)."""
         for name in (row["left"], row["right"]):
             if name not in self.index:
                 self.index[name] = len(self.segments)
                 self.segments.append(Segment.load(segments_dir / name))
         who = row.get("labeller_id") or None  # absent from files of older versions
+        stored = row.get("target") or None
         self._add_label(
-            row["left"], row["right"], row["choice"], row["is_val"] == "1", counted, int(who) if who else None
+            row["left"],
+            row["right"],
+            row["choice"],
+            row["is_val"] == "1",
+            counted,
+            int(who) if who else None,
+            row.get("strength") or None,
+            float(stored) if stored is not None else None,
         )
 
     def add_round(
@@ -140,7 +165,9 @@ class LabelledData:
                     self.segments.append(seg)
                 segs.append(self.segments[self.index[name]])
             is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
-            target = self._add_label(answer.left, answer.right, answer.choice, is_val, counted, answer.labeller_id)
+            target = self._add_label(
+                answer.left, answer.right, answer.choice, is_val, counted, answer.labeller_id, answer.strength
+            )
             rows.append(
                 {
                     "round": r,
@@ -152,6 +179,7 @@ class LabelledData:
                     "left_true_return": segs[0].true_return,
                     "right_true_return": segs[1].true_return,
                     "labeller_id": "" if answer.labeller_id is None else answer.labeller_id,
+                    "strength": answer.strength or "",
                 }
             )
         return rows

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from app.contract.choices import SLIGHT_TARGET
 from app.contract.settings import LearningSettings
 from trainer.files import atomic_write_bytes
 from trainer.loop.labelled import LabelledData
@@ -47,6 +48,7 @@ PPO_STAT_FIELDS = [
 ]
 LABEL_FIELDS = [
     "round", "left", "right", "choice", "target", "is_val", "left_true_return", "right_true_return", "labeller_id",
+    "strength",
 ]  # fmt: skip
 SELECTION_FILE = "selection.json"
 # Settings added after results were recorded, with the value that reproduces the runs
@@ -179,9 +181,10 @@ class RunFiles:
     def append_labels(self, rows: list[dict[str, Any]], name: str = "labels.csv") -> None:
         append_csv(self.out / name, LABEL_FIELDS, rows)
 
-    def load_labelled(self) -> LabelledData:
-        """Labelled segments and preferences saved by finished rounds."""
-        data = LabelledData()
+    def load_labelled(self, slight_target: float = SLIGHT_TARGET) -> LabelledData:
+        """Labelled segments and preferences saved by finished rounds; later labels of
+        "slightly better" teach ``slight_target``."""
+        data = LabelledData(slight_target=slight_target)
         for name, counted in (("labels.csv", True), ("auto_labels.csv", False)):
             path = self.out / name
             if path.exists():

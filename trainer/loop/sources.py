@@ -45,7 +45,9 @@ def label_pairs(
 class Answer:
     """One label as the loop sees it: the two segments by name (relative to the run's
     ``segments/``), the left one first, the choice, and who gave it (a labeller's id; None
-    for a synthetic teacher). A segment not given is loaded."""
+    for a synthetic teacher). ``strength``: how much better (``much``, ``slightly``) where
+    the experiment asks; None where not said (in-process teachers never say). A segment
+    not given is loaded."""
 
     left: str
     right: str
@@ -53,6 +55,7 @@ class Answer:
     left_segment: Segment | None = None
     right_segment: Segment | None = None
     labeller_id: int | None = None
+    strength: str | None = None
 
 
 Preview = Callable[[Sequence["Answer"]], Any]

@@ -180,7 +180,7 @@ class DatabaseLabels(LabelSource):
         label on a clip without a segment file, inserted by hand, cannot be trained on)."""
         with self.db.read_session() as s:
             rows = s.execute(
-                select(Label.left_clip_id, Label.right_clip_id, Label.choice, Label.labeller_id)
+                select(Label.left_clip_id, Label.right_clip_id, Label.choice, Label.labeller_id, Label.strength)
                 .where(Label.experiment_id == self.experiment_id, Label.id > cursor, Label.id <= upto)
                 .order_by(Label.id)
             ).all()
@@ -192,8 +192,8 @@ class DatabaseLabels(LabelSource):
             if rel and (self.files.data_dir / rel).is_file() and (self.files.data_dir / rel).is_relative_to(base):
                 names[cid] = str((self.files.data_dir / rel).relative_to(base))
         return [
-            Answer(names[a], names[b], choice, labeller_id=who)
-            for a, b, choice, who in rows
+            Answer(names[a], names[b], choice, labeller_id=who, strength=strength)
+            for a, b, choice, who, strength in rows
             if a in names and b in names
         ]
 
