@@ -22,7 +22,7 @@ from typing import Any, Literal
 from sqlalchemy import select
 from sqlalchemy.orm import Session, aliased
 
-from app.contract.choices import preference_target
+from app.contract.choices import SLIGHT_TARGET, preference_target
 from app.experiment_config import experiment_settings
 from app.models import Clip, Comparison, Experiment, Label, Labeller, Participant, Round
 from app.quality import labeller_weights
@@ -244,8 +244,9 @@ def preference_rows(session: Session, filt: ExportFilter) -> tuple[list[dict[str
     minari``), and the clips they name, by clip id.
 
     Each label is its export row (``iter_rows``) plus ``target``, the probability that the
-    left clip is the better one (``app.contract.choices.preference_target``: 1, 0, 0.5, or
-    None for cant_tell and skip), and ``is_gold``. Each clip: ``clip_id``, ``key``,
+    left clip is the better one (``app.contract.choices.preference_target``: 1, 0, 0.5, the
+    experiment's ``slight_preference_target`` or 1 minus it for a "slightly" label, or None
+    for cant_tell and skip), and ``is_gold``. Each clip: ``clip_id``, ``key``,
     ``segment_path`` (relative to the data dir, or None), ``n_steps``, ``true_return`` and
     ``round_index`` (its round; None if none). Both are lists in memory: a dataset's files
     are written whole anyway.
@@ -256,8 +257,16 @@ def preference_rows(session: Session, filt: ExportFilter) -> tuple[list[dict[str
     clip_ids = sorted({c for r in labels for c in (r["left_clip_id"], r["right_clip_id"])})
     for chunk in _chunks(comparison_ids):
         gold.update(session.scalars(select(Comparison.id).where(Comparison.id.in_(chunk), Comparison.is_gold)))
+    slight: dict[int, float] = {}
     for r in labels:
-        found = preference_target(r["choice"], r["left_clip_id"], r["right_clip_id"])
+        if r["experiment_id"] not in slight:
+            experiment = session.get(Experiment, r["experiment_id"])
+            slight[r["experiment_id"]] = (
+                experiment_settings(experiment).slight_preference_target if experiment else SLIGHT_TARGET
+            )
+        found = preference_target(
+            r["choice"], r["left_clip_id"], r["right_clip_id"], r["strength"], slight_target=slight[r["experiment_id"]]
+        )
         r["target"] = None if found is None else found[2]
         r["is_gold"] = r["comparison_id"] in gold
     rnd = aliased(Round)

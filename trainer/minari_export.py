@@ -20,7 +20,8 @@ The dataset, ``<root>/<dataset id>/data/``:
   true env would have ended the episode on, where the segment holds one);
 - ``preferences.jsonl`` beside Minari's ``main_data.hdf5``: one row per label (``FIELDS``),
   naming both clips and their episodes; ``target`` is the probability that the left clip
-  is the better one (1, 0, 0.5; null for cant_tell and skip, which are kept);
+  is the better one (1, 0, 0.5, a soft target for a "slightly better" label, where
+  ``strength`` says so; null for cant_tell and skip, which are kept);
 - dataset metadata (``metadata.json``) gains ``preflab_*`` keys: the experiment, the
   preferences file and its row count, the schema version.
 
@@ -61,6 +62,7 @@ FIELDS = (
     "left_clip_id",
     "right_clip_id",
     "choice",
+    "strength",
     "target",
     "labeller_id",
     "labeller",
@@ -393,7 +395,8 @@ def _description(experiment: Mapping[str, Any], labels: Sequence[Mapping[str, An
         f"Preference labels of preflab experiment {experiment['name']!r} on {experiment['env_id']}: "
         "one episode per labelled clip (a segment of a rollout in the training env: "
         f"termination off, the true reward 0 after a fall), and {len(labels)} labels in {PREFERENCES_FILE} "
-        "beside this file (target = P(left clip better): 1, 0, 0.5, null for cant_tell and skip)."
+        "beside this file (target = P(left clip better): 1, 0, 0.5, a soft one for slightly better, "
+        "null for cant_tell and skip)."
     )
 
 

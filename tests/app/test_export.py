@@ -133,3 +133,24 @@ def test_csv_cells_never_start_a_spreadsheet_formula(migrated_url, tmp_path):
     assert [r["labeller"] for r in parsed] == ["'" + n for n in names]
     assert [r["labeller"] for r in as_json] == names
     assert all(int(r["label_id"]) > 0 and int(r["response_ms"]) == 700 for r in parsed)
+
+
+def test_the_preference_rows_give_a_slightly_label_its_soft_target(migrated_url):
+    """What the Minari export writes: a "slightly" label's target is the experiment's
+    slight_preference_target (for the chosen clip), a "much" or plain one the hard target."""
+    from app.export import preference_rows
+
+    seeded = seed(migrated_url, 4, name="strong")
+    with opened(migrated_url) as db, db.session() as s:
+        s.get(Experiment, seeded.experiment_id).config = {"preference_strength": True, "slight_preference_target": 0.8}
+    ann, _ = add_labeller(migrated_url, "ann")
+    answers = [("left", "slightly"), ("right", "slightly"), ("left", "much"), ("equal", None)]
+    with opened(migrated_url) as db:
+        for choice, strength in answers:
+            with db.session() as s:
+                a = next_assignments(s, ann, s.get(Experiment, seeded.experiment_id), 1, lease_seconds=600)[0]
+                submit_label(s, ann, a.id, choice, 700, strength=strength)
+        with db.read_session() as s:
+            labels, _ = preference_rows(s, ExportFilter(experiment_id=seeded.experiment_id))
+    assert [(r["choice"], r["strength"], r["target"]) for r in labels] == [
+        ("left", "slightly", 0.8), ("right", "slightly", pytest.approx(0.2)), ("left", "much", 1.0), ("equal", None, 0.5)]
