@@ -61,15 +61,15 @@ from app.models import Comparison, Label, Labeller
 PRIOR_RIGHT = 4.0
 PRIOR_WRONG = 1.0
 OUTCOMES = ("clip_a", "clip_b", "equal")
-FLAG_BELOW = 0.63
+FLAG_BELOW = 0.63  # chosen on benchmarks/bench_crowd.py seeds 100-104 (docs/decisions/0013)
 MIN_EVIDENCE = 10
 MIN_SHARED_FOR_KAPPA = 10
 
 RULE = (
     f"flagged: reliability below {FLAG_BELOW} with at least {MIN_EVIDENCE} gold answers and shared pairs; "
     f"reliability: mean of Beta({PRIOR_RIGHT:g} + right, {PRIOR_WRONG:g} + wrong), each gold answer right by the "
-    "known answer, each answer on a shared pair right as far as the others' answers (trusted by their gold "
-    "accuracy) say it is; equal against a better clip counts half"
+    "known answer, each answer on a shared pair right as far as the others' answers (trusted by their gold-only "
+    "reliability) say it is; equal against a better clip counts half"
 )
 
 
