@@ -100,12 +100,10 @@ def one_seed(url: str, seed: int, args: argparse.Namespace, workdir: Path) -> di
         t0 = time.monotonic()
         threads = [threading.Thread(target=cl.run, kwargs={"max_labels": args.labels_each, "poll_seconds": 0.2})
                    for cl in clients]
-        stopper = threading.Timer(args.timeout, lambda: None)
         for t in threads:
             t.start()
         for t in threads:
             t.join(args.timeout)
-        stopper.cancel()
         wall = time.monotonic() - t0
         given = {n: len(cl.submitted) for n, cl in zip(names, clients)}
         for cl in clients:

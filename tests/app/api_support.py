@@ -83,3 +83,15 @@ def client(url: str, data_dir: Path, **settings: object):  # type: ignore[no-unt
 
 def bearer(token: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
+
+
+def experiment(c, h, n_pairs: int, config: dict | None = None, name: str = "hop") -> tuple[int, list[dict]]:
+    """An experiment with ``n_pairs`` pairs of fresh clips, made through the admin API
+    (client ``c``, admin headers ``h``); returns its id and the pairs as the API gave them."""
+    exp = c.post("/api/v1/experiments", json={"name": name, "env_id": "Hopper-v5", "config": config or {}}, headers=h)
+    exp = exp.json()["id"]
+    clips = [{"key": f"{name}{i}", "video_path": f"clips/{name}{i}.mp4", "n_steps": 45, "fps": 30, "true_return": float(i)}
+             for i in range(2 * n_pairs)]
+    ids = [d["id"] for d in c.post(f"/api/v1/experiments/{exp}/clips", json={"clips": clips}, headers=h).json()["data"]]
+    pairs = [{"clip_a_id": ids[2 * i], "clip_b_id": ids[2 * i + 1]} for i in range(n_pairs)]
+    return exp, c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": pairs}, headers=h).json()["data"]

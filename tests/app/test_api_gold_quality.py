@@ -12,26 +12,8 @@ import pytest
 from sqlalchemy import select
 
 from app.models import Comparison, Label
-from tests.app.api_support import add_labeller, bearer, client, opened
+from tests.app.api_support import bearer, experiment, opened
 from tests.conftest import make_admin
-
-
-@pytest.fixture
-def api(migrated_url, tmp_path):
-    _, admin = add_labeller(migrated_url, "root", "admin")
-    _, ann = add_labeller(migrated_url, "ann")
-    with client(migrated_url, tmp_path / "data") as c:
-        yield c, bearer(admin), bearer(ann), migrated_url
-
-
-def experiment(c, h, n_pairs: int, config: dict | None = None, name: str = "hop") -> tuple[int, list[dict]]:
-    exp = c.post("/api/v1/experiments", json={"name": name, "env_id": "Hopper-v5", "config": config or {}}, headers=h)
-    exp = exp.json()["id"]
-    clips = [{"key": f"{name}{i}", "video_path": f"clips/{name}{i}.mp4", "n_steps": 45, "fps": 30, "true_return": float(i)}
-             for i in range(2 * n_pairs)]
-    ids = [d["id"] for d in c.post(f"/api/v1/experiments/{exp}/clips", json={"clips": clips}, headers=h).json()["data"]]
-    pairs = [{"clip_a_id": ids[2 * i], "clip_b_id": ids[2 * i + 1]} for i in range(n_pairs)]
-    return exp, c.post(f"/api/v1/experiments/{exp}/comparisons", json={"comparisons": pairs}, headers=h).json()["data"]
 
 
 def test_marking_gold_and_refusals(api):

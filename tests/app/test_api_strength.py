@@ -13,17 +13,8 @@ import pytest
 from sqlalchemy import select
 
 from app.models import Label
-from tests.app.api_support import add_labeller, bearer, client, opened
-from tests.app.test_api_gold_quality import experiment
+from tests.app.api_support import bearer, experiment, opened
 from tests.conftest import make_admin
-
-
-@pytest.fixture
-def api(migrated_url, tmp_path):
-    _, admin = add_labeller(migrated_url, "root", "admin")
-    _, ann = add_labeller(migrated_url, "ann")
-    with client(migrated_url, tmp_path / "data") as c:
-        yield c, bearer(admin), bearer(ann), migrated_url
 
 
 def stored(url: str) -> list[tuple[str, str | None]]:

@@ -75,13 +75,11 @@ class LabelledData:
         self.labellers.append(labeller_id)
         return target[2]
 
-    def weights(self, by_labeller: dict[int, float]) -> list[float] | None:
-        """Each preference's weight in the fit (its labeller's; 1 for those not listed),
-        or None where every preference weighs the same (the fit is then unweighted)."""
-        if not by_labeller:
-            return None
-        w = [1.0 if who is None else float(by_labeller.get(who, 1.0)) for who in self.labellers]
-        return None if len(set(w)) <= 1 and (not w or w[0] > 0) else w
+    def weights(self, by_labeller: dict[int, float]) -> list[float]:
+        """Each preference's weight in the fit: its labeller's, 1 for those not listed (a
+        synthetic teacher, automatic pairs). Where all weigh the same the fit takes the
+        plain mean (``RewardModel.fit``)."""
+        return [1.0 if who is None else float(by_labeller.get(who, 1.0)) for who in self.labellers]
 
     def round_segments(self, r: int) -> list[Segment]:
         """The labelled policy segments of round ``r`` (automatic demo pairs left out)."""
@@ -100,7 +98,7 @@ class LabelledData:
             if name not in self.index:
                 self.index[name] = len(self.segments)
                 self.segments.append(Segment.load(segments_dir / name))
-        who = row.get("labeller_id") or None  # absent from files of older versions
+        who = row.get("labeller_id")  # absent from files of older versions
         stored = row.get("target") or None
         self._add_label(
             row["left"],
