@@ -3,7 +3,8 @@
 The rules, in one place (the API, ``preflab gold`` and the dashboard all call these):
 
 - An operator marks a pair gold with its known answer: which of the pair's clips is
-  better, or that they are equal. The answer is stored against the pair's own clips
+  better, or that they are equal. The worker can add gold pairs of its own (setting
+  ``auto_gold_share``; the rule is trainer/worker/gold.py's), stored the same way. The answer is stored against the pair's own clips
   (``clip_a``/``clip_b``/``equal``), never against the sides a labeller was shown.
 - A gold pair is offered to every labeller once (app/assignment.py mixes it into the
   queue at the experiment's ``gold_rate``): it never fills up (``needs_labels`` stays

@@ -201,6 +201,14 @@ class LearningSettings(BaseModel):
         ge=0.0,
         le=1.0,
     )
+    auto_gold_share: float = setting(
+        0.0,
+        "The worker adds this share of a round's new pairs again as gold pairs of its own: a clip where the "
+        "agent stays up against one where it falls in the first half, the upright clip the answer (0: none).",
+        "labelling",
+        ge=0.0,
+        le=1.0,
+    )
     preference_strength: Flag = setting(
         False,
         "Ask how much better: much or slightly (slightly gives the soft target slight_preference_target).",

@@ -52,10 +52,14 @@ class PairQueue:
             )
         )
 
-    def insert_comparisons(self, round_id: int, pairs: list[tuple[int, int, float]]) -> int:
-        """Insert (clip_a, clip_b, priority) pairs not already present; returns how many were new."""
+    def insert_comparisons(
+        self, round_id: int, pairs: list[tuple[int, int, float]], gold: dict[tuple[int, int], int] | None = None
+    ) -> int:
+        """Insert (clip_a, clip_b, priority) pairs not already present; returns how many were new.
+        ``gold`` makes the pairs it names gold pairs, its value the better clip's id (app/gold.py)."""
         if not pairs:
             return 0
+        gold = gold or {}
         cfg = self.config
         ids = sorted({p[0] for p in pairs} | {p[1] for p in pairs})
         with self.db.session() as s:
@@ -77,6 +81,7 @@ class PairQueue:
                     round_id=round_id,
                     priority=float(priority),
                     labels_wanted=cfg.labels_per_pair,
+                    **_gold_fields(a, b, gold.get((a, b))),
                 )
                 for a, b, priority in pairs
                 if (a, b) not in existing and (b, a) not in existing
@@ -146,9 +151,37 @@ class PairQueue:
             # Newer rounds first; within a round, most-disagreed first.
             rows = [(clip_ids[i], clip_ids[j], r * 10.0 + float(p)) for (i, j), p in zip(pairs, prio)]
             added = self.insert_comparisons(round_id, rows)
+            self._publish_gold(r, round_id, clip_ids, segments, added, exclude=taken | set(pairs), rng=rng)
         if retirable:  # else nothing is stale, and nothing can push the backlog past its bound
             self.retire_stale_pairs(round_id, trim=added)
         return added
+
+    def _publish_gold(
+        self,
+        r: int,
+        round_id: int,
+        clip_ids: list[int],
+        segments: list[Segment],
+        added: int,
+        exclude: set[tuple[int, int]],
+        rng: np.random.Generator,
+    ) -> int:
+        """The worker's own gold pairs (``auto_gold_share`` of the ``added`` new pairs;
+        the rule: trainer/worker/gold.py) among the same clips; returns how many."""
+        from trainer.worker.gold import fall_gold_pairs
+
+        want = round(self.config.auto_gold_share * added)
+        if want <= 0:
+            return 0
+        chosen = fall_gold_pairs(segments, want, rng, exclude=exclude)
+        rows = [(clip_ids[i], clip_ids[j], r * 10.0) for i, j, _ in chosen]
+        better = {(clip_ids[i], clip_ids[j]): clip_ids[u] for i, j, u in chosen}
+        made = self.insert_comparisons(round_id, rows, gold=better) if rows else 0
+        if made:
+            log.info(
+                "[%s] round %d: %d gold pairs of its own (an upright clip against an early fall)", self.name, r, made
+            )
+        return made
 
     def _unstarted(self) -> tuple[Any, ...]:
         """Pairs nobody has touched (no lease, no label, not gold): safe to delete."""
@@ -203,3 +236,12 @@ class PairQueue:
                     dropped,
                 )
         return retired
+
+
+def _gold_fields(clip_a: int, clip_b: int, better: int | None) -> dict[str, Any]:
+    """A new comparison's gold columns: ordinary (``better`` None), or gold with the known answer."""
+    if better is None:
+        return {}
+    if better not in (clip_a, clip_b):
+        raise ValueError(f"gold answer clip {better} is not in the pair ({clip_a}, {clip_b})")
+    return {"is_gold": True, "gold_answer": "clip_a" if better == clip_a else "clip_b", "needs_labels": True}
