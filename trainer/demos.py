@@ -77,17 +77,52 @@ def collect_demos(
     seed: int = 0,
     deterministic: bool = True,
     command: str | None = None,
+    *,
+    action_noise: float = 0.0,
+    whole_episodes: bool = False,
+    max_tries: int | None = None,
 ) -> Demos:
     """Roll the expert out for ``n_episodes`` full episodes and keep raw obs and true rewards.
 
     ``env_id`` defaults to the expert's own; episode ``i`` is reset with ``seed + i``.
+    ``action_noise``: the env runs the expert's action plus Gaussian noise of this share
+    of each action's half range, and the demos record the expert's own action (DART), so
+    a clone sees states off the expert's path and what the expert does there; the rewards
+    are those of the episode as run. ``whole_episodes``: keep only episodes that reach the
+    time limit (the agent never fell), trying further seeds until ``n_episodes`` are kept,
+    at most ``max_tries`` (default 5 × ``n_episodes``) episodes in all.
     """
     meta = read_expert_meta(expert_dir)
     env_id = env_id or meta["env_id"]
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
+    if not 0.0 <= action_noise <= 2.0 or not np.isfinite(action_noise):
+        raise ValueError(f"action_noise must be between 0 and 2 (a share of the action half range), got {action_noise}")
+    tries = max_tries if max_tries is not None else 5 * n_episodes
     model, vecnorm = load_expert(expert_dir)
-    returns, lengths, episodes = _run_episodes(model, vecnorm, env_id, n_episodes, seed, deterministic, record=True)
+    returns: list[float] = []
+    lengths: list[int] = []
+    episodes: list[dict[str, np.ndarray]] = []
+    seeds: list[int] = []
+    fell = 0
+    i = 0
+    while len(episodes) < n_episodes:
+        if whole_episodes and i >= tries:
+            raise ValueError(
+                f"only {len(episodes)} of {tries} episodes from seed {seed} reached the time limit (the others fell); "
+                f"lower --action-noise, or ask for fewer --episodes"
+            )
+        ret, length, ep = _run_episodes(
+            model, vecnorm, env_id, 1, seed + i, deterministic, record=True, action_noise=action_noise
+        )
+        if whole_episodes and bool(ep[0]["terminals"][-1]):
+            fell += 1
+        else:
+            returns += ret
+            lengths += length
+            episodes += ep
+            seeds.append(seed + i)
+        i += 1
     demos = Demos(
         obs=np.concatenate([e["obs"] for e in episodes]).astype(np.float32),
         actions=np.concatenate([e["actions"] for e in episodes]).astype(np.float32),
@@ -103,7 +138,11 @@ def collect_demos(
             "expert_return": {"mean": float(np.mean(returns)), "std": float(np.std(returns))},
             "expert_train_eval": meta.get("eval"),
             "seed": seed,
+            "episode_seeds": seeds,
             "deterministic": deterministic,
+            "action_noise": action_noise,
+            "whole_episodes": whole_episodes,
+            "episodes_fell_and_dropped": fell,
             "command": command if command is not None else shlex.join(sys.argv),
             "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         },

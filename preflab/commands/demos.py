@@ -53,6 +53,10 @@ def _summary(demos) -> str:
         f"obs dim:          {demos.obs.shape[1]}   action dim: {demos.actions.shape[1]}",
         f"terminals:        {int(demos.terminals.sum())} episodes ended by termination",
     ]
+    if demos.meta.get("action_noise"):
+        lines.append(f"action noise:     {demos.meta['action_noise']:g} of the half range (the expert's own actions recorded)")
+    if demos.meta.get("whole_episodes"):
+        lines.append(f"fell, left out:   {demos.meta.get('episodes_fell_and_dropped', 0)} episodes")
     if np.all(np.isnan(rets)):
         lines.append("returns:          unknown (the source had no rewards)")
     else:
@@ -70,6 +74,22 @@ def collect(
     seed: Annotated[int, typer.Option("--seed", help="Episode i is reset with seed+i.")] = 0,
     env: Annotated[str | None, typer.Option("--env", help="Env id (default: the expert's).")] = None,
     stochastic: Annotated[bool, typer.Option("--stochastic", help="Sample actions instead of the mean.")] = False,
+    action_noise: Annotated[
+        float,
+        typer.Option(
+            "--action-noise",
+            min=0.0,
+            max=2.0,
+            help="Run the expert's action plus Gaussian noise of this share of the action half range, "
+            "recording the expert's own action (DART: the clone sees recoveries). 0: none.",
+        ),
+    ] = 0.0,
+    whole_episodes: Annotated[
+        bool,
+        typer.Option(
+            "--whole-episodes", help="Keep only episodes that reach the time limit (never fell); try more seeds."
+        ),
+    ] = False,
 ) -> None:
     """Roll out an expert and save its demonstrations (raw obs, true rewards)."""
     _check_out(out)
@@ -86,7 +106,16 @@ def collect(
     except FileNotFoundError as exc:
         raise typer.BadParameter(str(exc), param_hint="--expert") from exc
     try:
-        demos = collect_demos(expert, env, episodes, seed, deterministic=not stochastic, command=_command())
+        demos = collect_demos(
+            expert,
+            env,
+            episodes,
+            seed,
+            deterministic=not stochastic,
+            command=_command(),
+            action_noise=action_noise,
+            whole_episodes=whole_episodes,
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     demos.save(out)

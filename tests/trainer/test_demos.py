@@ -71,6 +71,40 @@ def test_collected_demos_are_raw_observations_and_true_rewards(tmp_path: Path, t
     assert again.meta["expert_return"] == demos.meta["expert_return"]
 
 
+def test_noisy_collection_records_the_experts_own_actions_off_its_path(tiny_expert: Path) -> None:
+    from trainer.experts import load_expert
+
+    clean = collect_demos(tiny_expert, n_episodes=2, seed=5, command="t")
+    noisy = collect_demos(tiny_expert, n_episodes=2, seed=5, command="t", action_noise=0.5)
+    assert noisy.meta["action_noise"] == 0.5
+    # The env ran other actions: the states drift away from the noiseless episode's.
+    n = min(len(clean.obs), len(noisy.obs))
+    assert not np.allclose(clean.obs[:n], noisy.obs[:n], atol=1e-3)
+    # ... but each recorded action is the expert's own at the state it was in.
+    model, vecnorm = load_expert(tiny_expert)
+    want, _ = model.predict(vecnorm.normalize_obs(noisy.obs).astype(np.float32), deterministic=True)
+    np.testing.assert_allclose(noisy.actions, np.clip(want, -1, 1), atol=1e-5)
+    # And the same seed gives the same noise: collecting again is reproducible.
+    again = collect_demos(tiny_expert, n_episodes=2, seed=5, command="t", action_noise=0.5)
+    np.testing.assert_array_equal(again.obs, noisy.obs)
+
+
+def test_whole_episodes_leave_out_the_falls_and_say_when_there_are_too_few() -> None:
+    from trainer.experts import bundled_expert_dir
+
+    expert = bundled_expert_dir("Hopper-v5")
+    demos = collect_demos(expert, n_episodes=2, seed=0, command="t", action_noise=0.05, whole_episodes=True)
+    assert demos.n_episodes == 2 and not demos.terminals.any()
+    assert [ep.stop - ep.start for ep in demos.episodes()] == [1000, 1000]
+    seeds = demos.meta["episode_seeds"]
+    assert demos.meta["episodes_fell_and_dropped"] == seeds[-1] + 1 - 2  # every seed tried was kept or fell
+    assert demos.meta["episodes_fell_and_dropped"] >= 1  # at 5 % noise the bundled expert falls now and then
+    with pytest.raises(ValueError, match="reached the time limit"):
+        collect_demos(expert, n_episodes=2, seed=0, command="t", action_noise=1.5, whole_episodes=True, max_tries=3)
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_demos(expert, n_episodes=1, command="t", action_noise=-0.1)
+
+
 # ----------------------------------------------------------------------------- Minari
 
 

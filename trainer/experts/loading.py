@@ -144,7 +144,12 @@ def _run_episodes(
     seed: int,
     deterministic: bool,
     record: bool,
+    action_noise: float = 0.0,
 ) -> tuple[list[float], list[int], list[dict[str, np.ndarray]]]:
+    """Episode ``i`` reset with ``seed + i``. ``action_noise`` > 0: the env runs the
+    expert's action plus Gaussian noise of that share of each action's half range (its own
+    stream per episode, from the episode's seed) while the recorded action is the
+    expert's own (DART: the demos show how the expert recovers from where noise took it)."""
     import gymnasium as gym
 
     env = gym.make(env_id)
@@ -158,13 +163,18 @@ def _run_episodes(
     try:
         for i in range(n_episodes):
             obs, _ = env.reset(seed=seed + i)
+            noise_rng = np.random.default_rng([seed + i, 11])
             rows: dict[str, list] = {"obs": [], "actions": [], "rewards": [], "terminals": []}
             total, steps, done = 0.0, 0, False
+            box = cast(Any, env.action_space)  # MuJoCo: a Box
+            half = (box.high - box.low) / 2
             while not done:
                 act, _ = model.predict(vecnorm.normalize_obs(obs[None]).astype(np.float32), deterministic=deterministic)
-                box = cast(Any, env.action_space)  # MuJoCo: a Box
                 act = np.clip(act[0], box.low, box.high)
-                nxt, rew, term, trunc, _ = env.step(act)
+                run = act
+                if action_noise > 0:
+                    run = np.clip(act + action_noise * half * noise_rng.standard_normal(act.shape), box.low, box.high)
+                nxt, rew, term, trunc, _ = env.step(run)
                 if record:
                     rows["obs"].append(obs)
                     rows["actions"].append(act)
