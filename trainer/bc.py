@@ -57,6 +57,15 @@ class BCConfig:
     sampled (random actions: 118), and 365 at this scaling (std 0.15)."""
     val_fraction: float = 0.0
     """Transitions held out to report a validation loss (0: none)."""
+    val_episode_fraction: float = 0.0
+    """Whole demo episodes held out (this share of them, at least one; 0: none; used by
+    :func:`clone`, overrides ``val_fraction``). Neighbouring steps of one episode are
+    nearly the same state, so held-out steps of a training episode would measure recall,
+    not generalisation."""
+    patience: int = 0
+    """With a validation set: stop once this many updates pass without a new lowest
+    validation loss, and keep the weights of the lowest (0: train all ``n_updates`` and
+    keep the last)."""
     min_obs_std: float = 0.05
 
 
@@ -81,6 +90,8 @@ class BCReport:
     n_train: int = 0
     n_val: int = 0
     seconds: float = 0.0
+    best: dict[str, float] = field(default_factory=dict)
+    """The row (epoch, updates, losses) whose weights the actor kept, with early stopping."""
 
     @property
     def train_loss(self) -> float:
@@ -105,12 +116,16 @@ def train_bc(
     config: BCConfig | None = None,
     rng: np.random.Generator,
     log_path: str | Path | None = None,
+    val_mask: np.ndarray | None = None,
 ) -> BCReport:
     """Fit the actor mean of an SB3 ``ActorCriticPolicy`` to (normalised obs, action) pairs.
 
     Only the actor (policy MLP and action head) is trained; the critic is untouched.
     Afterwards ``policy.log_std`` is set to ``config.log_std``. Writes the per-epoch loss
     curve to ``log_path`` (CSV: epoch, updates, train_loss, val_loss) when given.
+    ``val_mask`` (one bool per transition) names the validation transitions instead of
+    ``config.val_fraction``. With a validation set and ``config.patience``, training stops
+    early and the actor keeps the weights of its lowest validation loss (``report.best``).
     """
     from trainer.ppo import actor_parameters, mean_actions
 
@@ -122,8 +137,15 @@ def train_bc(
     if len(obs_t) != len(act_t) or len(obs_t) == 0:
         raise ValueError(f"BC needs as many observations as actions (got {len(obs_t)} and {len(act_t)})")
     perm = rng.permutation(len(obs_t))
-    n_val = round(config.val_fraction * len(obs_t)) if config.val_fraction > 0 else 0
-    val_idx, train_idx = perm[:n_val], perm[n_val:]
+    if val_mask is not None:
+        mask = np.asarray(val_mask, dtype=bool)
+        if mask.shape != (len(obs_t),):
+            raise ValueError(f"val_mask has {mask.shape} entries for {len(obs_t)} transitions")
+        val_idx, train_idx = perm[mask[perm]], perm[~mask[perm]]
+    else:
+        n_val = round(config.val_fraction * len(obs_t)) if config.val_fraction > 0 else 0
+        val_idx, train_idx = perm[:n_val], perm[n_val:]
+    n_val = len(val_idx)
     if len(train_idx) == 0:
         raise ValueError("val_fraction leaves no transitions to train on")
     params = [p for p in actor_parameters(policy) if p is not getattr(policy, "log_std", None)]
@@ -134,6 +156,8 @@ def train_bc(
     report = BCReport(n_train=len(train_idx), n_val=n_val)
     policy.set_training_mode(True)
     updates = 0
+    early = n_val > 0 and config.patience > 0
+    best_loss, best_state = math.inf, None
     for epoch in range(n_epochs):
         order = train_idx[rng.permutation(len(train_idx))]
         total, count = 0.0, 0
@@ -152,6 +176,16 @@ def train_bc(
                 vi = torch.as_tensor(val_idx)
                 val_loss = float(torch.nn.functional.mse_loss(mean_actions(policy, obs_t[vi]), act_t[vi]))
         report.rows.append({"epoch": epoch, "updates": updates, "train_loss": total / count, "val_loss": val_loss})
+        if early:
+            if val_loss < best_loss:
+                best_loss, report.best = val_loss, dict(report.rows[-1])
+                best_state = [p.detach().clone() for p in params]
+            elif updates - int(report.best["updates"]) >= config.patience:
+                break
+    if early and best_state is not None:
+        with torch.no_grad():
+            for p, saved in zip(params, best_state, strict=True):
+                p.copy_(saved)
     policy.set_training_mode(False)
     with torch.no_grad():
         policy.log_std.copy_(
@@ -167,6 +201,20 @@ def train_bc(
             w.writeheader()
             w.writerows(report.rows)
     return report
+
+
+def held_out_episodes(demos: Demos, fraction: float, seed: int) -> np.ndarray:
+    """One bool per transition: the ``fraction`` of ``demos``' episodes (at least one)
+    held out for validation, drawn by ``seed``. A file of one episode cannot spare one."""
+    n = demos.n_episodes
+    if n < 2:
+        raise ValueError(f"holding out demo episodes for validation needs at least 2 episodes; the demos have {n}")
+    k = min(n - 1, max(1, round(fraction * n)))
+    chosen = np.random.default_rng([seed, 13]).choice(n, k, replace=False)
+    mask = np.zeros(len(demos.obs), dtype=bool)
+    for ep in (list(demos.episodes())[int(i)] for i in chosen):
+        mask[ep.start : ep.stop] = True
+    return mask
 
 
 def clone(
@@ -203,8 +251,15 @@ def clone(
     norm_obs = bundle.vecnorm.normalize_obs(demos.obs.astype(np.float32))
     assert isinstance(norm_obs, np.ndarray)  # an array in, an array out (dicts are for dict spaces)
     log_path = Path(out_dir) / "bc_loss.csv" if out_dir is not None else None
+    val_mask = held_out_episodes(demos, config.val_episode_fraction, seed) if config.val_episode_fraction > 0 else None
     report = train_bc(
-        bundle.model.policy, norm_obs, demos.actions, config=config, rng=np.random.default_rng(seed), log_path=log_path
+        bundle.model.policy,
+        norm_obs,
+        demos.actions,
+        config=config,
+        rng=np.random.default_rng(seed),
+        log_path=log_path,
+        val_mask=val_mask,
     )
     if out_dir is not None:
         bundle.save(out_dir)
@@ -216,6 +271,7 @@ def clone(
             "config": asdict(config),
             "train_loss": report.train_loss,
             "val_loss": report.val_loss,
+            "kept": report.best or None,
             "seconds": report.seconds,
             "demo_meta": {k: v for k, v in demos.meta.items() if isinstance(v, (str, int, float, bool))},
         }

@@ -99,6 +99,15 @@ class LearningSettings(BaseModel):
     demo_segment_len: int = setting(60, "Steps per demo window.", "bc", ge=2)
     bc_updates: int = setting(1000, "BC gradient steps.", "bc", ge=1)
     bc_batch_size: int = setting(10_000, "BC minibatch size (transitions).", "bc", ge=1)
+    bc_val_episodes: float = setting(
+        0.0,
+        "Share of demo episodes BC holds out to validate on (0: none); with some, BC stops after bc_patience "
+        "updates without a new lowest validation loss and keeps the weights of the lowest.",
+        "bc",
+        ge=0.0,
+        lt=1.0,
+    )
+    bc_patience: int = setting(200, "BC updates without a new lowest validation loss before it stops.", "bc", ge=1)
     bc_std_scaled: Flag = setting(
         False, "After BC the policy samples with std 0.37 × each action's half range (false: 0.37).", "bc"
     )

@@ -101,3 +101,63 @@ def test_scaled_exploration_std_follows_each_actions_range():
     np.testing.assert_allclose(exploration_log_std(mixed, BCConfig()), [-1.0, -1.0])
     with pytest.raises(ValueError, match="bounded action space"):
         exploration_log_std(Box(-np.inf, np.inf, (2,), np.float32), BCConfig(log_std_scaled=True))
+
+
+def _noisy_demos(scripted_demos, scale: float = 0.6):
+    """The scripted demos with label noise on the actions: a net big enough memorises it,
+    so its loss on other episodes first falls, then rises."""
+    from trainer.types import Demos
+
+    rng = np.random.default_rng(4)
+    noisy = scripted_demos.actions + scale * rng.standard_normal(scripted_demos.actions.shape).astype(np.float32)
+    return Demos(scripted_demos.obs, noisy, scripted_demos.rewards, scripted_demos.terminals,
+                 scripted_demos.episode_ends, meta=dict(scripted_demos.meta))  # fmt: skip
+
+
+def test_early_stopping_keeps_the_weights_with_the_lowest_held_out_loss(scripted_demos):
+    from trainer.bc import held_out_episodes, train_bc
+    from trainer.ppo import mean_actions, new_bundle
+
+    demos = _noisy_demos(scripted_demos)
+    mask = held_out_episodes(demos, 0.25, seed=0)
+    # Whole episodes are held out, at least one, never all.
+    held = [bool(mask[ep.start]) for ep in demos.episodes()]
+    assert 1 <= sum(held) < len(held)
+    assert all(mask[ep.start : ep.stop].all() == h for ep, h in zip(demos.episodes(), held))
+
+    def fit(patience: int):
+        bundle = new_bundle("Hopper-v5", seed=1)
+        obs = bundle.vecnorm.normalize_obs(demos.obs)
+        cfg = BCConfig(n_updates=600, batch_size=256, lr=3e-3, patience=patience)
+        report = train_bc(bundle.model.policy, obs, demos.actions, config=cfg, rng=np.random.default_rng(0),
+                          val_mask=mask)  # fmt: skip
+        with torch.no_grad():
+            o = torch.as_tensor(obs[mask], dtype=torch.float32)
+            a = torch.as_tensor(demos.actions[mask])
+            val_now = float(torch.nn.functional.mse_loss(mean_actions(bundle.model.policy, o), a))
+        bundle.close()
+        return report, val_now
+
+    full, full_val = fit(patience=0)
+    losses = [r["val_loss"] for r in full.rows]
+    assert full.rows[-1]["updates"] >= 600 and not full.best
+    assert full_val > min(losses) * 1.05  # trained to the end, it overfits the noise
+    early, early_val = fit(patience=60)
+    assert early.rows[-1]["updates"] < 600  # it stopped
+    assert early.best["val_loss"] == min(r["val_loss"] for r in early.rows)
+    assert early_val == pytest.approx(early.best["val_loss"], rel=1e-5)  # the best weights are the ones kept
+    assert early_val < full_val
+
+
+def test_clone_holds_out_episodes_from_its_settings(scripted_demos, tmp_path):
+    demos = _noisy_demos(scripted_demos)
+    cfg = BCConfig(n_updates=300, batch_size=256, lr=3e-3, val_episode_fraction=0.25, patience=50)
+    bundle, report = clone(demos, "Hopper-v5", tmp_path / "p", seed=0, config=cfg)
+    per_episode = len(demos.obs) // demos.n_episodes
+    assert report.n_val > 0 and report.n_val % per_episode == 0 and report.n_train + report.n_val == len(demos.obs)
+    info = json.loads((tmp_path / "p" / "bc.json").read_text())
+    assert info["kept"]["updates"] == report.best["updates"]
+    bundle.close()
+    one = demos.take_episodes(np.array([0]))
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        clone(one, "Hopper-v5", seed=0, config=cfg)

@@ -78,6 +78,8 @@ LATER_SETTINGS: dict[str, Any] = {
     "reliability_weights": True,
     "drop_flagged_labellers": True,
     "slight_preference_target": 0.75,
+    "bc_val_episodes": 0.0,
+    "bc_patience": 200,
 }
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).

@@ -80,10 +80,22 @@ def starting_policy(
             cfg.env_id,
             checkpoint,
             seed=cfg.seed,
-            config=BCConfig(n_updates=cfg.bc_updates, batch_size=cfg.bc_batch_size, log_std_scaled=cfg.bc_std_scaled),
+            config=BCConfig(
+                n_updates=cfg.bc_updates,
+                batch_size=cfg.bc_batch_size,
+                log_std_scaled=cfg.bc_std_scaled,
+                val_episode_fraction=cfg.bc_val_episodes,
+                patience=cfg.bc_patience if cfg.bc_val_episodes > 0 else 0,
+            ),
             ppo_config=ppo_config,
             extra_obs=extra,
         )
         bc_demos.save(bc_demos_path)
-        log(f"BC done: train loss {report.train_loss:.4g} in {report.seconds:.1f}s")
+        kept = ""
+        if report.best:
+            kept = (
+                f", kept update {int(report.best['updates'])} of {report.rows[-1]['updates']:.0f} "
+                f"(validation loss {report.best['val_loss']:.4g}, {report.n_val} held-out transitions)"
+            )
+        log(f"BC done: train loss {report.train_loss:.4g} in {report.seconds:.1f}s{kept}")
     return bundle, bc_demos
