@@ -36,12 +36,16 @@ class Crowd:
     """Labellers asked per pair (the experiment's ``labels_per_pair``): agreement is measured on them."""
     gold_share: float = 0.1
     """Share of the worker's new pairs the operator marks gold (those whose answer is not in doubt)."""
+    auto_gold_share: float = 0.0
+    """The experiment's ``auto_gold_share``: gold pairs the worker makes itself (trainer/worker/gold.py)."""
 
 
 GOOD = ("oracle", "oracle", "mistake", "mistake", "stoc", "equal", "skip")
 CROWDS: dict[str, Crowd] = {
     "crowd-oracle": Crowd(("oracle",) * 10),
     "crowd-3bad": Crowd((*GOOD, *CARELESS)),
+    # No operator: the worker's own gold pairs (an upright clip against an early fall) only.
+    "crowd-3bad-worker-gold": Crowd((*GOOD, *CARELESS), gold_share=0.0, auto_gold_share=0.1),
 }
 
 
@@ -100,14 +104,43 @@ class GoldOperator:
         self.http.close()
 
 
-def write_report(directory: Path, base_url: str, experiment_id: int, admin_token: str, crowd: Crowd) -> dict:
-    """``crowd.json``: the quality API's rows, and the flags against the careless members."""
-    with httpx.Client(base_url=base_url.rstrip("/") + "/api/v1", timeout=60) as c:
-        q = (
-            c.get(f"/experiments/{experiment_id}/labellers/quality", headers={"Authorization": f"Bearer {admin_token}"})
+def gold_agreement(http: httpx.Client, experiment_id: int, rewards: Any) -> dict[str, Any]:
+    """How many gold pairs the experiment has, and the share whose known answer is the
+    clip with the higher true return (``rewards``: clip id -> per-step true rewards);
+    pairs whose answer is equal, or whose clips' returns are equal, are not counted."""
+    gold, offset = [], 0
+    while True:
+        page = (
+            http.get(
+                f"/experiments/{experiment_id}/comparisons", params={"gold_only": True, "offset": offset, "limit": 1000}
+            )
             .raise_for_status()
-            .json()
+            .json()["data"]
         )
+        gold += page
+        offset += len(page)
+        if len(page) < 1000:
+            break
+    agree = []
+    for pair in gold:
+        better = (pair.get("gold") or {}).get("better_clip_id")
+        a, b = float(np.sum(rewards(pair["clip_a_id"]))), float(np.sum(rewards(pair["clip_b_id"])))
+        if better is None or a == b:
+            continue
+        agree.append(better == (pair["clip_a_id"] if a > b else pair["clip_b_id"]))
+    return {"pairs": len(gold), "agree_true_return": float(np.mean(agree)) if agree else None}
+
+
+def write_report(
+    directory: Path, base_url: str, experiment_id: int, admin_token: str, crowd: Crowd, rewards: Any = None
+) -> dict:
+    """``crowd.json``: the quality API's rows, the flags against the careless members,
+    and (given ``rewards``) how far the gold pairs' known answers agree with the true return."""
+    with httpx.Client(
+        base_url=base_url.rstrip("/") + "/api/v1", headers={"Authorization": f"Bearer {admin_token}"}, timeout=60
+    ) as c:
+        q = c.get(f"/experiments/{experiment_id}/labellers/quality").raise_for_status().json()
+        gold = gold_agreement(c, experiment_id, rewards) if rewards is not None else None
     careless = {n for n in member_names(crowd) if n.split("-", 1)[1] in CARELESS}
     flagged = {row["name"] for row in q["data"] if row["flagged"]}
     hit = len(flagged & careless)
@@ -118,6 +151,7 @@ def write_report(directory: Path, base_url: str, experiment_id: int, admin_token
         "careless": sorted(careless),
         "precision": hit / len(flagged) if flagged else None,
         "recall": hit / len(careless) if careless else None,
+        "gold": gold,
     }
     (directory / "crowd.json").write_text(json.dumps(report, indent=2))
     return report

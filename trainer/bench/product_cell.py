@@ -110,7 +110,7 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
     config = LearningSettings(**settings["config"])
     crowd = CROWDS[settings["crowd"]] if settings.get("crowd") else None
     if crowd is not None:  # the crowd's overlap: agreement is measured on shared pairs
-        config = config.changed(labels_per_pair=crowd.labels_per_pair)
+        config = config.changed(labels_per_pair=crowd.labels_per_pair, auto_gold_share=crowd.auto_gold_share)
     url, exp_id, tokens = _setup(directory, config, crowd)
     port = _free_port()
     server = _start_server(directory, url, port)
@@ -130,10 +130,11 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
         ]
     stop = threading.Event()
     threads = [threading.Thread(target=c.run, args=(stop,), kwargs={"poll_seconds": 0.5}, daemon=True) for c in clients]
-    operator = None
+    operator = reader = None
     if crowd is not None:
         reader = labeller(tokens["admin"], "oracle", 0)  # its own client: reads clips' true rewards, labels nothing
         clients.append(reader)
+    if crowd is not None and reader is not None and crowd.gold_share > 0:
         operator = GoldOperator(base, exp_id, tokens["admin"], reader.rewards, crowd.gold_share, config.seed)
         threads.append(threading.Thread(target=operator.run, args=(stop,), daemon=True))
     for t in threads:
@@ -143,7 +144,7 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
         worker = ExperimentWorker(db, exp_id, data_dir=directory, root=directory)
         worker.run()
         if crowd is not None and worker.finished_run:
-            write_report(directory, base, exp_id, tokens["admin"], crowd)
+            write_report(directory, base, exp_id, tokens["admin"], crowd, rewards=reader.rewards if reader else None)
         return 0 if worker.finished_run else 1
     finally:
         stop.set()

@@ -65,3 +65,26 @@ def test_a_crowd_cell_labels_through_ten_labellers_and_reports_their_flags(tmp_p
     assert report["careless"] == ["07-random", "08-left", "09-flipper"]
     assert {row["name"] for row in report["labellers"]} <= set(names)
     assert sum(row["labels"] for row in report["labellers"]) >= 20
+
+
+def test_the_report_says_how_often_the_gold_answers_are_the_true_returns(live_server):
+    from trainer.bench.crowd import gold_agreement
+
+    admin = make_admin(live_server.database_url)
+    headers = {"Authorization": f"Bearer {admin}"}
+    with httpx.Client(base_url=f"{live_server.url}/api/v1", headers=headers, timeout=30) as c:
+        exp = c.post("/experiments", json={"name": "gold-check", "env_id": "Hopper-v5"}).raise_for_status().json()["id"]
+        returns = [100.0, 140.0, 100.0, 60.0, 80.0, 90.0, 70.0, 75.0]
+        clips = [{"key": f"c{i}", "video_path": f"clips/c{i}.mp4", "n_steps": 45, "fps": 30, "true_return": r}
+                 for i, r in enumerate(returns)]  # fmt: skip
+        ids = [d["id"] for d in c.post(f"/experiments/{exp}/clips", json={"clips": clips}).raise_for_status().json()["data"]]
+        ret = dict(zip(ids, returns))
+        pairs = [
+            {"clip_a_id": ids[0], "clip_b_id": ids[1], "gold": {"better_clip_id": ids[1]}},  # the true return's answer
+            {"clip_a_id": ids[2], "clip_b_id": ids[3], "gold": {"better_clip_id": ids[3]}},  # the other way
+            {"clip_a_id": ids[4], "clip_b_id": ids[5], "gold": {"equal": True}},  # not counted
+            {"clip_a_id": ids[6], "clip_b_id": ids[7]},  # not gold
+        ]
+        c.post(f"/experiments/{exp}/comparisons", json={"comparisons": pairs}).raise_for_status()
+        got = gold_agreement(c, exp, lambda cid: np.array([ret[cid]]))
+    assert got == {"pairs": 3, "agree_true_return": 0.5}
