@@ -225,7 +225,6 @@ def clone(
     seed: int = 0,
     config: BCConfig | None = None,
     ppo_config: Any = None,
-    extra_obs: np.ndarray | None = None,
 ) -> tuple[Any, BCReport]:
     """BC from ``demos`` into a fresh PPO; returns ``(PolicyBundle, BCReport)``.
 
@@ -239,10 +238,8 @@ def clone(
     demo_env = demos.meta.get("env_id")
     if demo_env and demo_env != env_id:
         raise ValueError(f"the demos are for {demo_env}, not {env_id}; pass demos recorded on {env_id}")
-    # The policy sees observations through these frozen statistics for the rest of its
-    # life: ``extra_obs`` (e.g. random-action states) widens them beyond the demos' states.
-    stats_obs = demos.obs if extra_obs is None or len(extra_obs) == 0 else np.concatenate([demos.obs, extra_obs])
-    mean, var = obs_stats(stats_obs, config.min_obs_std)
+    # The policy sees observations through these frozen statistics for the rest of its life.
+    mean, var = obs_stats(demos.obs, config.min_obs_std)
     bundle = new_bundle(env_id, seed=seed, config=ppo_config, obs_mean=mean, obs_var=var)
     obs_shape = bundle.vecnorm.observation_space.shape
     assert obs_shape is not None  # a Box observation space has a shape

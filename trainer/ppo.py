@@ -80,9 +80,6 @@ class PPOConfig:
     0 there; a reward model, being a function of one step, cannot know the episode ended
     and keeps paying a hopper that tipped over the limits and recovered. Has no effect on
     the true-reward baseline."""
-    reward_disagreement: float = 0.0
-    """k in the reward PPO sees, mean − k × the members' disagreement
-    (``RewardModel.step_rewards``); 0: the ensemble mean. No effect on the true reward."""
 
     def policy_kwargs(self) -> dict[str, Any]:
         return {
@@ -434,7 +431,14 @@ def saved_ppo_config(directory: str | Path) -> PPOConfig | None:
     raw = json.loads(cfg_path.read_text())
     for k in ("pi_layers", "vf_layers"):
         raw[k] = tuple(raw[k])
+    for k in RETIRED_PPO_FIELDS:  # saved by earlier versions; the policy itself is unchanged
+        raw.pop(k, None)
     return PPOConfig(**raw)
+
+
+RETIRED_PPO_FIELDS = ("reward_disagreement",)
+"""``ppo_config.json`` fields of earlier versions that no longer exist (they shaped the
+reward PPO trained on, not the policy): dropped when a saved policy is loaded."""
 
 
 def load_bundle(
@@ -464,12 +468,11 @@ def load_bundle(
     return PolicyBundle(model=model, vecnorm=vecnorm, config=config)
 
 
-def reward_fn_of(reward_model: Any, disagreement: float = 0.0) -> RewardFn | None:
-    """The scorer PPO sees for a ``RewardModel`` (normalised ensemble mean, less
-    ``disagreement`` × the members' disagreement); None → true reward."""
+def reward_fn_of(reward_model: Any) -> RewardFn | None:
+    """The scorer PPO sees for a ``RewardModel`` (its normalised ensemble mean); None → true reward."""
     if reward_model is None:
         return None
-    return lambda obs, actions: reward_model.step_rewards(obs, actions, normalized=True, disagreement=disagreement)
+    return lambda obs, actions: reward_model.step_rewards(obs, actions, normalized=True)
 
 
 def finetune(
@@ -500,7 +503,7 @@ def finetune(
     """
     torch.set_num_threads(1)
     bundle = policy if isinstance(policy, PolicyBundle) else load_bundle(policy, env_id, seed=seed, config=config)
-    bundle.reward_env.set_reward_fn(reward_fn_of(reward_model, bundle.config.reward_disagreement))
+    bundle.reward_env.set_reward_fn(reward_fn_of(reward_model))
     norm_obs = None if bc_obs is None else bundle.vecnorm.normalize_obs(np.asarray(bc_obs, dtype=np.float32))
     assert norm_obs is None or isinstance(norm_obs, np.ndarray)  # an array in, an array out (dicts: dict spaces)
     bundle.model.configure(

@@ -193,23 +193,11 @@ class RewardModel:
         return self.net(x.reshape(-1, x.shape[-1])).numpy()
 
     @torch.no_grad()
-    def step_rewards(
-        self, obs: np.ndarray, actions: np.ndarray, normalized: bool = True, disagreement: float = 0.0
-    ) -> np.ndarray:
-        """The reward the agent sees for each (obs, action) row: ensemble mean, normalised.
-
-        With ``disagreement`` k > 0 (normalised only), k × ``step_disagreement`` is taken
-        off: a pessimistic reward where the members disagree, i.e. away from the states
-        the labels were about, so that PPO gains less by drifting where the model guesses
-        (cf. Coste et al. 2023, "Reward model ensembles help mitigate overoptimization")."""
-        members = self.member_step_rewards(obs, actions)
-        r = members.mean(axis=0)
+    def step_rewards(self, obs: np.ndarray, actions: np.ndarray, normalized: bool = True) -> np.ndarray:
+        """The reward the agent sees for each (obs, action) row: ensemble mean, normalised."""
+        r = self.member_step_rewards(obs, actions).mean(axis=0)
         if normalized:
             r = (r - float(self.net.out_mean)) / float(self.net.out_std)
-            if disagreement > 0:
-                r = r - disagreement * self._disagreement(members)
-        elif disagreement:
-            raise ValueError("the disagreement penalty is in normalised units: pass normalized=True")
         return r.astype(np.float32)
 
     def _disagreement(self, members: np.ndarray) -> np.ndarray:

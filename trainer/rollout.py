@@ -243,24 +243,5 @@ def random_policy_return(env_id: str, n_episodes: int = 10, seed: int = 0) -> tu
     return float(np.mean(returns)), float(np.std(returns))
 
 
-def random_action_states(env_id: str, n_steps: int, seed: int = 0) -> np.ndarray:
-    """Observations of ``n_steps`` steps of uniformly random actions on the training env
-    (fixed horizon, termination off: falls and what follows them included)."""
-    env = training_env(env_id, seed=seed)
-    rng = np.random.default_rng(seed)
-    low, high = _action_bounds(env)
-    out: list[np.ndarray] = []
-    obs, _ = env.reset(seed=seed)
-    try:
-        while len(out) < n_steps:
-            out.append(obs)
-            obs, _, terminated, truncated, _ = env.step(rng.uniform(low, high))
-            if terminated or truncated:
-                obs, _ = env.reset()
-    finally:
-        env.close()
-    return np.asarray(out, dtype=np.float32)
-
-
 def segment_returns(segments: Sequence[Segment]) -> np.ndarray:
     return np.array([s.true_return for s in segments])

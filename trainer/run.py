@@ -26,7 +26,6 @@ evaluation (``evaluation``), the events (``events``) and the pick (``pick``).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -44,9 +43,8 @@ from trainer.loop.ppo_round import anneal_learning_rate, ppo_config, ppo_round
 from trainer.loop.reward import fit_reward, preview_fit
 from trainer.loop.rundir import (
     RunFiles,
-    append_csv,
 )
-from trainer.loop.segments import demo_comparisons, make_round_segments, segments_per_round
+from trainer.loop.segments import make_round_segments, segments_per_round
 from trainer.loop.sources import Answer, LabelSource, TeacherLabels
 from trainer.loop.start import reference_returns, starting_policy
 from trainer.timing import timed
@@ -170,8 +168,7 @@ class Run:
         reward_model: Any,
         data: LabelledData,
         rng: np.random.Generator,
-        bc_demos: Demos | None = None,
-    ) -> tuple[Any, dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+    ) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
         """Segments of the current policy → pairs → teacher labels → reward refit."""
         from trainer.reward_model import return_correlation
 
@@ -199,20 +196,6 @@ class Run:
         choices = [a.choice for a in answers]
         label_rows = data.add_answers(r, answers, rng, cfg.val_fraction, self.segments_dir)
         round_segs = self.labels.round_segments(r, round_segs)
-        auto_rows: list[dict[str, Any]] = []
-        if cfg.demo_prefs > 0 and bc_demos is not None:
-            segs, auto_pairs = demo_comparisons(bc_demos, round_segs, cfg.demo_prefs, rng)
-            auto_rows = data.add_round(
-                r,
-                segs,
-                auto_pairs,
-                ["left"] * len(auto_pairs),
-                rng,
-                0.0,
-                self.segments_dir,
-                prefix="demo",
-                counted=False,
-            )
         counts = {c: choices.count(c) for c in CHOICES if choices.count(c)}
         if not data.prefs:
             raise RuntimeError(
@@ -245,7 +228,7 @@ class Run:
         self.log(
             f"round {r}: {len(choices)} labels {counts}, reward val acc {fit.val_acc:.2f}, corr {row['return_corr']:.2f}"
         )
-        return reward_model, row, label_rows, auto_rows
+        return reward_model, row, label_rows
 
     def _round(
         self,
@@ -261,15 +244,10 @@ class Run:
         rng = np.random.default_rng([cfg.seed, r])
         row: dict[str, Any] = {"round": r, "method": cfg.method}
         label_rows: list[dict[str, Any]] = []
-        auto_rows: list[dict[str, Any]] = []
         uses_prefs = cfg.uses_labels
         if uses_prefs:
-            reward_model, fit_row, label_rows, auto_rows = self._label_and_fit(
-                r, bundle, reward_model, data, rng, bc_demos if cfg.method == "bc_pref" else None
-            )
+            reward_model, fit_row, label_rows = self._label_and_fit(r, bundle, reward_model, data, rng)
             row.update(fit_row)
-            if cfg.rollback and r >= 3:
-                bundle = self._maybe_roll_back(r, bundle, reward_model, data)
         ckpt = self.ckpt_dir / f"round_{r:03d}"
         if cfg.ppo_lr_anneal:
             anneal_learning_rate(bundle.model, cfg.ppo_lr, cfg.steps)
@@ -309,49 +287,12 @@ class Run:
         # Labels, metrics, then the state: a crash before the state is written reruns the round.
         if label_rows:
             self.files.append_labels(label_rows)
-        if auto_rows:
-            self.files.append_labels(auto_rows, "auto_labels.csv")
         self.files.append_metrics(row)
         state.update(completed_round=r, wall_time_s=row["wall_time_s"], **self.labels.state())
         self.files.write_state(state)
         self.events.round_done(r, row, state)
         self.log(f"round {r}: {row['env_steps']} steps, true return {mean:.1f} ± {std:.1f} ({row['wall_time_s']:.0f}s)")
         return bundle, reward_model
-
-    def _maybe_roll_back(self, r: int, bundle: Any, reward_model: Any, data: LabelledData) -> Any:
-        """Round ``r``'s segments come from the policy after round r−1 (checkpoint r−1),
-        round r−1's from the policy after round r−2: if the newer scores clearly worse
-        under the current reward model, PPO continues from checkpoint r−2."""
-        from trainer.ppo import load_bundle
-
-        new, old = data.round_segments(r), data.round_segments(r - 1)
-        if len(new) < 2 or len(old) < 2:
-            return bundle
-        a, b = reward_model.predicted_returns(new), reward_model.predicted_returns(old)
-        se = math.sqrt(float(np.var(a, ddof=1)) / len(a) + float(np.var(b, ddof=1)) / len(b))
-        worse = float(np.mean(a)) < float(np.mean(b)) - 2.0 * se
-        append_csv(
-            self.out / "rollbacks.csv",
-            ["round", "score_new", "score_old", "stderr", "rolled_back"],
-            [{"round": r, "score_new": float(np.mean(a)), "score_old": float(np.mean(b)), "stderr": se,
-              "rolled_back": int(worse)}],
-        )  # fmt: skip
-        if not worse:
-            return bundle
-        steps = int(bundle.model.num_timesteps)
-        bundle.close()
-        restored = load_bundle(
-            self.ckpt_dir / f"round_{r - 2:03d}",
-            self.config.env_id,
-            seed=self.config.seed + r,
-            config=ppo_config(self.config),
-        )
-        restored.model.num_timesteps = steps  # the discarded round's steps were spent
-        self.log(
-            f"round {r}: rolled back to round {r - 2}'s policy (learned-reward score of its segments "
-            f"{np.mean(b):.2f} vs {np.mean(a):.2f} for round {r - 1}'s, ± {se:.2f})"
-        )
-        return restored
 
 
 def run(

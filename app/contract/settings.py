@@ -111,9 +111,6 @@ class LearningSettings(BaseModel):
     bc_std_scaled: Flag = setting(
         False, "After BC the policy samples with std 0.37 × each action's half range (false: 0.37).", "bc"
     )
-    norm_random_steps: int = setting(
-        0, "Random-action states that join the demos' in the policy's frozen observation statistics.", "bc", ge=0
-    )
 
     # ---------------------------------------------------------------- clips and queries
     segment_seconds: float = setting(
@@ -131,7 +128,6 @@ class LearningSettings(BaseModel):
     candidates_factor: int = setting(10, "Candidate pairs scored per pair asked.", "clips", ge=1)
     skip_fallen_windows: Flag = setting(False, "No clip starts after the policy has fallen.", "clips")
     training_horizon: int = setting(0, "Steps per training episode (0: 400).", "clips", ge=0)
-    demo_prefs: int = setting(0, "Automatic 'demo beats policy' pairs per round (not labels).", "clips", ge=0)
 
     # ---------------------------------------------------------------- reward model
     val_fraction: float = setting(
@@ -148,9 +144,6 @@ class LearningSettings(BaseModel):
         True, "Leave flagged labellers' labels out of the reward fit (they stay stored and exported).", "reward"
     )
     reward_epochs: int = setting(40, "Reward fit epochs per round.", "reward", ge=1)
-    reward_disagreement: float = setting(
-        0.0, "PPO's reward is the ensemble mean less this many times the members' disagreement.", "reward", ge=0.0
-    )
     slight_preference_target: float = setting(
         SLIGHT_TARGET,
         "What a 'slightly better' answer teaches: P(chosen clip better), a soft target (much better: 1).",
@@ -191,9 +184,6 @@ class LearningSettings(BaseModel):
         "ppo",
     )
     true_reward_bc_term: Flag = setting(False, "true_reward only: keep the BC term during PPO.", "ppo")
-    rollback: Flag = setting(
-        False, "Continue from the previous policy when the learned reward scores the new one clearly worse.", "ppo"
-    )
 
     # ---------------------------------------------------------------- evaluation
     eval_episodes: int = setting(

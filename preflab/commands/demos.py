@@ -54,7 +54,9 @@ def _summary(demos) -> str:
         f"terminals:        {int(demos.terminals.sum())} episodes ended by termination",
     ]
     if demos.meta.get("action_noise"):
-        lines.append(f"action noise:     {demos.meta['action_noise']:g} of the half range (the expert's own actions recorded)")
+        lines.append(
+            f"action noise:     {demos.meta['action_noise']:g} of the half range (the expert's own actions recorded)"
+        )
     if demos.meta.get("whole_episodes"):
         lines.append(f"fell, left out:   {demos.meta.get('episodes_fell_and_dropped', 0)} episodes")
     if np.all(np.isnan(rets)):

@@ -162,37 +162,6 @@ def test_finetune_saves_the_bundle(bc_dir, tmp_path):
         b.close()
 
 
-def test_ppo_sees_the_pessimistic_reward_its_config_asks_for(bc_dir, tmp_path):
-    """PPOConfig.reward_disagreement reaches the reward PPO trains on, and survives the
-    bundle's save and load (a resumed run keeps paying the same reward)."""
-    from dataclasses import replace
-
-    from trainer.ppo import load_bundle
-
-    model = _reward_model()
-    obs = np.random.default_rng(1).normal(size=(32, 11)).astype(np.float32)
-    act = np.random.default_rng(2).uniform(-1, 1, size=(32, 3)).astype(np.float32)
-    model.net.member_std.fill_(0.5)
-    model.net.member_mean.copy_(torch.tensor([0.0, 0.3, -0.3]))
-    assert model.step_disagreement(obs, act).min() > 0
-    cfg = replace(SMALL, reward_disagreement=1.5)
-    out = tmp_path / "pess"
-    bundle = finetune(bc_dir, model, "Hopper-v5", 64, value_warmup_timesteps=0, config=cfg, out_dir=out)
-    again = load_bundle(out, "Hopper-v5", seed=0)
-    np.testing.assert_allclose(
-        bundle.reward_env.reward_fn(obs, act), model.step_rewards(obs, act, disagreement=1.5), rtol=1e-6
-    )
-    assert again.config.reward_disagreement == 1.5
-    resumed = finetune(again, model, "Hopper-v5", 64, value_warmup_timesteps=0)
-    np.testing.assert_allclose(
-        resumed.reward_env.reward_fn(obs, act), model.step_rewards(obs, act, disagreement=1.5), rtol=1e-6
-    )
-    plain = finetune(bc_dir, model, "Hopper-v5", 64, value_warmup_timesteps=0, config=SMALL)
-    np.testing.assert_allclose(plain.reward_env.reward_fn(obs, act), model.step_rewards(obs, act), rtol=1e-6)
-    for b in (bundle, again, plain):
-        b.close()
-
-
 def test_load_of_a_missing_policy_dir_says_how_to_make_one(tmp_path):
     with pytest.raises(FileNotFoundError, match="trainer.bc.clone"):
         finetune(tmp_path, None, "Hopper-v5", 10)

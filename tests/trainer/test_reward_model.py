@@ -128,10 +128,9 @@ def test_save_and_load_round_trip(tmp_path, fitted):
         RewardModel.load(tmp_path / "nothing")
 
 
-def test_pessimistic_reward_is_lowered_where_the_members_disagree(fitted):
-    """``step_rewards(disagreement=k)``: the normalised mean less k × the members' spread,
-    each member standardised on the recent segments, so off the labelled states (where
-    the members extrapolate apart) PPO is paid less than the mean says."""
+def test_the_members_disagree_more_off_the_labelled_states(fitted):
+    """``step_disagreement``: the members' spread, each member standardised on the recent
+    segments: small on the labelled states, large where the members extrapolate apart."""
     model, _, _, segs = fitted
     model = copy.deepcopy(model)
     model.update_normalization(segs[:30])
@@ -140,11 +139,6 @@ def test_pessimistic_reward_is_lowered_where_the_members_disagree(fitted):
     near = model.step_disagreement(obs, act)
     far = model.step_disagreement(obs * 10, act)
     assert near.mean() < 0.5 and far.mean() > 3 * near.mean()
-    mean = model.step_rewards(obs, act)
-    np.testing.assert_allclose(model.step_rewards(obs, act, disagreement=0.0), mean)
-    np.testing.assert_allclose(mean - model.step_rewards(obs, act, disagreement=2.0), 2.0 * near, rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match="normalised"):
-        model.step_rewards(obs, act, normalized=False, disagreement=1.0)
     # Bradley-Terry leaves each member's offset free: shifting one member's rewards by a
     # constant changes nothing once the statistics are refreshed.
     with torch.no_grad():

@@ -39,7 +39,7 @@ def cell_settings(spec: GridSpec, cell: Cell) -> dict[str, Any]:
         }
     if METHODS[cell.method][0] in BASELINES:
         return {"kind": "sb3_ppo", "config": asdict(baseline_config(spec, cell))}
-    config = config_identity(spec.run_config(cell).dump())
+    config = config_identity({**spec.run_config(cell).dump(), **spec.retired_settings(cell)})
     if spec.path == "product" and uses_labels(cell.method):
         product = {"kind": "product", "config": config, "pace": spec.teacher_pace}
         if cell.teacher in CROWDS:

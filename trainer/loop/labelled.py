@@ -55,13 +55,12 @@ class LabelledData:
         right: str,
         choice: str,
         is_val: bool,
-        counted: bool = True,
         labeller_id: int | None = None,
         strength: str | None = None,
         stored: float | None = None,
     ) -> float | None:
         """``stored``: the target a saved label trained on (labels.csv), kept as it was."""
-        self.n_labels += int(counted)
+        self.n_labels += 1
         target = preference_target(
             choice, self.index[left], self.index[right], strength, slight_target=self.slight_target
         )
@@ -69,7 +68,7 @@ class LabelledData:
             return None
         if stored is not None:
             target = (target[0], target[1], stored)
-        self.n_usable += int(counted)
+        self.n_usable += 1
         self.prefs.append(target)
         self.val_mask.append(is_val)
         self.labellers.append(labeller_id)
@@ -77,12 +76,12 @@ class LabelledData:
 
     def weights(self, by_labeller: dict[int, float]) -> list[float]:
         """Each preference's weight in the fit: its labeller's, 1 for those not listed (a
-        synthetic teacher, automatic pairs). Where all weigh the same the fit takes the
+        synthetic teacher). Where all weigh the same the fit takes the
         plain mean (``RewardModel.fit``)."""
         return [1.0 if who is None else float(by_labeller.get(who, 1.0)) for who in self.labellers]
 
     def round_segments(self, r: int) -> list[Segment]:
-        """The labelled policy segments of round ``r`` (automatic demo pairs left out)."""
+        """The labelled policy segments of round ``r``."""
         prefix = f"r{r:03d}_"
         return [
             self.segments[i]
@@ -90,7 +89,7 @@ class LabelledData:
             if name.startswith(prefix) and name[len(prefix) :][:1].isdigit()
         ]
 
-    def add_row(self, row: dict[str, str], segments_dir: Path, counted: bool = True) -> None:
+    def add_row(self, row: dict[str, str], segments_dir: Path) -> None:
         """Re-add one saved ``labels.csv`` row (on resume), with the target it trained on as
         written (a "slightly" label's soft one too, in a file begun before strengths were
         recorded)."""
@@ -105,33 +104,10 @@ class LabelledData:
             row["right"],
             row["choice"],
             row["is_val"] == "1",
-            counted,
             int(who) if who else None,
             row.get("strength") or None,
             float(stored) if stored is not None else None,
         )
-
-    def add_round(
-        self,
-        r: int,
-        round_segs: Sequence[Segment],
-        pairs: Sequence[tuple[int, int]],
-        choices: Sequence[str],
-        rng: np.random.Generator,
-        val_fraction: float,
-        segments_dir: Path,
-        *,
-        prefix: str = "",
-        counted: bool = True,
-    ) -> list[dict[str, Any]]:
-        """Add labels of pairs of ``round_segs`` (named ``r<round>_<prefix><index>``)."""
-        answers = [
-            Answer(
-                f"r{r:03d}_{prefix}{i:03d}.npz", f"r{r:03d}_{prefix}{j:03d}.npz", choice, round_segs[i], round_segs[j]
-            )
-            for (i, j), choice in zip(pairs, choices)
-        ]
-        return self.add_answers(r, answers, rng, val_fraction, segments_dir, counted=counted)
 
     def add_answers(
         self,
@@ -140,15 +116,12 @@ class LabelledData:
         rng: np.random.Generator,
         val_fraction: float,
         segments_dir: Path,
-        *,
-        counted: bool = True,
     ) -> list[dict[str, Any]]:
         """Add a round's answers (saving segments not saved yet); returns the ``labels.csv`` rows.
 
         The validation rule, the one both paths follow: each label is held out with
         probability ``val_fraction``, drawn here from the round's generator in the order
-        the labels came, once, and kept. ``counted=False`` adds preferences that are not
-        labels (automatic ones)."""
+        the labels came, once, and kept."""
         rows = []
         for answer in answers:
             segs = []
@@ -164,7 +137,7 @@ class LabelledData:
                 segs.append(self.segments[self.index[name]])
             is_val = bool(rng.random() < val_fraction) if val_fraction > 0 else False
             target = self._add_label(
-                answer.left, answer.right, answer.choice, is_val, counted, answer.labeller_id, answer.strength
+                answer.left, answer.right, answer.choice, is_val, answer.labeller_id, answer.strength
             )
             rows.append(
                 {

@@ -21,16 +21,14 @@ from trainer.types import Segment
 SELECT_SEED = 20_000
 
 
-def ppo_reward_returns(
-    model: Any, segments: Sequence[Segment], *, fallen_reward: float | None, disagreement: float = 0.0
-) -> np.ndarray:
+def ppo_reward_returns(model: Any, segments: Sequence[Segment], *, fallen_reward: float | None) -> np.ndarray:
     """(S,) each segment's return under the reward PPO trains on: the model's normalised
-    step reward (less ``disagreement`` × the members' disagreement), and ``fallen_reward``
+    step reward, and ``fallen_reward``
     (when not None) on every step from the one the true env would have ended the episode
     on (``Segment.meta["fell_at"]``, written by ``trainer.rollout``)."""
     out = np.empty(len(segments))
     for i, seg in enumerate(segments):
-        r = model.step_rewards(seg.obs, seg.actions, normalized=True, disagreement=disagreement)
+        r = model.step_rewards(seg.obs, seg.actions, normalized=True)
         fell_at = seg.meta.get("fell_at")
         if fallen_reward is not None and fell_at is not None:
             r[int(fell_at) :] = fallen_reward
@@ -53,7 +51,7 @@ def whole_episodes(bundle: Any, env_id: str, n_episodes: int, *, seed: int, step
 def ppo_pick_differs(config: LearningSettings) -> bool:
     """Whether the reward PPO saw can rank checkpoints otherwise than the model's raw
     return does: with the same horizon for every episode, normalising alone cannot."""
-    return config.fallen_learned_reward is not None or config.reward_disagreement > 0
+    return config.fallen_learned_reward is not None
 
 
 def true_episode_steps(env_id: str) -> int | None:
@@ -130,10 +128,8 @@ def select_by_learned_reward(
         scores.append(float(np.mean(model.predicted_returns(heads))))
         if both:
             ppo_scores.append(
-                float(np.mean(ppo_reward_returns(
-                    model, episodes, fallen_reward=config.fallen_learned_reward, disagreement=config.reward_disagreement
-                )))
-            )  # fmt: skip
+                float(np.mean(ppo_reward_returns(model, episodes, fallen_reward=config.fallen_learned_reward)))
+            )
             falls.append(sum("fell_at" in e.meta for e in episodes))
     expert, rand = state.get("expert_return"), state.get("random_return")
     evaluated: dict[int, tuple[float, float]] = {}

@@ -70,5 +70,4 @@ def ppo_config(config: LearningSettings) -> Any:
         batch_size=cfg.ppo_batch_size,
         target_kl=cfg.ppo_target_kl or None,
         fallen_reward=cfg.fallen_learned_reward,
-        reward_disagreement=cfg.reward_disagreement,
     )

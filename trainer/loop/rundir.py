@@ -1,6 +1,6 @@
 """A run directory's files: ``config.json`` (and how two configs are compared on
 resume), ``state.json`` (the last complete round, written last), and the per-round CSVs
-(``metrics.csv``, ``labels.csv``, ``auto_labels.csv``, ``reward_fit.csv``,
+(``metrics.csv``, ``labels.csv``, ``reward_fit.csv``,
 ``ppo_stats.csv``), whose rows of an unfinished round are dropped when it reruns."""
 
 from __future__ import annotations
@@ -81,6 +81,11 @@ LATER_SETTINGS: dict[str, Any] = {
     "bc_val_episodes": 0.0,
     "bc_patience": 200,
 }
+# Settings removed with the grid variants that used them, which lost their comparison
+# (archived in trainer/bench/grid_methods.toml): their cells' configs still hold them, and
+# the grid finds those cells by them (trainer.bench.cells.cell_settings). Their neutral
+# values stay in LATER_SETTINGS, so configs saved before the removal compare as before.
+RETIRED_SETTINGS = frozenset({"demo_prefs", "norm_random_steps", "reward_disagreement", "rollback"})
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).
 HANDLING_SETTINGS = frozenset(
@@ -152,7 +157,7 @@ class RunFiles:
 
     def drop_rows_after(self, completed_round: int) -> None:
         """Forget metrics/labels a round wrote before it was interrupted (it reruns)."""
-        for name in ("metrics.csv", "labels.csv", "auto_labels.csv", "reward_fit.csv", PPO_STATS_FILE):
+        for name in ("metrics.csv", "labels.csv", "reward_fit.csv", PPO_STATS_FILE):
             path = self.out / name
             if not path.exists():
                 continue
@@ -180,17 +185,16 @@ class RunFiles:
         row.update({key: logged.get(f"train/{key}", "") for key in PPO_STAT_FIELDS[2:]})
         append_csv(self.out / PPO_STATS_FILE, PPO_STAT_FIELDS, [row])
 
-    def append_labels(self, rows: list[dict[str, Any]], name: str = "labels.csv") -> None:
-        append_csv(self.out / name, LABEL_FIELDS, rows)
+    def append_labels(self, rows: list[dict[str, Any]]) -> None:
+        append_csv(self.out / "labels.csv", LABEL_FIELDS, rows)
 
     def load_labelled(self, slight_target: float = SLIGHT_TARGET) -> LabelledData:
         """Labelled segments and preferences saved by finished rounds; later labels of
         "slightly better" teach ``slight_target``."""
         data = LabelledData(slight_target=slight_target)
-        for name, counted in (("labels.csv", True), ("auto_labels.csv", False)):
-            path = self.out / name
-            if path.exists():
-                with path.open() as f:
-                    for row in csv.DictReader(f):
-                        data.add_row(row, self.segments_dir, counted=counted)
+        path = self.out / "labels.csv"
+        if path.exists():
+            with path.open() as f:
+                for row in csv.DictReader(f):
+                    data.add_row(row, self.segments_dir)
         return data

@@ -70,11 +70,6 @@ def starting_policy(
     _, bc_demos, _ = load_demos(cfg)
     log(f"BC on {len(bc_demos.obs)} demo transitions ({bc_demos.n_episodes} windows)")
     with timed(seconds, "bc"):
-        extra = None
-        if cfg.norm_random_steps > 0:
-            from trainer.rollout import random_action_states
-
-            extra = random_action_states(cfg.env_id, cfg.norm_random_steps, seed=cfg.seed)
         bundle, report = clone(
             bc_demos,
             cfg.env_id,
@@ -88,7 +83,6 @@ def starting_policy(
                 patience=cfg.bc_patience if cfg.bc_val_episodes > 0 else 0,
             ),
             ppo_config=ppo_config,
-            extra_obs=extra,
         )
         bc_demos.save(bc_demos_path)
         kept = ""

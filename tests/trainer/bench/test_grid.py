@@ -71,6 +71,6 @@ def test_the_min25_method_asks_round_1_for_what_preflab_run_does(labels, first, 
 def test_set_casts_true_and_false_for_switches():
     from preflab.commands.bench import _parse_set
 
-    got = _parse_set(["skip_fallen_windows=true", "ppo_lr_anneal=False", "rollback=0", "n_envs=4"])
-    assert got == {"skip_fallen_windows": True, "ppo_lr_anneal": False, "rollback": False, "n_envs": 4}
+    got = _parse_set(["skip_fallen_windows=true", "ppo_lr_anneal=False", "bc_std_scaled=0", "n_envs=4"])
+    assert got == {"skip_fallen_windows": True, "ppo_lr_anneal": False, "bc_std_scaled": False, "n_envs": 4}
 

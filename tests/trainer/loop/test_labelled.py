@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from app.contract.budget import labels_schedule
 from app.contract.settings import LearningSettings as RunConfig
 from preflab.cli import app
-from tests.trainer.loop.support import _config, _rows, stop_in_round_2
+from tests.trainer.loop.support import _config, _rows
 from trainer.run import run
 
 
@@ -75,25 +75,3 @@ def test_a_run_asks_for_the_first_rounds_share_of_labels_up_front(demos_file, tm
                                        "--set", "first_round_labels=0.3"])  # fmt: skip
     flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", starved.output).split())  # typer's error box, flattened
     assert starved.exit_code == 2 and "for the 9 later rounds" in flat and not (tmp_path / "starved").exists()
-
-
-def test_demo_pairs_are_added_each_round_without_counting_as_labels(demos_file, tmp_path):
-    out = tmp_path / "demo-pairs"
-
-    with pytest.raises(KeyboardInterrupt):
-        run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out, log=stop_in_round_2)
-    run(_config(demos_file, demo_prefs=4, n_demo_segments=3, demo_segment_len=40), out)
-    auto = _rows(out / "auto_labels.csv")
-    assert [r["round"] for r in auto] == ["1"] * 4 + ["2"] * 4
-    assert {r["choice"] for r in auto} == {"left"} and {r["is_val"] for r in auto} == {"0"}
-    # Left: a 40-step window of the demos BC trained on; right: as long a piece of a policy segment.
-    from trainer.types import Segment
-
-    for r in auto:
-        left, right = Segment.load(out / "segments" / r["left"]), Segment.load(out / "segments" / r["right"])
-        assert left.meta["source"] == "demo" and right.meta["source"] == "policy-window"
-        assert left.n_steps == right.n_steps == 40
-    rows = _rows(out / "metrics.csv")
-    assert [int(r["labels"]) for r in rows] == [0, 8, 16]  # the teacher's labels only
-    assert int(rows[2]["usable_labels"]) >= 8 + 8  # round 2's fit used the demo pairs too
-    assert len(_rows(out / "labels.csv")) == 16

@@ -73,8 +73,6 @@ def test_impossible_ppo_settings_are_refused_before_anything_runs():
         RunConfig(ppo_n_epochs=0)
     with pytest.raises(ValueError, match="ppo_batch_size"):
         RunConfig(ppo_batch_size=1)
-    with pytest.raises(ValueError, match="reward_disagreement"):
-        RunConfig(reward_disagreement=-0.5)
 
 
 def test_the_true_reward_baseline_keeps_the_bc_term_only_when_asked(demos_file, tmp_path):

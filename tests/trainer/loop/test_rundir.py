@@ -34,13 +34,13 @@ def test_a_run_from_before_a_setting_existed_still_resumes(demos_file, tmp_path)
     with pytest.raises(KeyboardInterrupt):
         run(_config(demos_file), out, log=stop_in_round_2)
     saved = json.loads((out / "config.json").read_text())
-    del saved["demo_prefs"]  # as written before the setting existed
+    del saved["slight_preference_target"]  # as written before the setting existed
     (out / "config.json").write_text(json.dumps(saved))
     lines = []
     run(_config(demos_file), out, log=lines.append)
     assert lines[0].startswith("resuming")
-    with pytest.raises(RuntimeError, match="demo_prefs"):
-        run(_config(demos_file, demo_prefs=2), out)
+    with pytest.raises(RuntimeError, match="slight_preference_target"):
+        run(_config(demos_file, slight_preference_target=0.6), out)
 
 
 def test_preflab_run_until_a_round_stops_there_and_the_same_command_continues(demos_file, tmp_path):
