@@ -41,9 +41,7 @@ from trainer.loop.labelled import LabelledData, round_quota
 from trainer.loop.pick import select_by_learned_reward, selection_missing
 from trainer.loop.ppo_round import anneal_learning_rate, ppo_config, ppo_round
 from trainer.loop.reward import fit_reward, preview_fit
-from trainer.loop.rundir import (
-    RunFiles,
-)
+from trainer.loop.rundir import RunFiles
 from trainer.loop.segments import make_round_segments, segments_per_round
 from trainer.loop.sources import Answer, LabelSource, TeacherLabels
 from trainer.loop.start import reference_returns, starting_policy

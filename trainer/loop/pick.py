@@ -23,9 +23,9 @@ SELECT_SEED = 20_000
 
 def ppo_reward_returns(model: Any, segments: Sequence[Segment], *, fallen_reward: float | None) -> np.ndarray:
     """(S,) each segment's return under the reward PPO trains on: the model's normalised
-    step reward, and ``fallen_reward``
-    (when not None) on every step from the one the true env would have ended the episode
-    on (``Segment.meta["fell_at"]``, written by ``trainer.rollout``)."""
+    step reward, and ``fallen_reward`` (when not None) on every step from the one the true
+    env would have ended the episode on (``Segment.meta["fell_at"]``, written by
+    ``trainer.rollout``)."""
     out = np.empty(len(segments))
     for i, seg in enumerate(segments):
         r = model.step_rewards(seg.obs, seg.actions, normalized=True)
