@@ -90,7 +90,13 @@ def main() -> int:
         for n in args.episodes:
             for seed in args.seeds:
                 clone(f"noise{noise:g}", path, n, seed, noise)
-    (args.out / "bc.json").write_text(
+    # Rows of earlier invocations stay, unless this one measured the same cell again.
+    path = args.out / "bc.json"
+    key = lambda r: (r["demos"], r["episodes"], r["seed"])  # noqa: E731
+    earlier = json.loads(path.read_text())["rows"] if path.exists() else []
+    mine = {key(r) for r in rows}
+    rows = [r for r in earlier if key(r) not in mine] + rows
+    path.write_text(
         json.dumps({"machine": machine(), "env": ENV, "expert_clean_return": clean, "rows": rows}, indent=2)
     )
     return 0
