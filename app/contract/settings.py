@@ -333,7 +333,9 @@ def resolve(env_id: str, given: dict[str, Any] | None = None, *, preset: str = P
     """The settings a run of ``env_id`` uses: the model's defaults, then the preset, then
     ``given`` (an experiment's config, ``--set`` values). Raises SettingsError naming
     every unknown or bad setting."""
-    given = dict(given or {})
+    # A setting that lost its comparison and left preflab (RETIRED), given at the value that
+    # meant "off" (as configs saved before its removal hold it), says nothing: it is dropped.
+    given = {k: v for k, v in (given or {}).items() if not (k in RETIRED and v == RETIRED[k])}
     if "env_id" in given and given["env_id"] != env_id:
         raise SettingsError(f"env_id is {env_id!r} here; it cannot be set to {given['env_id']!r}")
     values = {**preset_values(env_id, preset), **given, "env_id": env_id}
@@ -362,8 +364,14 @@ def describe(exc: ValidationError) -> str:
     return "bad setting(s): " + "; ".join(parts)
 
 
+RETIRED: dict[str, Any] = {"rollback": False, "demo_prefs": 0, "norm_random_steps": 0, "reward_disagreement": 0.0}
+"""Settings removed with the grid variants that used them, which lost their comparison
+(archived in trainer/bench/grid_methods.toml), and each one's "off" value: a config
+holding that value resolves as if it did not name the setting; any other value is refused."""
+
 # Worker settings of earlier versions, and what replaced them.
 RETIRED_HINTS = {
+    **dict.fromkeys(RETIRED, " (retired: it lost its comparison; its results stay in the archived grids)"),
     "labels_per_round": " (replaced by labels, the run's budget, split over rounds)",
     "ppo_steps_per_round": " (replaced by steps, the run's budget, split over rounds)",
     "max_rounds": " (replaced by rounds)",

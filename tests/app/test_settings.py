@@ -84,6 +84,7 @@ def test_the_shipped_presets_resolve_for_every_env_preflab_trains():
         ({"preference_strength": "yes"}, "preference_strength"),
         ({"slight_preference_target": 0.5}, "slight_preference_target"),
         ({"slight_preference_target": 1.0}, "slight_preference_target"),
+        ({"rollback": True}, "retired"),
         ("not an object", "must be an object"),
     ],
 )
@@ -134,3 +135,11 @@ def test_the_configuration_reference_is_generated_from_the_model(tmp_path):
     stale = tmp_path / "configuration.md"
     stale.write_text("old")
     assert runner.invoke(app, ["config", "docs", "--check", "--out", str(stale)]).exit_code == 1
+
+
+def test_a_config_saved_before_settings_were_retired_still_resolves_with_its_own_values():
+    # As an experiment stored before rollback, demo_prefs, ... left preflab: at "off" they say nothing.
+    old = {"rollback": False, "demo_prefs": 0, "norm_random_steps": 0, "reward_disagreement": 0.0, "gold_rate": 0.3}
+    assert experiment_problem("Hopper-v5", old) is None
+    got = resolve("Hopper-v5", old)
+    assert got.gold_rate == 0.3 and "rollback" not in got.model_dump()

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from app.contract.choices import SLIGHT_TARGET
-from app.contract.settings import LearningSettings
+from app.contract.settings import RETIRED, LearningSettings
 from trainer.files import atomic_write_bytes
 from trainer.loop.labelled import LabelledData
 
@@ -85,7 +85,7 @@ LATER_SETTINGS: dict[str, Any] = {
 # (archived in trainer/bench/grid_methods.toml): their cells' configs still hold them, and
 # the grid finds those cells by them (trainer.bench.cells.cell_settings). Their neutral
 # values stay in LATER_SETTINGS, so configs saved before the removal compare as before.
-RETIRED_SETTINGS = frozenset({"demo_prefs", "norm_random_steps", "reward_disagreement", "rollback"})
+RETIRED_SETTINGS = frozenset(RETIRED)
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).
 HANDLING_SETTINGS = frozenset(
