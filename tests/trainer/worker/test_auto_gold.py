@@ -23,6 +23,7 @@ from app.labelling import submit_label
 from app.models import Comparison, Experiment
 from app.quality import experiment_quality
 from app.settings import Settings
+from tests.trainer.worker.support import publish_segments
 from trainer.types import Segment
 from trainer.worker import ExperimentWorker
 from trainer.worker.gold import fall_gold_pairs
@@ -95,12 +96,7 @@ def worker_for(migrated_url: str, tmp_path: Path) -> Iterator:
 
 def publish(worker: ExperimentWorker, r: int, kinds: str, pairs: int) -> tuple[list[int], list[Segment], int]:
     segments = clips(kinds, np.random.default_rng([r, 5]))
-    seg_dir = worker.files.segments_dir(r)
-    seg_dir.mkdir(parents=True, exist_ok=True)
-    files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
-    round_id = worker.clips.round_row(r)
-    clip_ids = worker.clips.insert_clips(r, round_id, files, segments)
-    added = worker.pairs.publish_pairs(r, round_id, clip_ids, segments, pairs, model=None)
+    _, clip_ids, added = publish_segments(worker, r, segments, pairs)
     return clip_ids, segments, added
 
 

@@ -34,6 +34,7 @@ from app.labelling import submit_label
 from app.models import Assignment, Comparison, Experiment, Label, utcnow
 from app.settings import Settings
 from trainer.types import Segment
+from tests.trainer.worker.support import publish_segments
 from trainer.worker import ExperimentWorker
 
 CLIPS = 6  # 15 possible pairs a round
@@ -64,15 +65,9 @@ def _segments(r: int, clips: int = CLIPS) -> list[Segment]:
 def publish_round(
     worker: ExperimentWorker, r: int, *, clips: int = CLIPS, pairs: int = PAIRS_ASKED
 ) -> tuple[int, list[int], list[Segment], int]:
-    """What the publish stage does after rendering: round row, clip rows, then ``pairs``
-    pairs, uniform (no reward model to rank by)."""
+    """Round ``r`` of ``clips`` synthetic segments, published (``publish_segments``)."""
     segments = _segments(r, clips)
-    seg_dir = worker.files.segments_dir(r)
-    seg_dir.mkdir(parents=True, exist_ok=True)
-    files = [seg.save(seg_dir / f"r{r:03d}_{i:03d}.npz") for i, seg in enumerate(segments)]
-    round_id = worker.clips.round_row(r)
-    clip_ids = worker.clips.insert_clips(r, round_id, files, segments)
-    added = worker.pairs.publish_pairs(r, round_id, clip_ids, segments, pairs, model=None)
+    round_id, clip_ids, added = publish_segments(worker, r, segments, pairs)
     return round_id, clip_ids, segments, added
 
 
