@@ -56,6 +56,7 @@ def main() -> int:
 
     from trainer.experts.loading import bundled_expert_dir, load_expert
     from trainer.rollout import as_policy_fn, collect_segments
+    from trainer.worker.gold import falls_early, upright
 
     model, vecnorm = load_expert(bundled_expert_dir(args.env))
     expert = as_policy_fn(model, vecnorm, deterministic=True)
@@ -70,8 +71,6 @@ def main() -> int:
                 return a + noise * half * rng.standard_normal(a.shape)
 
             segs = collect_segments(act, args.env, args.segments, seed=seed, skip_fallen=True)
-            from trainer.worker.gold import falls_early, upright
-
             row = {
                 "noise": noise,
                 "seed": seed,

@@ -12,10 +12,9 @@ from typing import Any
 from pydantic import ValidationError
 
 from app.contract.budget import first_round_share_for
-from app.contract.settings import LearningSettings, describe, preset_values
+from app.contract.settings import RETIRED, LearningSettings, describe, preset_values
 from trainer.bench.crowd import CROWDS
 from trainer.bench.methods import ARCHIVED, METHODS, ON_PRESET, PATHS, REGIMES, TEACHERS, uses_demos, uses_labels
-from trainer.loop.rundir import RETIRED_SETTINGS
 
 
 @dataclass(frozen=True)
@@ -119,12 +118,13 @@ class GridSpec:
 
     def retired_settings(self, cell: Cell) -> dict[str, Any]:
         """The settings an archived method changed that preflab no longer has
-        (``trainer.loop.rundir.RETIRED_SETTINGS``): part of its cells' identity only."""
-        return {k: v for k, v in METHODS[cell.method][1].items() if k in RETIRED_SETTINGS}
+        (``app.contract.settings.RETIRED``): part of its cells' identity only, since their
+        configs still hold them and the grid finds those cells by them."""
+        return {k: v for k, v in METHODS[cell.method][1].items() if k in RETIRED}
 
     def run_config(self, cell: Cell) -> LearningSettings:
         base_method, method_overrides = METHODS[cell.method]
-        method_overrides = {k: v for k, v in method_overrides.items() if k not in RETIRED_SETTINGS}
+        method_overrides = {k: v for k, v in method_overrides.items() if k not in RETIRED}
         teacher, teacher_params = TEACHERS.get(cell.teacher, ("oracle", {}))
         config: dict[str, Any] = dict(
             env_id=cell.env_id,

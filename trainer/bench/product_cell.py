@@ -134,9 +134,9 @@ def run_product_cell(directory: Path, settings: dict[str, Any]) -> int:
     if crowd is not None:
         reader = labeller(tokens["admin"], "oracle", 0)  # its own client: reads clips' true rewards, labels nothing
         clients.append(reader)
-    if crowd is not None and reader is not None and crowd.gold_share > 0:
-        operator = GoldOperator(base, exp_id, tokens["admin"], reader.rewards, crowd.gold_share, config.seed)
-        threads.append(threading.Thread(target=operator.run, args=(stop,), daemon=True))
+        if crowd.gold_share > 0:
+            operator = GoldOperator(base, exp_id, tokens["admin"], reader.rewards, crowd.gold_share, config.seed)
+            threads.append(threading.Thread(target=operator.run, args=(stop,), daemon=True))
     for t in threads:
         t.start()
     db = Database(Settings(data_dir=directory), url=url)

@@ -55,10 +55,7 @@ SELECTION_FILE = "selection.json"
 # made before them: a config holding that value is the same run as one without the key
 # (so old run directories resume and old grid cells stay valid).
 LATER_SETTINGS: dict[str, Any] = {
-    "demo_prefs": 0,
     "ppo_lr_anneal": False,
-    "rollback": False,
-    "norm_random_steps": 0,
     "ppo_target_kl": 0.0,
     "bc_floor": 0.0,
     "fallen_learned_reward": None,
@@ -69,7 +66,6 @@ LATER_SETTINGS: dict[str, Any] = {
     "ppo_gae_lambda": 0.95,
     "ppo_batch_size": 64,
     "true_reward_bc_term": False,
-    "reward_disagreement": 0.0,
     "first_round_labels": 0.0,
     "training_horizon": 0,
     "first_round_min_labels": 0,
@@ -80,12 +76,10 @@ LATER_SETTINGS: dict[str, Any] = {
     "slight_preference_target": 0.75,
     "bc_val_episodes": 0.0,
     "bc_patience": 200,
+    # Settings since retired (app.contract.settings.RETIRED), at the value that meant "off":
+    # configs saved while they existed compare as before.
+    **RETIRED,
 }
-# Settings removed with the grid variants that used them, which lost their comparison
-# (archived in trainer/bench/grid_methods.toml): their cells' configs still hold them, and
-# the grid finds those cells by them (trainer.bench.cells.cell_settings). Their neutral
-# values stay in LATER_SETTINGS, so configs saved before the removal compare as before.
-RETIRED_SETTINGS = frozenset(RETIRED)
 # Settings that decide how clips are shown and labels gathered, not what is learned: a run
 # resumes with them changed (an operator may lengthen a timeout mid-run).
 HANDLING_SETTINGS = frozenset(
