@@ -9,9 +9,14 @@ normalisation, and an importer cannot know another expert's statistics.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import shlex
 import sys
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -55,16 +60,115 @@ from trainer.types import DemoFormatError, Demos, check_env_dims, check_npz_size
 
 # --------------------------------------------------------------------------- bundled files
 
+DEMOS_FILE = "demos.npz"
+RECIPE_FILE = "demos.toml"
+CACHE_ENV = "PREFLAB_CACHE_DIR"
 
-def bundled_demos_path(env_id: str) -> Path:
-    """Demo file shipped with preflab for ``env_id`` (``Demos.load`` reads it)."""
-    path = ASSETS_DIR / _asset_name(env_id) / "demos.npz"
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"preflab bundles no demos for {env_id!r} (bundled: {_bundled_envs() or 'none'}); "
-            f"collect some with `preflab demos collect --expert DIR --episodes 10 --out FILE`"
+Progress = Callable[[int, int, int], None]
+"""Called after each collected episode with (episodes kept, episodes tried, episodes wanted)."""
+
+
+@dataclass(frozen=True)
+class DemoRecipe:
+    """How preflab makes an env's default demos at first use, from the env's bundled
+    expert, instead of shipping the file (``trainer/assets/<env>/demos.toml``): the
+    arguments of :func:`collect_demos`."""
+
+    env_id: str
+    episodes: int
+    action_noise: float
+    seed: int
+    whole_episodes: bool
+    expert_dir: Path
+
+    @classmethod
+    def read(cls, path: Path, env_id: str) -> DemoRecipe:
+        data = tomllib.loads(path.read_text())
+        known = {"episodes", "action_noise", "seed", "whole_episodes"}
+        if unknown := sorted(set(data) - known):
+            raise ValueError(f"{path}: unknown keys {unknown} (known: {sorted(known)})")
+        return cls(
+            env_id=env_id,
+            episodes=int(data["episodes"]),
+            action_noise=float(data.get("action_noise", 0.0)),
+            seed=int(data.get("seed", 0)),
+            whole_episodes=bool(data.get("whole_episodes", False)),
+            expert_dir=path.parent,
         )
-    return path
+
+    def cache_path(self, cache_dir: Path | None = None) -> Path:
+        """Where the collected file is kept: named by the recipe and a hash of it and the
+        expert's model, so that another recipe or expert makes another file."""
+        digest = hashlib.sha256()
+        digest.update(repr((self.env_id, self.episodes, self.action_noise, self.seed, self.whole_episodes)).encode())
+        digest.update(hashlib.sha256((self.expert_dir / MODEL_FILE).read_bytes()).digest())
+        name = (
+            f"{_asset_name(self.env_id)}-{self.episodes}ep-noise{self.action_noise:g}-seed{self.seed}"
+            f"-{digest.hexdigest()[:10]}.npz"
+        )
+        return (cache_dir or demos_cache_dir()) / "demos" / name
+
+    def collect(self, out: Path, progress: Progress | None = None) -> Path:
+        """Collect the demos into ``out`` unless they are there already; one process at
+        a time (a lock beside the file), the file written whole or not at all."""
+        from filelock import FileLock
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with FileLock(str(out) + ".lock"):
+            if not out.is_file():
+                demos = collect_demos(
+                    self.expert_dir,
+                    self.env_id,
+                    self.episodes,
+                    self.seed,
+                    command=f"collected at first use from {RECIPE_FILE} of {self.env_id}",
+                    action_noise=self.action_noise,
+                    whole_episodes=self.whole_episodes,
+                    progress=progress,
+                )
+                demos.save(out)
+        return out
+
+
+def demos_cache_dir() -> Path:
+    """Where preflab keeps what it makes at first use: ``$PREFLAB_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/preflab``, else ``~/.cache/preflab``."""
+    if configured := os.environ.get(CACHE_ENV):
+        return Path(configured)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "preflab"
+
+
+def bundled_recipe(env_id: str) -> DemoRecipe | None:
+    """The recipe of ``env_id``'s default demos when preflab collects them at first use."""
+    path = ASSETS_DIR / _asset_name(env_id) / RECIPE_FILE
+    return DemoRecipe.read(path, env_id) if path.is_file() else None
+
+
+def default_demos_problem(env_id: str) -> str | None:
+    """Why ``env_id`` has no default demos, with what to do (None: it has a shipped file
+    or a recipe); collects nothing."""
+    if (ASSETS_DIR / _asset_name(env_id) / DEMOS_FILE).is_file() or bundled_recipe(env_id) is not None:
+        return None
+    return (
+        f"preflab bundles no demos for {env_id!r} (bundled: {_bundled_envs() or 'none'}); "
+        f"collect some with `preflab demos collect --expert DIR --episodes 10 --out FILE`"
+    )
+
+
+def bundled_demos_path(env_id: str, progress: Progress | None = None) -> Path:
+    """The default demo file for ``env_id`` (``Demos.load`` reads it): the one shipped
+    with preflab, or the one its recipe makes from the bundled expert, collected now
+    (``progress`` sees each episode) if it is not in the cache yet."""
+    if problem := default_demos_problem(env_id):
+        raise FileNotFoundError(problem)
+    shipped = ASSETS_DIR / _asset_name(env_id) / DEMOS_FILE
+    if shipped.is_file():
+        return shipped
+    recipe = bundled_recipe(env_id)
+    assert recipe is not None  # default_demos_problem said one of the two is there
+    path = recipe.cache_path()
+    return path if path.is_file() else recipe.collect(path, progress)
 
 
 # --------------------------------------------------------------------------- collecting
@@ -81,6 +185,7 @@ def collect_demos(
     action_noise: float = 0.0,
     whole_episodes: bool = False,
     max_tries: int | None = None,
+    progress: Progress | None = None,
 ) -> Demos:
     """Roll the expert out for ``n_episodes`` full episodes and keep raw obs and true rewards.
 
@@ -90,7 +195,8 @@ def collect_demos(
     a clone sees states off the expert's path and what the expert does there; the rewards
     are those of the episode as run. ``whole_episodes``: keep only episodes that reach the
     time limit (the agent never fell), trying further seeds until ``n_episodes`` are kept,
-    at most ``max_tries`` (default 5 × ``n_episodes``) episodes in all.
+    at most ``max_tries`` (default 5 × ``n_episodes``) episodes in all. ``progress`` is
+    called after each episode.
     """
     meta = read_expert_meta(expert_dir)
     env_id = env_id or meta["env_id"]
@@ -123,6 +229,8 @@ def collect_demos(
             episodes += ep
             seeds.append(seed + i)
         i += 1
+        if progress is not None:
+            progress(len(episodes), i, n_episodes)
     demos = Demos(
         obs=np.concatenate([e["obs"] for e in episodes]).astype(np.float32),
         actions=np.concatenate([e["actions"] for e in episodes]).astype(np.float32),

@@ -4,6 +4,7 @@ API's own checks of names, env ids and settings, KEY=VALUE options."""
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Callable, Collection, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -155,6 +156,31 @@ def check_env(env_id: str, option: str = "--env") -> None:
 
     if problem := env_problem(env_id):
         fail(f"{option}: {problem}", code=2)
+
+
+def default_demos(env_id: str) -> Path:
+    """``env_id``'s default demo file, collected now from the bundled expert with a
+    progress bar when its recipe's file is not in the cache yet (Humanoid-v5's, about a
+    minute); raises FileNotFoundError (saying what to do) when the env has none."""
+    from trainer.demos import bundled_demos_path, bundled_recipe, default_demos_problem
+
+    if problem := default_demos_problem(env_id):
+        raise FileNotFoundError(problem)
+    recipe = bundled_recipe(env_id)
+    if recipe is None or recipe.cache_path().is_file():
+        return bundled_demos_path(env_id)
+    target = recipe.cache_path()
+    typer.echo(
+        f"{env_id}'s demos are made at first use: {recipe.episodes} episodes of the bundled expert into {target}"
+    )
+    with typer.progressbar(length=recipe.episodes, label=f"collecting {env_id} demos", file=sys.stderr) as bar:
+        shown = [0]
+
+        def progress(kept: int, tried: int, wanted: int) -> None:
+            bar.update(kept - shown[0])
+            shown[0] = kept
+
+        return bundled_demos_path(env_id, progress=progress)
 
 
 def api_fields(model: type, options: dict[str, str], **fields: Any) -> Any:

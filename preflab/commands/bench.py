@@ -149,12 +149,13 @@ def paper(
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
     if env is not None:
-        from trainer.demos import bundled_demos_path
+        from preflab.commands._common import default_demos
+        from trainer.demos import default_demos_problem
 
-        try:
-            bundled_demos_path(env)
-        except FileNotFoundError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--env") from None
+        if problem := default_demos_problem(env):
+            raise typer.BadParameter(problem, param_hint="--env")
+        if not dry_run:
+            default_demos(env)  # once here, not in each cell, where the env's demos are made at first use
     root = out if out is not None else default_out(spec.env_id, quick)
     if setup_peer and "imitation" in spec.methods and not peer_available() and not dry_run:
         try:

@@ -91,6 +91,13 @@ def register(app: typer.Typer) -> None:
             config = resolve(env, given, preset=preset)
         except (SettingsError, ValueError) as exc:
             raise typer.BadParameter(str(exc)) from None
+        if not config.demos:
+            from preflab.commands._common import default_demos
+
+            try:
+                default_demos(env)  # with a progress bar, where the env's demos are made at first use
+            except FileNotFoundError as exc:
+                raise typer.BadParameter(f"{exc}; or pass --demos FILE", param_hint="--env") from None
         try:
             metrics = run_loop(config, out, log=lambda line: typer.echo(line), until_round=until_round)
         except (DemoFormatError, FileNotFoundError, RuntimeError, ValueError) as exc:

@@ -35,7 +35,7 @@ from typing import Any
 
 import typer
 
-from preflab.commands._common import api_fields, database, fail, sqlite_path
+from preflab.commands._common import api_fields, database, default_demos, fail, sqlite_path
 
 DEFAULT_DESCRIPTION = "Hop forward as fast as possible without falling over."
 LOCK_FILE = "up.lock"
@@ -370,10 +370,8 @@ def _new_experiment_config(
             fail(f"--demos: {exc}")
         config = {**config, "demos": str(demos.resolve())}
     else:
-        from trainer.demos import bundled_demos_path
-
         try:
-            bundled_demos_path(env)
+            default_demos(env)  # collected here, with a progress bar, where the env's demos are made at first use
         except Exception as exc:  # noqa: BLE001 - any failure is shown to the operator with what to do
             fail(f"{exc}\nPass --demos FILE (see `preflab demos collect`).")
     return config

@@ -34,21 +34,19 @@ def test_bundled_hopper_expert_and_demos_are_good() -> None:
     assert total < 8_000_000, "bundled files should stay small (no checkpoints)"
 
 
-def test_bundled_humanoid_expert_walks_a_whole_episode_and_its_demos_are_expert_level() -> None:
+def test_bundled_humanoid_expert_walks_a_whole_episode() -> None:
     """The Humanoid-v5 SAC expert preflab trained itself (450k steps, 188 min on one core;
-    docs/trainer.md): above issue 7's 5,000, and it walks the whole 1,000-step episode."""
+    docs/trainer.md): above issue 7's 5,000, and it walks the whole 1,000-step episode.
+    Its demos are made from it at first use (tests/trainer/test_default_demos.py)."""
     expert_dir = bundled_expert_dir("Humanoid-v5")
     meta = json.loads((expert_dir / "expert.json").read_text())
     assert meta["algo"] == "sac" and meta["eval"]["mean_return"] > 5000, meta["eval"]
-    demos = Demos.load(bundled_demos_path("Humanoid-v5"))
-    assert demos.n_episodes == 10 and demos.obs.shape[1] == 348 and demos.actions.shape[1] == 17
-    assert demos.meta["source"] == "expert" and demos.episode_returns().mean() > 3000
     returns, lengths = evaluate_expert(expert_dir, n_episodes=1)
     assert returns[0] > 4000 and lengths[0] == 1000  # random actions: ~120 in ~25 steps
     total = sum(p.stat().st_size for p in expert_dir.rglob("*") if p.is_file())
-    # model.zip (7.1 MB, optimiser states kept so training can continue) + 10 demo
-    # episodes (8 MB): a checkpoint or a replay buffer more would pass this.
-    assert total < 17_000_000, "bundled files should stay small (no checkpoints or replay buffers)"
+    # model.zip (7.1 MB, optimiser states kept so training can continue): a checkpoint,
+    # a replay buffer or a demo file more would pass this.
+    assert total < 9_000_000, "bundled files should stay small (no checkpoints, replay buffers or demo files)"
 
 
 def test_no_bundled_files_for_other_envs_says_how_to_make_them() -> None:
