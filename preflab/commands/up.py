@@ -404,11 +404,22 @@ def _check_existing(existing: dict[str, Any], worker: bool, new_only_options: bo
     if until is not None and until.tzinfo is None:
         until = until.replace(tzinfo=dt.UTC)
     if lease and lease["worker_id"] and until and until > now:
+        from app.stats import SILENT_HOLDER_S
+
         beat = lease["heartbeat_at"]
-        age = f"{(now - beat.replace(tzinfo=beat.tzinfo or dt.UTC)).total_seconds():.0f} s ago" if beat else "never"
+        silent = (now - beat.replace(tzinfo=beat.tzinfo or dt.UTC)).total_seconds() if beat else None
+        left = (until - now).total_seconds()
+        if silent is None or silent >= SILENT_HOLDER_S:
+            typer.echo(
+                f"Experiment {name!r} is still leased to worker {lease['worker_id']}, silent for "
+                f"{'ever' if silent is None else f'{silent:.0f} s'} (stopped?): the worker starts once its lease "
+                f"ends, in {left:.0f} s, and resumes after the last complete round.",
+                err=True,
+            )
+            return
         fail(
             f"A trainer worker is already running for experiment {name!r}: {lease['worker_id']} "
-            f"(heartbeat {age}; its lease runs {(until - now).total_seconds():.0f} s more). Stop it first, "
+            f"(heartbeat {silent:.0f} s ago; its lease runs {left:.0f} s more). Stop it first, "
             f"or pass --no-worker to serve without starting another. Nothing was started."
         )
 

@@ -5,6 +5,7 @@ mid-round and restarted."""
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app.db import Database
-from app.models import Clip, Comparison, Experiment, Label, Metric, Round, WorkerState
+from app.models import Clip, Comparison, Experiment, Label, Metric, Round, WorkerState, utcnow
 from app.settings import Settings
 from tests.conftest import make_admin, server_env, start_server
 
@@ -232,21 +233,39 @@ def test_worker_killed_mid_round_resumes_without_loss_or_duplicates(sqlite_url, 
         worker.send_signal(signal.SIGKILL)
         worker.wait(10)
         before = _counts(db, exp_id)
-        # The killed worker's lease is still live: a second worker must refuse ...
-        refused = subprocess.run(
-            [sys.executable, "-m", "preflab", "worker", "--experiment", "hop", "--max-seconds", "5"],
-            env=server_env(sqlite_url, data_dir),
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        # While the lease's holder beats (as a live worker's would), a second worker must refuse ...
+        beating = threading.Event()
+
+        def beat() -> None:
+            while not beating.wait(1.0):
+                with db.session() as s:
+                    s.get(WorkerState, exp_id).heartbeat_at = utcnow()
+
+        beater = threading.Thread(target=beat, daemon=True)
+        beater.start()
+        try:
+            refused = subprocess.run(
+                [sys.executable, "-m", "preflab", "worker", "--experiment", "hop", "--max-seconds", "5"],
+                env=server_env(sqlite_url, data_dir),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+        finally:
+            beating.set()
+            beater.join(10)
         assert refused.returncode != 0 and "being trained by worker" in refused.stderr
-        # ... until the lease expires; then a restarted worker finishes the run.
+        # ... and once the killed worker has been silent a while, a restarted worker waits
+        # out its lease (30 s left here: longer than the worker takes to start) and finishes the run.
         with db.session() as s:
-            s.get(WorkerState, exp_id).lease_until = s.get(WorkerState, exp_id).heartbeat_at
+            state = s.get(WorkerState, exp_id)
+            state.heartbeat_at = utcnow() - dt.timedelta(seconds=50)
+            state.lease_until = utcnow() + dt.timedelta(seconds=30)
         worker = _start_worker(sqlite_url, data_dir, log)
         worker.wait(timeout=400)
         assert worker.returncode == 0, log.read_text()[-3000:]
+        said = log.read_text()
+        assert "last beat" in said and "for its lease to expire" in said
         after = _counts(db, exp_id)
         assert after["rounds_done"] >= 2 and after["labels"] >= before["labels"]
         stop.set()

@@ -17,6 +17,7 @@ from app.contract.layout import experiment_dir
 from app.contract.settings import LearningSettings, resolve
 from app.db import Database
 from app.models import Experiment
+from app.stats import STALE_AFTER_S, WORKER_HEARTBEAT_S
 from trainer.run import Run
 from trainer.worker.errors import DiskFullError, WorkerStopped, disk_full_cause, disk_full_message
 from trainer.worker.events import DatabaseEvents
@@ -41,8 +42,8 @@ class ExperimentWorker:
         *,
         data_dir: Path | None = None,
         worker_id: str | None = None,
-        lease_seconds: float = 60.0,
-        heartbeat_seconds: float = 5.0,
+        lease_seconds: float = STALE_AFTER_S,
+        heartbeat_seconds: float = WORKER_HEARTBEAT_S,
         root: Path | None = None,
     ) -> None:
         """``root``: the run directory (default ``<data>/experiments/<id>``); it must lie
@@ -66,7 +67,10 @@ class ExperimentWorker:
         self._deadline: float | None = None
         self._hb_thread: threading.Thread | None = None
         self.progress = Progress(db, experiment_id, self.name, beat=self._beat_safely)
-        self.lease = Lease(db, experiment_id, self.name, self.worker_id, lease_seconds, self.progress)
+        self.lease = Lease(
+            db, experiment_id, self.name, self.worker_id, lease_seconds, self.progress,
+            stale_after=3 * heartbeat_seconds,
+        )  # fmt: skip
         self.clips = ClipPublisher(
             db, experiment_id, self.env_id, self.config, self.files, self.progress, self.check_stop
         )
