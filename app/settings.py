@@ -25,6 +25,11 @@ class Settings(BaseSettings):
         default=Path("preflab-data"),
         description="Where the SQLite database, clips, segments and checkpoints live.",
     )
+    cache_dir: Path | None = Field(
+        default=None,
+        description="Where preflab keeps what it makes at first use (Humanoid-v5's default demos); "
+        "default $XDG_CACHE_HOME/preflab, else ~/.cache/preflab.",
+    )
     database_url: str | None = Field(
         default=None,
         description="SQLAlchemy URL; default sqlite:///<data_dir>/preflab.db. "

@@ -62,7 +62,6 @@ from trainer.types import DemoFormatError, Demos, check_env_dims, check_npz_size
 
 DEMOS_FILE = "demos.npz"
 RECIPE_FILE = "demos.toml"
-CACHE_ENV = "PREFLAB_CACHE_DIR"
 
 Progress = Callable[[int, int, int], None]
 """Called after each collected episode with (episodes kept, episodes tried, episodes wanted)."""
@@ -87,6 +86,8 @@ class DemoRecipe:
         known = {"episodes", "action_noise", "seed", "whole_episodes"}
         if unknown := sorted(set(data) - known):
             raise ValueError(f"{path}: unknown keys {unknown} (known: {sorted(known)})")
+        if "episodes" not in data:
+            raise ValueError(f"{path}: says no number of episodes (episodes = N)")
         return cls(
             env_id=env_id,
             episodes=int(data["episodes"]),
@@ -131,10 +132,12 @@ class DemoRecipe:
 
 
 def demos_cache_dir() -> Path:
-    """Where preflab keeps what it makes at first use: ``$PREFLAB_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/preflab``, else ``~/.cache/preflab``."""
-    if configured := os.environ.get(CACHE_ENV):
-        return Path(configured)
+    """Where preflab keeps what it makes at first use: the ``cache_dir`` setting
+    (``PREFLAB_CACHE_DIR``), else ``$XDG_CACHE_HOME/preflab``, else ``~/.cache/preflab``."""
+    from app.settings import Settings
+
+    if configured := Settings().cache_dir:
+        return configured.expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "preflab"
 

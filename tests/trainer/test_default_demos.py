@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 import trainer.demos as demos_module
 from preflab.cli import app
-from trainer.demos import CACHE_ENV, RECIPE_FILE, bundled_demos_path, bundled_recipe, default_demos_problem
+from trainer.demos import RECIPE_FILE, bundled_demos_path, bundled_recipe, default_demos_problem
 from trainer.experts import bundled_expert_dir
 from trainer.types import Demos
 
@@ -27,7 +27,7 @@ runner = CliRunner()
 @pytest.fixture
 def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     path = tmp_path / "cache"
-    monkeypatch.setenv(CACHE_ENV, str(path))
+    monkeypatch.setenv("PREFLAB_CACHE_DIR", str(path))
     return path
 
 
