@@ -16,15 +16,8 @@ from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
 from app.contract.choices import USABLE_CHOICES
+from app.contract.lease import STALE_AFTER_S
 from app.models import Clip, Comparison, Label, Labeller, Metric, Round, WorkerState, utcnow
-
-# A worker heartbeat older than this means the worker is stuck, dead or cut off.
-STALE_AFTER_S = 60.0
-# How often a worker renews its lease (it lasts STALE_AFTER_S from each renewal).
-WORKER_HEARTBEAT_S = 5.0
-# A lease whose holder has not beaten for three of its heartbeats is a stopped worker's:
-# a new worker waits for the lease to end instead of refusing, and `preflab up` starts one.
-SILENT_HOLDER_S = 3 * WORKER_HEARTBEAT_S
 
 # Choices that state a preference (those the reward model trains on); agreement ignores
 # cant_tell and skip, which say nothing about which clip is better.

@@ -404,7 +404,7 @@ def _check_existing(existing: dict[str, Any], worker: bool, new_only_options: bo
     if until is not None and until.tzinfo is None:
         until = until.replace(tzinfo=dt.UTC)
     if lease and lease["worker_id"] and until and until > now:
-        from app.stats import SILENT_HOLDER_S
+        from app.contract.lease import SILENT_HOLDER_S
 
         beat = lease["heartbeat_at"]
         silent = (now - beat.replace(tzinfo=beat.tzinfo or dt.UTC)).total_seconds() if beat else None

@@ -14,10 +14,10 @@ import uuid
 from pathlib import Path
 
 from app.contract.layout import experiment_dir
+from app.contract.lease import STALE_AFTER_S, WORKER_HEARTBEAT_S
 from app.contract.settings import LearningSettings, resolve
 from app.db import Database
 from app.models import Experiment
-from app.stats import STALE_AFTER_S, WORKER_HEARTBEAT_S
 from trainer.run import Run
 from trainer.worker.errors import DiskFullError, WorkerStopped, disk_full_cause, disk_full_message
 from trainer.worker.events import DatabaseEvents

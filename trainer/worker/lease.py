@@ -13,9 +13,9 @@ from typing import Any, cast
 from sqlalchemy import CursorResult, select, update
 from sqlalchemy.exc import IntegrityError
 
+from app.contract.lease import SILENT_HOLDER_S
 from app.db import Database
 from app.models import WorkerState, utcnow
-from app.stats import SILENT_HOLDER_S
 from trainer.worker.errors import LostLeaseError, WorkerLockedError
 from trainer.worker.progress import Progress
 
