@@ -411,9 +411,9 @@ def _check_existing(existing: dict[str, Any], worker: bool, new_only_options: bo
         left = (until - now).total_seconds()
         if silent is None or silent >= SILENT_HOLDER_S:
             typer.echo(
-                f"Experiment {name!r} is still leased to worker {lease['worker_id']}, silent for "
-                f"{'ever' if silent is None else f'{silent:.0f} s'} (stopped?): the worker starts once its lease "
-                f"ends, in {left:.0f} s, and resumes after the last complete round.",
+                f"Experiment {name!r} is still leased to worker {lease['worker_id']}, "
+                f"{'which never beat' if silent is None else f'silent for {silent:.0f} s'} (stopped?): the worker "
+                f"starts once its lease ends, in {left:.0f} s, and resumes after the last complete round.",
                 err=True,
             )
             return
