@@ -14,8 +14,12 @@ from app.studies.quota import usable_labels
 
 
 def new_slug() -> str:
-    """22 random URL-safe characters (128 bits): the link cannot be guessed or enumerated."""
-    return secrets.token_urlsafe(16)
+    """22 random URL-safe characters (128 bits): the link cannot be guessed or enumerated.
+    Never one starting with ``-``, which a command line would read as an option
+    (``preflab study show SLUG``)."""
+    while (slug := secrets.token_urlsafe(16)).startswith("-"):
+        pass
+    return slug
 
 
 def link_path(study: Study) -> str:

@@ -91,3 +91,22 @@ def test_create_refuses_what_the_api_refuses_and_stores_nothing(cli_env, tmp_pat
     with opened(cli_env) as db, db.read_session() as s:
         assert s.scalar(select(func.count()).select_from(Study)) == 0
         assert s.scalar(select(func.count()).select_from(Participant)) == 0
+
+
+def test_a_new_slug_never_starts_with_a_dash_so_the_cli_takes_it(cli_env, monkeypatch):  # noqa: F811
+    """token_urlsafe starts with "-" once in 64 draws; `preflab study show -x…` would read it as an option."""
+    import secrets
+
+    from app.studies import admin
+
+    drawn = iter(["-starts-with-a-dash-aaa", "plain-slug-of-22-chars"])
+    with monkeypatch.context() as patched:
+        patched.setattr(secrets, "token_urlsafe", lambda n: next(drawn))
+        assert admin.new_slug() == "plain-slug-of-22-chars"
+    _experiment(cli_env)
+    created = preflab("study", "create", "--experiment", "hop", "--quota", "3", "--code", "C")
+    assert created.exit_code == 0, created.output
+    [study] = _studies(cli_env)
+    assert not study.slug.startswith("-")
+    shown = preflab("study", "show", study.slug)
+    assert shown.exit_code == 0 and "quota 3" in shown.output
