@@ -11,7 +11,9 @@ on the loop's own evaluation episodes). The env's default demos (``demos.toml``,
 first use) are one of these cells: 50 episodes at noise 0.1 from seed 1000. The rows of
 the 10-episode file preflab shipped before (4 of its episodes fall) stay in ``bc.json``
 as ``bundled``. Returns are normalised by the bundled expert's clean return (about 5,250)
-and by each demo file's own mean return.
+and by each demo file's own mean return. A run directory is named by its demos and
+``--set`` and reused when it exists, so a row may come from an earlier preset: each row
+records the BC minibatch and updates it ran with.
 
     python benchmarks/bench_humanoid_demos.py --out benchmarks/results/humanoid-demos
     python benchmarks/bench_humanoid_demos.py --noise 0 0.1 --episodes 10 25 --seeds 0 1
@@ -82,7 +84,9 @@ def main() -> int:
                     "--out", str(run_dir), *extra, *sets)  # fmt: skip
         mean, std = bc_return(run_dir)
         own = demo_mean(demos)
-        rows.append({"demos": label, "noise": noise, "episodes": n, "seed": seed, "settings": settings,
+        ran = json.loads((run_dir / "config.json").read_text())  # the preset of the day, with --set
+        settings_run = {k: ran[k] for k in ("bc_batch_size", "bc_updates")}
+        rows.append({"demos": label, "noise": noise, "episodes": n, "seed": seed, "settings": settings, **settings_run,
                      "bc_return": mean, "bc_std": std, "demos_return": own, "bc_over_expert": mean / clean,
                      "bc_over_demos": mean / own})  # fmt: skip
         print(f"{label} n={n} {args.set} seed {seed}: BC {mean:.0f} ± {std:.0f} = {mean / clean:.3f} of the expert, "
