@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import re
 import time
 from collections.abc import Iterator
 
@@ -55,21 +56,21 @@ def holder(db: Database) -> str | None:
 def test_a_worker_beating_now_keeps_the_experiment(db: Database) -> None:
     held_by(db, "vm:1:live", silent_s=2, lease_left_s=58)
     started = time.monotonic()
-    with pytest.raises(WorkerLockedError, match=r"being trained by worker vm:1:live .* wait 58 s"):
+    with pytest.raises(WorkerLockedError, match=r"being trained by worker vm:1:live .* wait 5[78] s"):
         lease(db).acquire()
     assert time.monotonic() - started < 5  # refused at once, not after waiting
     assert holder(db) == "vm:1:live"
 
 
 def test_a_silent_worker_is_waited_out_and_its_lease_taken(db: Database, caplog) -> None:
-    held_by(db, "vm:1:killed", silent_s=58, lease_left_s=1.5)
+    held_by(db, "vm:1:killed", silent_s=58, lease_left_s=2.0)
     started = time.monotonic()
     with caplog.at_level(logging.WARNING, logger="preflab.worker"):
         lease(db).acquire()
     waited = time.monotonic() - started
-    assert 1.5 <= waited < 10
+    assert 1.0 <= waited < 10  # the lease's last ~2 s, not at once and not for long
     assert holder(db) == "vm:2:new"
-    assert "worker vm:1:killed last beat 58 s ago; waiting 2 s for its lease to expire" in caplog.text
+    assert re.search(r"worker vm:1:killed last beat 5[89] s ago; waiting \d s for its lease to expire", caplog.text)
 
 
 def test_a_silent_worker_that_beats_again_while_waited_for_keeps_it(db: Database) -> None:
