@@ -37,7 +37,20 @@ import typer
 
 from preflab.commands._common import api_fields, database, default_demos, fail, sqlite_path
 
-DEFAULT_DESCRIPTION = "Hop forward as fast as possible without falling over."
+TASKS = {
+    "Hopper": "Hop forward as fast as possible without falling over.",
+    "Humanoid": "Walk forward as fast as possible without falling over.",
+}
+"""What a new experiment's labellers are told, by env name, unless --description says."""
+
+
+def default_experiment(env: str) -> tuple[str, str]:
+    """The name and task description ``preflab up`` gives a new experiment of ``env``:
+    ``hopper`` for Hopper-v5, ``humanoid`` for Humanoid-v5."""
+    name = env.split("-")[0]
+    return name.lower(), TASKS.get(name, "Do what the demonstrations do, as well as possible.")
+
+
 LOCK_FILE = "up.lock"
 SERVER_START_S = 60.0
 WORKER_START_S = 300.0  # it imports torch and MuJoCo, then takes the lease
@@ -84,10 +97,14 @@ def _tokens(db: Any, data_dir: Path, names: list[tuple[str, str]]) -> dict[str, 
 
 
 def up(
-    experiment: str = typer.Option("hopper", help="Experiment to create (if missing) and train."),
+    experiment: str = typer.Option(
+        None, help="Experiment to create (if missing) and train (default: the env's name, e.g. hopper)."
+    ),
     env: str = typer.Option("Hopper-v5", help="Env of a newly created experiment (needs bundled demos or --demos)."),
     demos: Path = typer.Option(None, help="Demo file for a new experiment (default: the bundled demos of --env)."),
-    description: str = typer.Option(DEFAULT_DESCRIPTION, help="Task description for a new experiment."),
+    description: str = typer.Option(
+        None, help="Task description for a new experiment (default: the env's task, e.g. hop forward)."
+    ),
     teacher: str = typer.Option(None, help="Let a synthetic teacher label (oracle, stoc, mistake, ...)."),
     host: str = typer.Option(None, help="Listen address (default PREFLAB_HOST)."),
     port: int = typer.Option(None, min=1, max=65535, help="Port (default PREFLAB_PORT)."),
@@ -100,6 +117,9 @@ def up(
     the worker and the teacher all run. Exits 1 naming the part that failed."""
     from app.settings import get_settings
 
+    named, task = default_experiment(env)
+    experiment = experiment or named
+    description = description if description is not None else task
     settings = get_settings()
     data_dir = settings.data_dir.resolve()
     host = host or settings.host

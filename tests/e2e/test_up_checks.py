@@ -164,3 +164,14 @@ def test_up_stops_everything_and_exits_1_naming_the_part_that_stopped(tmp_path):
             os.killpg(up.pid, signal.SIGKILL)
     assert up.returncode == 1
     assert "The server exited with code -9; stopped the others." in log.read_text()
+
+
+def test_preflab_up_names_and_describes_a_new_experiment_by_its_env() -> None:
+    """`preflab up --env Humanoid-v5` used to make an experiment named hopper whose
+    labellers were told to hop."""
+    from preflab.commands.up import default_experiment
+
+    assert default_experiment("Hopper-v5") == ("hopper", "Hop forward as fast as possible without falling over.")
+    assert default_experiment("Humanoid-v5") == ("humanoid", "Walk forward as fast as possible without falling over.")
+    name, task = default_experiment("Walker2d-v5")
+    assert name == "walker2d" and "hop" not in task.lower()
