@@ -106,4 +106,3 @@ def test_preflab_up_refuses_a_live_worker_and_starts_after_a_silent_one(capsys) 
     _check_existing(existing(40), worker=True, new_only_options=False)
     said = capsys.readouterr().err
     assert "still leased to worker vm:1:w, silent for 40 s (stopped?)" in said and "in 20 s" in said
-
