@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Collection, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -159,28 +159,28 @@ def check_env(env_id: str, option: str = "--env") -> None:
 
 
 def default_demos(env_id: str) -> Path:
-    """``env_id``'s default demo file, collected now from the bundled expert with a
-    progress bar when its recipe's file is not in the cache yet (Humanoid-v5's, about a
-    minute); raises FileNotFoundError (saying what to do) when the env has none."""
-    from trainer.demos import bundled_demos_path, bundled_recipe, default_demos_problem
+    """``env_id``'s default demo file (``trainer.demos.bundled_demos_path``), with a
+    progress bar while it is collected from the bundled expert, where the env's demos are
+    made at first use (Humanoid-v5's, about a minute); raises FileNotFoundError (saying
+    what to do) when the env has none."""
+    from trainer.demos import bundled_demos_path
 
-    if problem := default_demos_problem(env_id):
-        raise FileNotFoundError(problem)
-    recipe = bundled_recipe(env_id)
-    if recipe is None or recipe.cache_path().is_file():
-        return bundled_demos_path(env_id)
-    target = recipe.cache_path()
-    typer.echo(
-        f"{env_id}'s demos are made at first use: {recipe.episodes} episodes of the bundled expert into {target}"
-    )
-    with typer.progressbar(length=recipe.episodes, label=f"collecting {env_id} demos", file=sys.stderr) as bar:
+    with ExitStack() as stack:
+        bar: list[Any] = []  # opened by the first episode, if any is collected
         shown = [0]
 
         def progress(kept: int, tried: int, wanted: int) -> None:
-            bar.update(kept - shown[0])
+            if not bar:
+                typer.echo(f"{env_id}'s demos are made at first use: {wanted} episodes of the bundled expert")
+                label = f"collecting {env_id} demos"
+                bar.append(stack.enter_context(typer.progressbar(length=wanted, label=label, file=sys.stderr)))
+            bar[0].update(kept - shown[0])
             shown[0] = kept
 
-        return bundled_demos_path(env_id, progress=progress)
+        path = bundled_demos_path(env_id, progress=progress)
+    if bar:
+        typer.echo(f"kept in {path}")
+    return path
 
 
 def api_fields(model: type, options: dict[str, str], **fields: Any) -> Any:
