@@ -11,6 +11,7 @@ lease lasts this long from each renewal."""
 WORKER_HEARTBEAT_S = 5.0
 """How often a worker renews its lease."""
 
-SILENT_HOLDER_S = 3 * WORKER_HEARTBEAT_S
+SILENT_BEATS = 3
+SILENT_HOLDER_S = SILENT_BEATS * WORKER_HEARTBEAT_S
 """A lease whose holder has not beaten for three of its heartbeats is a stopped worker's:
 a new worker waits for the lease to end instead of refusing, and ``preflab up`` starts one."""

@@ -14,7 +14,7 @@ import uuid
 from pathlib import Path
 
 from app.contract.layout import experiment_dir
-from app.contract.lease import STALE_AFTER_S, WORKER_HEARTBEAT_S
+from app.contract.lease import SILENT_BEATS, STALE_AFTER_S, WORKER_HEARTBEAT_S
 from app.contract.settings import LearningSettings, resolve
 from app.db import Database
 from app.models import Experiment
@@ -69,7 +69,7 @@ class ExperimentWorker:
         self.progress = Progress(db, experiment_id, self.name, beat=self._beat_safely)
         self.lease = Lease(
             db, experiment_id, self.name, self.worker_id, lease_seconds, self.progress,
-            stale_after=3 * heartbeat_seconds,
+            stale_after=SILENT_BEATS * heartbeat_seconds,
         )  # fmt: skip
         self.clips = ClipPublisher(
             db, experiment_id, self.env_id, self.config, self.files, self.progress, self.check_stop
